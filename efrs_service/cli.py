@@ -1,0 +1,58 @@
+"""The `efrs` command. Each subcommand lives in `efrs_service/commands/<name>.py` and
+exposes `register(subparsers)`; this module only finds them and maps errors to exit codes.
+
+Exit codes: 0 success, 1 runtime failure, 2 bad configuration or bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import pkgutil
+import sys
+from collections.abc import Sequence
+
+from efrs_service import __version__, commands
+from efrs_service.config import ConfigError
+
+log = logging.getLogger("efrs")
+
+
+class UsageError(Exception):
+    """A command-line argument or input file that cannot be used; exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="efrs", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"efrs {__version__}")
+    parser.add_argument("--config", default=None, help="path to config.yaml (default: the project's)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{commands.__name__}.{info.name}")
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"efrs: configuration error: {exc}", file=sys.stderr)
+        return 2
+    except UsageError as exc:
+        print(f"efrs: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of `efrs`: one module each, each with `register(subparsers)`."""

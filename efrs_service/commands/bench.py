@@ -1,0 +1,55 @@
+"""`efrs bench`: every benchmark module under efrs_service/benchmarks, single thread."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import pkgutil
+
+from efrs_service import benchmarks
+from efrs_service.benchmarks.timing import BenchResult
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("bench", help="time each stage and the whole pipeline (median, p99)")
+    p.add_argument("--json", action="store_true", help="print one JSON document instead of a table")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions (for smoke tests)")
+    p.add_argument("--only", default=None, help="comma-separated benchmark module names")
+    p.set_defaults(func=run)
+
+
+def _modules(only: str | None) -> list[str]:
+    names = sorted(m.name for m in pkgutil.iter_modules(benchmarks.__path__) if m.name != "timing")
+    if only:
+        wanted = {n.strip() for n in only.split(",")}
+        unknown = wanted - set(names)
+        if unknown:
+            from efrs_service.cli import UsageError
+
+            raise UsageError(f"unknown benchmark(s) {sorted(unknown)}; available: {names}")
+        names = [n for n in names if n in wanted]
+    return names
+
+
+def run(args: argparse.Namespace) -> int:
+    # One core, as the targets are stated: keep BLAS/onnxruntime from spreading out.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    results: list[BenchResult] = []
+    for name in _modules(args.only):
+        module = importlib.import_module(f"{benchmarks.__name__}.{name}")
+        results.extend(module.run(quick=args.quick))
+    if args.json:
+        print(json.dumps([r.to_dict() for r in results], indent=2))
+    else:
+        print(f"{'benchmark':44s} {'median':>10s} {'p99':>10s} {'n':>6s}  target")
+        for r in results:
+            verdict = "" if r.passed is None else ("  PASS" if r.passed else "  FAIL")
+            extra = "  " + " ".join(f"{k}={v}" for k, v in r.extra.items()) if r.extra else ""
+            print(
+                f"{r.name:44s} {r.median:10.4g} {r.p99:10.4g} {r.count:6d}  "
+                f"{r.unit}  {r.target or ''}{verdict}{extra}"
+            )
+    return 0 if all(r.passed is not False for r in results) else 1

@@ -1,0 +1,161 @@
+"""The service's configuration: one YAML file loaded into strict pydantic models.
+
+An unknown key or an out-of-range value is a `ConfigError` naming the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config.yaml"
+
+
+class ConfigError(ValueError):
+    """The configuration cannot be used; the message names the key and the allowed values."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# Default mount: optical axis = IMU +x, camera right = IMU -y, camera down = IMU -z.
+# Columns are the camera's x, y, z axes expressed in the IMU frame.
+DEFAULT_CAMERA_TO_IMU = ((0.0, 0.0, 1.0), (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0))
+
+
+class MountConfig(_Strict):
+    camera_to_imu: tuple[
+        tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]
+    ] = Field(DEFAULT_CAMERA_TO_IMU, description="rotation matrix taking camera-frame vectors to the IMU frame")
+
+    @field_validator("camera_to_imu")
+    @classmethod
+    def _must_be_rotation(cls, value: Any) -> Any:
+        r = np.asarray(value, dtype=float)
+        if not np.allclose(r @ r.T, np.eye(3), atol=1e-3) or not np.isclose(np.linalg.det(r), 1.0, atol=1e-3):
+            raise ValueError("must be a proper rotation matrix (orthonormal rows, determinant +1)")
+        return value
+
+
+class GeometryConfig(_Strict):
+    slab_half_width_m: float = Field(0.1, gt=0.0, le=0.5, description="eq. 2: keep |y| below this")
+    window_m: float = Field(1.0, gt=0.1, le=3.0, description="eq. 3: side of the square window ahead")
+    pixel_m: float = Field(0.01, gt=0.001, le=0.1, description="eq. 3: size of one image pixel")
+    min_slab_points: int = Field(50, ge=3, le=100_000, description="fewer slab points -> invalid estimate")
+    max_range_m: float = Field(4.0, gt=0.1, le=10.0, description="points farther than this are dropped")
+
+    @property
+    def image_size(self) -> int:
+        return int(round(self.window_m / self.pixel_m))
+
+
+class StairsConfig(_Strict):
+    inlier_distance_m: float = Field(0.02, gt=0.0, le=0.1, description="eq. 5: d, half-height of a tread band")
+    min_line_points: int = Field(10, ge=2, le=100_000, description="fewer inliers than this -> no stair estimate")
+
+
+class FilterConfig(_Strict):
+    kind: Literal["raw", "median_causal", "median_centred"] = "median_causal"
+    environment: Literal["indoor", "outdoor"] = "indoor"
+    median_window_indoor: int = Field(7, ge=1, le=51, description="frames, odd")
+    median_window_outdoor: int = Field(11, ge=1, le=51, description="frames, odd")
+
+    @field_validator("median_window_indoor", "median_window_outdoor")
+    @classmethod
+    def _odd(cls, value: int) -> int:
+        if value % 2 == 0:
+            raise ValueError("must be an odd number of frames")
+        return value
+
+    @property
+    def median_window(self) -> int:
+        return self.median_window_indoor if self.environment == "indoor" else self.median_window_outdoor
+
+
+class SyncConfig(_Strict):
+    imu_max_age_ms: float = Field(50.0, gt=0.0, le=1000.0, description="older IMU data -> stale IMU")
+
+
+class ClassifierConfig(_Strict):
+    kind: Literal["geometric_stand_in"] = "geometric_stand_in"
+
+
+class PipelineConfig(_Strict):
+    mount: MountConfig = MountConfig()
+    geometry: GeometryConfig = GeometryConfig()
+    stairs: StairsConfig = StairsConfig()
+    filter: FilterConfig = FilterConfig()
+    sync: SyncConfig = SyncConfig()
+    classifier: ClassifierConfig = ClassifierConfig()
+    frame_rate_hz: float = Field(25.0, gt=0.0, le=60.0, description="nominal camera rate, for delays in seconds")
+
+
+class SimulatedSource(_Strict):
+    kind: Literal["simulated"] = "simulated"
+    seed: int = Field(0, ge=0)
+    duration_s: float = Field(20.0, gt=0.0, le=600.0)
+    environment: Literal["indoor", "outdoor"] = "indoor"
+
+
+class ReplaySource(_Strict):
+    kind: Literal["replay"] = "replay"
+    path: Path
+    timing: Literal["realtime", "fast", "stepped"] = "realtime"
+
+
+class LiveSource(_Strict):
+    kind: Literal["live"] = "live"
+    imu_port: str = Field("/dev/ttyUSB0", min_length=1, description="pyserial URL of the Xsens MTi")
+    imu_baudrate: int = Field(115200, gt=0)
+    imu_rate_hz: int = Field(100, ge=1, le=400)
+    camera_id: str | None = None
+    camera_use_case: str | None = None
+
+
+Source = Annotated[SimulatedSource | ReplaySource | LiveSource, Field(discriminator="kind")]
+
+
+class Config(_Strict):
+    source: Source = SimulatedSource()
+    pipeline: PipelineConfig = PipelineConfig()
+
+
+def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:
+    key = ".".join(str(part) for part in error["loc"])
+    if error["type"] == "extra_forbidden":
+        parent: Any = model
+        for part in error["loc"][:-1]:
+            field = parent.model_fields.get(str(part)) if isinstance(parent, type) else None
+            annotation = field.annotation if field is not None else None
+            parent = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+        allowed = ", ".join(parent.model_fields) if parent is not None else "see config.yaml"
+        return f"unknown key '{key}' (allowed here: {allowed})"
+    return f"{key}: {error['msg']} (got {error.get('input')!r})"
+
+
+def parse_config(data: dict[str, Any] | None, origin: str = "config") -> Config:
+    try:
+        return Config.model_validate(data or {})
+    except ValidationError as exc:
+        problems = "; ".join(_describe(e, Config) for e in exc.errors())
+        raise ConfigError(f"{origin}: {problems}") from None
+
+
+def load_config(path: Path | str | None = None) -> Config:
+    path = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read configuration ({exc.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping of keys, got {type(data).__name__}")
+    return parse_config(data, origin=str(path))
