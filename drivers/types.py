@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -45,7 +45,7 @@ class ImuSample:
     packet_counter: int | None = None
 
 
-class SensorState(str, Enum):
+class SensorState(StrEnum):
     CONNECTING = "connecting"
     STREAMING = "streaming"
     STALE = "stale"

@@ -51,7 +51,7 @@ class GeometryConfig(_Strict):
 
     @property
     def image_size(self) -> int:
-        return int(round(self.window_m / self.pixel_m))
+        return round(self.window_m / self.pixel_m)
 
 
 class StairsConfig(_Strict):

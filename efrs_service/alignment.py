@@ -1,0 +1,65 @@
+"""Stage 1, ground alignment (eq. 1): camera points into a gravity-levelled ground frame.
+
+Only gravity is trusted: the IMU's heading comes from the magnetometer and says nothing about
+where the wearer walks. The ground frame therefore has z up, x along the camera's optical axis
+projected onto the horizontal plane, and y to the left; the origin stays at the camera.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class OrientationError(ValueError):
+    """An orientation that cannot define a ground frame (zero or non-finite quaternion)."""
+
+
+def quaternion_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> np.ndarray:
+    """Rotation matrix of a (w, x, y, z) quaternion; normalises it, rejects a zero or NaN one."""
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape != (4,) or not np.all(np.isfinite(q)):
+        raise OrientationError(f"quaternion must be 4 finite numbers (w, x, y, z), got {q.tolist()}")
+    norm = float(np.linalg.norm(q))
+    if norm < 1e-6:
+        raise OrientationError(f"quaternion has zero norm: {q.tolist()}")
+    w, x, y, z = q / norm
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def ground_rotation(imu_quaternion: tuple[float, float, float, float], camera_to_imu: np.ndarray) -> np.ndarray:
+    """Ground <- camera rotation from the IMU's orientation (sensor -> ENU) and the mount.
+
+    The yaw is removed by rotating ENU about its vertical so that the optical axis has no
+    sideways component; roll and pitch, which gravity observes, are kept.
+    """
+    r_enu_cam = quaternion_to_matrix(imu_quaternion) @ np.asarray(camera_to_imu, dtype=np.float64)
+    forward = r_enu_cam[:, 2]
+    if np.hypot(forward[0], forward[1]) < 1e-3:
+        # Looking straight down: the camera's "up" (-y) is then the best forward direction.
+        forward = -r_enu_cam[:, 1]
+    heading = np.arctan2(forward[1], forward[0])
+    c, s = np.cos(heading), np.sin(heading)
+    r_ground_enu = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return r_ground_enu @ r_enu_cam
+
+
+def valid_points(points: np.ndarray, confidence: np.ndarray, max_range_m: float) -> np.ndarray:
+    """The (N, 3) camera-frame points that carry a measurement: confident, finite, in range."""
+    flat = points.reshape(-1, 3)
+    mask = confidence.reshape(-1) > 0
+    selected = flat[mask]
+    # NaN/inf compare False, so one comparison both drops them and applies the range limit.
+    range_sq = np.einsum("ij,ij->i", selected, selected)
+    keep = (range_sq <= max_range_m * max_range_m) & (range_sq > 0.0)
+    return selected[keep]
+
+
+def to_ground(points_cam: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """(N, 3) camera points -> (N, 3) ground-frame points, float32."""
+    return (points_cam @ rotation.T.astype(np.float32)).astype(np.float32, copy=False)

@@ -1,0 +1,45 @@
+"""What the pipeline says about one frame."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from enum import StrEnum
+
+
+class InvalidReason(StrEnum):
+    NO_POINTS = "no_points"
+    TOO_FEW_SLAB_POINTS = "too_few_slab_points"
+    STALE_IMU = "stale_imu"
+    BAD_ORIENTATION = "bad_orientation"
+
+
+@dataclass(frozen=True)
+class Estimate:
+    sequence: int
+    frame_device_time_ns: int
+    frame_host_time_ns: int
+    valid: bool
+    reason: InvalidReason | None = None
+    raw_class: str | None = None
+    filtered_class: str | None = None
+    probabilities: tuple[float, ...] | None = None
+    slope_deg: float | None = None
+    stair_width_m: float | None = None
+    stair_height_m: float | None = None
+    slab_points: int = 0
+    window_points: int = 0
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["reason"] = self.reason.value if self.reason is not None else None
+        out["probabilities"] = list(self.probabilities) if self.probabilities is not None else None
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Estimate:
+        data = dict(data)
+        data["reason"] = InvalidReason(data["reason"]) if data.get("reason") else None
+        if data.get("probabilities") is not None:
+            data["probabilities"] = tuple(data["probabilities"])
+        return cls(**data)

@@ -1,0 +1,147 @@
+"""The EFRS pipeline: one depth frame and its IMU sample in, one Estimate out (stages 1-6)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from drivers.types import DepthFrame, ImuSample
+from efrs_service.alignment import OrientationError, ground_rotation, valid_points
+from efrs_service.classes import CLASS_NAMES, NUM_CLASSES, Terrain
+from efrs_service.classifier import Classifier, GeometricStandInClassifier
+from efrs_service.config import FilterConfig, PipelineConfig
+from efrs_service.estimate import Estimate, InvalidReason
+from efrs_service.filters import CausalMedianFilter, DecisionFilter, RawArgmax
+from efrs_service.projection import binary_image, crop_window
+from efrs_service.slope import slope_deg
+from efrs_service.stairs import estimate_stairs
+
+
+class FrameError(ValueError):
+    """A frame whose arrays cannot be a depth frame (shape or dtype); a driver or caller bug."""
+
+
+def check_frame(frame: DepthFrame) -> None:
+    points, confidence = frame.points, frame.confidence
+    if not isinstance(points, np.ndarray) or points.ndim != 3 or points.shape[2] != 3:
+        raise FrameError(f"points must be an (H, W, 3) array, got {getattr(points, 'shape', type(points))}")
+    if points.dtype != np.float32:
+        raise FrameError(f"points must be float32, got {points.dtype}")
+    if not isinstance(confidence, np.ndarray) or confidence.shape != points.shape[:2]:
+        raise FrameError(
+            f"confidence must be (H, W) = {points.shape[:2]}, got {getattr(confidence, 'shape', type(confidence))}"
+        )
+    if confidence.dtype != np.uint8:
+        raise FrameError(f"confidence must be uint8, got {confidence.dtype}")
+
+
+def build_filter(config: FilterConfig) -> DecisionFilter:
+    if config.kind == "raw":
+        return RawArgmax()
+    if config.kind == "median_causal":
+        return CausalMedianFilter(config.median_window)
+    raise ValueError(
+        f"filter kind {config.kind!r} needs the whole sequence and cannot run online; "
+        "use it in `efrs evaluate`, and raw or median_causal in the pipeline"
+    )
+
+
+def build_classifier(config: PipelineConfig) -> Classifier:
+    return GeometricStandInClassifier(config.geometry.pixel_m)
+
+
+class Pipeline:
+    """Runs stages 1-6 on each frame. Not thread-safe: one processing loop owns it."""
+
+    def __init__(
+        self,
+        config: PipelineConfig,
+        classifier: Classifier | None = None,
+        decision_filter: DecisionFilter | None = None,
+    ) -> None:
+        self.config = config
+        self.classifier = classifier if classifier is not None else build_classifier(config)
+        self.filter = decision_filter if decision_filter is not None else build_filter(config.filter)
+        self._mount = np.asarray(config.mount.camera_to_imu, dtype=np.float64)
+        self._sequence = 0
+        self.last_image: np.ndarray | None = None
+
+    def process(self, frame: DepthFrame, imu: ImuSample | None) -> Estimate:
+        check_frame(frame)
+        sequence = self._sequence
+        self._sequence += 1
+        geometry = self.config.geometry
+        timings: dict[str, float] = {}
+        clock = time.perf_counter_ns
+        t0 = clock()
+
+        def invalid(reason: InvalidReason, slab: int = 0) -> Estimate:
+            timings["total"] = (clock() - t0) / 1e6
+            self.last_image = None
+            return Estimate(
+                sequence, frame.device_time_ns, frame.host_time_ns, False, reason,
+                slab_points=slab, timings_ms=timings,
+            )  # fmt: skip
+
+        if imu is None:
+            return invalid(InvalidReason.STALE_IMU)
+        try:
+            rotation = ground_rotation(imu.quaternion, self._mount)
+        except OrientationError:
+            return invalid(InvalidReason.BAD_ORIENTATION)
+        points = valid_points(frame.points, frame.confidence, geometry.max_range_m)
+        if points.shape[0] == 0:
+            return invalid(InvalidReason.NO_POINTS)
+        # Stage 1+2 fused: the slab test needs only ground y, so x and z are computed for slab points only.
+        y = points @ rotation[1].astype(np.float32)
+        slab_cam = points[np.abs(y) < geometry.slab_half_width_m]
+        slab = slab_cam @ rotation[(0, 2), :].T.astype(np.float32)
+        t1 = clock()
+        timings["align_slab"] = (t1 - t0) / 1e6
+        if slab.shape[0] < geometry.min_slab_points:
+            return invalid(InvalidReason.TOO_FEW_SLAB_POINTS, slab.shape[0])
+
+        window = crop_window(slab, geometry.window_m)
+        image = binary_image(window, geometry.pixel_m, geometry.image_size)
+        self.last_image = image
+        t2 = clock()
+        timings["window_image"] = (t2 - t1) / 1e6
+
+        probabilities = np.asarray(self.classifier(image), dtype=np.float32).reshape(-1)
+        if probabilities.shape != (NUM_CLASSES,) or not np.all(np.isfinite(probabilities)):
+            raise RuntimeError(f"classifier returned {probabilities.tolist()}, expected {NUM_CLASSES} probabilities")
+        raw = int(np.argmax(probabilities))
+        t3 = clock()
+        timings["classify"] = (t3 - t2) / 1e6
+        filtered = self.filter.update(probabilities)
+        t4 = clock()
+        timings["filter"] = (t4 - t3) / 1e6
+
+        decided = Terrain(filtered)
+        slope = width = height = None
+        if decided.is_stairs:
+            stairs = estimate_stairs(window.points, self.config.stairs.inlier_distance_m,
+                                     self.config.stairs.min_line_points)  # fmt: skip
+            if stairs is not None:
+                width, height = stairs.width_m, stairs.height_m
+        else:
+            slope = slope_deg(window.points)
+        t5 = clock()
+        timings["features"] = (t5 - t4) / 1e6
+        timings["total"] = (t5 - t0) / 1e6
+        return Estimate(
+            sequence=sequence,
+            frame_device_time_ns=frame.device_time_ns,
+            frame_host_time_ns=frame.host_time_ns,
+            valid=True,
+            raw_class=CLASS_NAMES[raw],
+            filtered_class=CLASS_NAMES[filtered],
+            probabilities=tuple(float(p) for p in probabilities),
+            slope_deg=slope,
+            stair_width_m=width,
+            stair_height_m=height,
+            slab_points=int(slab.shape[0]),
+            window_points=int(window.points.shape[0]),
+            timings_ms=timings,
+        )
