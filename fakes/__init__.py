@@ -1,0 +1,1 @@
+"""Fakes of the drivers: emulators and replay sources that stand in for hardware at its lowest layer."""
