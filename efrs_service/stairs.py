@@ -7,6 +7,7 @@ O(n log n), deterministically, where RANSAC samples candidates at random.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,11 +18,16 @@ class TreadLine:
     z_median: float
     x_max: float
     inliers: int
+    x_min: float = float("nan")
+
+    @property
+    def extent_m(self) -> float:
+        return self.x_max - self.x_min
 
 
 @dataclass(frozen=True)
 class StairEstimate:
-    width_m: float
+    width_m: float | None  # None when a tread's far edge is not in view
     height_m: float
     lines: tuple[TreadLine, TreadLine]
 
@@ -44,27 +50,81 @@ def horizontal_lines(points_xz: np.ndarray, d: float, count: int) -> list[TreadL
         if z.shape[0] == 0:
             break
         start, stop = densest_band(z, d)
-        band_z = z[start:stop]
-        lines.append(TreadLine(float(np.median(band_z)), float(x[start:stop].max()), stop - start))
+        band_x = x[start:stop]
+        lines.append(
+            TreadLine(float(np.median(z[start:stop])), float(band_x.max()), stop - start, float(band_x.min()))
+        )
         # The removed inliers are one contiguous block of the sorted arrays, so what is left stays sorted.
         z = np.concatenate((z[:start], z[stop:]))
         x = np.concatenate((x[:start], x[stop:]))
     return lines
 
 
-def estimate_stairs(points_xz: np.ndarray, d: float, min_line_points: int) -> StairEstimate | None:
-    """Tread width and riser height from the two strongest horizontal lines (eq. 5)."""
-    if points_xz.shape[0] < 2 * min_line_points:
-        return None
+def paper_stairs(points_xz: np.ndarray, d: float) -> StairEstimate | None:
+    """Eq. 5 exactly: the two strongest lines, whatever they are; kept as the reference."""
     lines = horizontal_lines(points_xz, d, 2)
-    if len(lines) < 2 or lines[1].inliers < min_line_points:
+    if len(lines) < 2:
         return None
     first, second = lines
-    return StairEstimate(
-        width_m=abs(second.x_max - first.x_max),
-        height_m=abs(second.z_median - first.z_median),
-        lines=(first, second),
-    )
+    return StairEstimate(abs(second.x_max - first.x_max), abs(second.z_median - first.z_median), (first, second))
+
+
+def tread_end_in_view(line: TreadLine, points_xz: np.ndarray, d: float, margin_m: float) -> bool:
+    """True when the line visibly ends at a riser going up or a drop to a lower tread.
+
+    Otherwise its x_max is where the field of view or the window cut it, which says nothing
+    about the tread.
+    """
+    x, z = points_xz[:, 0], points_xz[:, 1]
+    riser_up = (x >= line.x_max - margin_m) & (z > line.z_median + d)
+    drop_down = (x > line.x_max) & (z < line.z_median - d)
+    return bool(np.any(riser_up | drop_down))
+
+
+def estimate_stairs(
+    points_xz: np.ndarray,
+    d: float,
+    min_line_points: int,
+    max_lines: int = 4,
+    min_riser_m: float = 0.05,
+    min_tread_m: float = 0.03,
+    edge_margin_m: float = 0.03,
+) -> StairEstimate | None:
+    """Tread width and riser height from horizontal lines found as eq. 5 finds them.
+
+    Eq. 5 takes the two strongest lines; when they are not neighbours (ground and the second
+    tread) their height difference is two risers, and when one was cut by the field of view its
+    x_max is not a tread's end. So up to `max_lines` lines are found the same way, and the
+    strongest pair of neighbouring lines decides: height always, width only when both lines
+    visibly end (otherwise width is None: unknown, not guessed). A band of points with almost no
+    extent in x is a slice of a riser, not a tread, and is ignored.
+    """
+    lines = [
+        line
+        for line in horizontal_lines(points_xz, d, max_lines)
+        if line.inliers >= min_line_points and line.extent_m >= min_tread_m
+    ]
+    lines.sort(key=lambda line: line.z_median)
+    pairs = [
+        (low, high)
+        for low, high in itertools.pairwise(lines)
+        if high.z_median - low.z_median >= min_riser_m
+    ]
+    if not pairs:
+        return None
+    strongest = max(pairs, key=lambda pair: min(pair[0].inliers, pair[1].inliers))
+    closed = [
+        pair
+        for pair in pairs
+        if all(tread_end_in_view(line, points_xz, d, edge_margin_m) for line in pair)
+    ]
+    widest_evidence = max(closed, key=lambda pair: min(pair[0].inliers, pair[1].inliers)) if closed else None
+    width = None
+    if widest_evidence is not None:
+        low, high = widest_evidence
+        width = abs(high.x_max - low.x_max)
+    low, high = strongest
+    return StairEstimate(width_m=width, height_m=high.z_median - low.z_median, lines=(low, high))
 
 
 def ransac_horizontal_line(

@@ -1,0 +1,175 @@
+"""Each pipeline stage against hand-made geometry with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from efrs_service.alignment import OrientationError, ground_rotation, quaternion_to_matrix, to_ground, valid_points
+from efrs_service.filters import CausalMedianFilter, RawArgmax, centred_median
+from efrs_service.projection import Window, binary_image, crop_window, side_view_slab
+from efrs_service.slope import slope_deg
+from efrs_service.stairs import densest_band, estimate_stairs, horizontal_lines, ransac_horizontal_line
+from tests.scenes import MOUNT, pose_scene, surface_profile
+
+
+def ground_points(kind: str, pitch: float, heading: float, roll: float = 0.0, **geometry: float) -> np.ndarray:
+    frame, imu = pose_scene(surface_profile(kind, **geometry), pitch, roll, heading)
+    rotation = ground_rotation(imu.quaternion, MOUNT)
+    return to_ground(valid_points(frame.points, frame.confidence, 4.0), rotation)
+
+
+@pytest.mark.parametrize("heading", [0.0, 90.0, 217.0, -45.0])
+@pytest.mark.parametrize("pitch", [10.0, 35.0, 60.0])
+def test_alignment_levels_ground_whatever_the_heading(pitch: float, heading: float) -> None:
+    pts = ground_points("level", pitch, heading, roll=4.0)
+    assert pts.shape[0] > 1000
+    np.testing.assert_allclose(pts[:, 2], -0.5, atol=1e-4)
+    # x is forward along the walk, whatever the compass says.
+    assert np.all(pts[:, 0] > 0.0)
+    assert abs(float(np.mean(pts[:, 1]))) < 0.05
+
+
+def test_alignment_keeps_camera_at_origin_and_is_a_rotation() -> None:
+    q = (0.9, 0.1, -0.3, 0.2)
+    r = ground_rotation(q, MOUNT)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(r), 1.0)
+    # Ground x has no lateral component of the optical axis.
+    assert abs((r @ np.array([0.0, 0.0, 1.0]))[1]) < 1e-12
+
+
+@pytest.mark.parametrize("q", [(0.0, 0.0, 0.0, 0.0), (np.nan, 0.0, 0.0, 1.0), (1.0, 0.0, 0.0)])
+def test_bad_quaternion_is_a_clear_error(q) -> None:
+    with pytest.raises(OrientationError, match="quaternion"):
+        quaternion_to_matrix(q)
+
+
+def test_valid_points_drops_invalid_nan_and_far() -> None:
+    pts = np.array([[[0, 0, 1], [np.nan, 0, 1], [0, 0, 9], [0, 0, 2]]], dtype=np.float32)
+    conf = np.array([[10, 10, 10, 0]], dtype=np.uint8)
+    out = valid_points(pts, conf, 4.0)
+    np.testing.assert_array_equal(out, [[0, 0, 1]])
+
+
+def test_slab_keeps_only_the_side_view() -> None:
+    pts = np.array([[1.0, 0.05, 0.2], [1.0, -0.099, 0.3], [1.0, 0.1, 0.4], [1.0, -0.5, 0.5]], dtype=np.float32)
+    np.testing.assert_allclose(side_view_slab(pts, 0.1), [[1.0, 0.2], [1.0, 0.3]])
+
+
+def test_window_crops_x_before_taking_z_min() -> None:
+    near = np.column_stack((np.linspace(0.3, 1.2, 50), np.zeros(50)))
+    far_low = np.array([[2.5, -1.5], [3.0, -2.0]])  # a flight going down, beyond the window
+    window = crop_window(np.vstack((near, far_low)), 1.0)
+    assert window.x_min == pytest.approx(0.3)
+    assert window.z_min == pytest.approx(0.0)
+    image = binary_image(window, 0.01, 100)
+    assert image.sum() == 50 - np.count_nonzero(near[:, 0] >= 1.3)
+    assert image[0].sum() > 0 and image[1:].sum() == 0
+
+
+def test_binary_image_pixels_follow_eq3() -> None:
+    pts = np.array([[0.0, 0.0], [0.005, 0.0], [0.015, 0.0], [0.5, 0.25], [0.999, 0.999]])
+    image = binary_image(Window(pts, 0.0, 0.0), 0.01, 100)
+    assert image.dtype == np.uint8 and image.shape == (100, 100)
+    assert image[0, 0] == 1 and image[0, 1] == 1 and image[25, 50] == 1 and image[99, 99] == 1
+    assert image.sum() == 4
+
+
+def test_binary_image_of_nothing_is_empty() -> None:
+    assert binary_image(crop_window(np.zeros((0, 2)), 1.0), 0.01, 100).sum() == 0
+
+
+@pytest.mark.parametrize("heading", [0.0, 123.0])
+@pytest.mark.parametrize("pitch", [20.0, 45.0])
+def test_twelve_degree_ramp(pitch: float, heading: float) -> None:
+    pts = ground_points("ramp", pitch, heading, slope_deg=12.0, start=0.0)
+    window = crop_window(side_view_slab(pts, 0.1), 1.0)
+    assert slope_deg(window.points) == pytest.approx(12.0, abs=0.05)
+    down = ground_points("ramp", pitch, heading, slope_deg=-12.0, start=0.0)
+    assert slope_deg(crop_window(side_view_slab(down, 0.1), 1.0).points) == pytest.approx(-12.0, abs=0.05)
+
+
+def test_slope_of_vertical_or_tiny_set_is_none() -> None:
+    assert slope_deg(np.array([[1.0, 0.0], [1.0, 1.0]])) is None
+    assert slope_deg(np.zeros((1, 2))) is None
+
+
+@pytest.mark.parametrize("heading", [0.0, 90.0, 217.0])
+@pytest.mark.parametrize("pitch", [20.0, 40.0, 60.0])
+def test_up_stairs_030_by_015(pitch: float, heading: float) -> None:
+    pts = ground_points("stairs", pitch, heading, tread=0.30, riser=0.15, start=0.3)
+    window = crop_window(side_view_slab(pts, 0.1), 1.0)
+    est = estimate_stairs(window.points, 0.02, 10)
+    assert est is not None
+    assert est.height_m == pytest.approx(0.15, rel=0.03)
+    if pitch >= 60.0:
+        # Looking this steeply the camera sees the ground and part of the first tread only:
+        # no tread ends in view, so the width is unknown, not guessed.
+        assert window.points[:, 0].max() < 0.5
+        assert est.width_m is None
+    else:
+        assert est.width_m == pytest.approx(0.30, rel=0.03)
+
+
+@pytest.mark.parametrize("pitch", [20.0, 40.0])
+def test_down_stairs_030_by_015(pitch: float) -> None:
+    pts = ground_points("stairs", pitch, 60.0, tread=0.30, riser=-0.15, start=0.5)
+    window = crop_window(side_view_slab(pts, 0.1), 1.0)
+    est = estimate_stairs(window.points, 0.02, 10)
+    assert est is not None
+    assert est.height_m == pytest.approx(0.15, rel=0.03)
+    assert est.width_m == pytest.approx(0.30, rel=0.03)
+
+
+def test_densest_band_exact() -> None:
+    z = np.sort(np.array([0.0, 0.01, 0.02, 0.5, 0.51, 0.515, 0.52, 0.9]))
+    assert densest_band(z, 0.01) == (3, 7)
+
+
+def test_exact_search_agrees_with_ransac_reference() -> None:
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        tread, riser = rng.uniform(0.25, 0.4), rng.uniform(0.1, 0.2)
+        x = rng.uniform(0, 1, 2000)
+        z = np.floor(x / tread) * riser + rng.normal(0, 0.004, x.size)
+        outliers = rng.uniform(0, 1, (100, 2))
+        pts = np.vstack((np.column_stack((x, z)), outliers))
+        exact = horizontal_lines(pts, 0.02, 1)[0]
+        ransac_z, ransac_count = ransac_horizontal_line(pts, 0.02, 500, rng)
+        # The exact search sees every candidate band, so it never finds fewer inliers...
+        assert exact.inliers >= ransac_count, trial
+        # ...and lands on the same tread as the reference.
+        assert abs(exact.z_median - ransac_z) < 0.02, trial
+
+
+def test_stairs_need_two_populated_lines() -> None:
+    flat = np.column_stack((np.linspace(0, 1, 500), np.zeros(500)))
+    assert estimate_stairs(flat, 0.02, 10) is None
+    assert estimate_stairs(np.zeros((3, 2)), 0.02, 10) is None
+
+
+def one_hot(label: int) -> np.ndarray:
+    p = np.full(5, 0.01)
+    p[label] = 0.96
+    return p
+
+
+def test_causal_median_is_the_centred_median_delayed() -> None:
+    labels = [0] * 10 + [1, 0] + [1] * 10 + [3] * 3 + [1] * 6
+    f = CausalMedianFilter(7)
+    online = [f.update(one_hot(label)) for label in labels]
+    offline = centred_median(labels, 7)
+    assert f.delay_frames == 3
+    # Once the window is full, the online output at t is the centred output at t - 3.
+    assert online[9:] == list(offline[6:-3])
+    # An isolated error is removed.
+    assert (3 not in offline and offline[11] == 1) or offline[11] == 0
+
+
+def test_raw_and_bad_probabilities() -> None:
+    assert RawArgmax().update(one_hot(4)) == 4
+    with pytest.raises(ValueError, match="5 finite class probabilities"):
+        CausalMedianFilter(7).update(np.array([np.nan, 0, 0, 0, 1]))
+    with pytest.raises(ValueError, match="odd"):
+        CausalMedianFilter(6)
