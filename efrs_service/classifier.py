@@ -12,7 +12,7 @@ import numpy as np
 
 from efrs_service.classes import NUM_CLASSES, Terrain
 from efrs_service.slope import slope_deg
-from efrs_service.stairs import horizontal_lines
+from efrs_service.stairs import estimate_stairs, horizontal_lines
 
 Classifier = Callable[[np.ndarray], np.ndarray]
 
@@ -32,10 +32,14 @@ class GeometricStandInClassifier:
             probabilities[Terrain.LEVEL_GROUND] = 0.92
             return probabilities
         xz = np.column_stack((cols, rows)).astype(np.float64) * self.pixel_m
-        lines = horizontal_lines(xz, 1.5 * self.pixel_m, 2)
-        strong = len(lines) == 2 and lines[1].inliers >= 0.25 * lines[0].inliers
-        if strong and abs(lines[1].z_median - lines[0].z_median) >= self.riser_min_m:
-            near, far = sorted(lines, key=lambda line: line.x_max)
+        band = 0.75 * self.pixel_m  # two pixel rows
+        lines = horizontal_lines(xz, band, 3)
+        # Stairs are mostly flat treads: a few horizontal bands hold most of the pixels, and
+        # neighbouring bands are a riser apart. A ramp spreads its pixels over many bands.
+        coverage = sum(line.inliers for line in lines) / rows.size
+        stairs = estimate_stairs(xz, band, 10, min_riser_m=self.riser_min_m, min_tread_m=0.1)
+        if coverage >= 0.5 and stairs is not None:
+            near, far = sorted(stairs.lines, key=lambda line: line.x_max)
             label = Terrain.UP_STAIRS if far.z_median > near.z_median else Terrain.DOWN_STAIRS
         else:
             angle = slope_deg(xz) or 0.0
