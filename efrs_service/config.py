@@ -78,7 +78,16 @@ class FilterConfig(_Strict):
 
 
 class SyncConfig(_Strict):
+    method: Literal["latest", "slerp"] = Field(
+        "slerp", description="latest: newest IMU sample (paper); slerp: orientation at the frame's timestamp"
+    )
     imu_max_age_ms: float = Field(50.0, gt=0.0, le=1000.0, description="older IMU data -> stale IMU")
+    clock_window_s: float = Field(
+        10.0, gt=0.0, le=600.0, description="sliding window of the device-to-host clock offset estimate"
+    )
+    camera_delay_ms: float = Field(
+        0.0, ge=0.0, le=200.0, description="known delay from mid-exposure to the camera's timestamp"
+    )
 
 
 class ClassifierConfig(_Strict):

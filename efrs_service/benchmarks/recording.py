@@ -1,0 +1,83 @@
+"""Recording cost: CPU ms and file kB per depth frame, written as the live service does.
+
+Frames come from the walk simulator when it is available, otherwise from `synthetic_frame`
+(a ToF-like view of level ground with 1 % range noise, the harder case for compression).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drivers.types import PICO_FLEXX_HEIGHT, PICO_FLEXX_WIDTH, DepthFrame, ImuSample
+from efrs_service.benchmarks.timing import BenchResult
+from efrs_service.recording import RecordingWriter
+
+FRAME_PERIOD_NS = 22_222_222  # 45 fps
+IMU_PERIOD_NS = 10_000_000  # 100 Hz
+
+
+def synthetic_frame(
+    index: int, rng: np.random.Generator, noise: float = 0.01, tilt_deg: float = 35.0,
+    height_m: float = 0.5, host_offset_ns: int = 1_000_000_000,
+) -> DepthFrame:
+    """A pinhole view of level ground `height_m` below the camera, pitched down `tilt_deg`
+    (swinging by +-10 deg over the frames), range noise `noise` (relative), beyond 3.9 m invalid."""
+    h, w = PICO_FLEXX_HEIGHT, PICO_FLEXX_WIDTH
+    focal = (w / 2) / math.tan(math.radians(31.0))
+    rows, cols = np.mgrid[0:h, 0:w]
+    rx = (cols - (w - 1) / 2) / focal
+    ry = (rows - (h - 1) / 2) / focal
+    tilt = math.radians(tilt_deg + 10.0 * math.sin(index / 10.0))
+    down = ry * math.cos(tilt) + math.sin(tilt)
+    z = np.where(down > 1e-3, height_m / np.maximum(down, 1e-3), 5.0)
+    z = np.minimum(z, 4.0) * (1.0 + noise * rng.standard_normal((h, w)))
+    conf = np.where(z < 3.9, 255, 0).astype(np.uint8)
+    z = np.where(conf > 0, z, 0.0)
+    points = np.stack([z * rx, z * ry, z], axis=-1).astype(np.float32)
+    t = index * FRAME_PERIOD_NS
+    return DepthFrame(device_time_ns=t, host_time_ns=host_offset_ns + t + 3_000_000, points=points,
+                      confidence=conf, sequence=index)
+
+
+def _frames(count: int) -> tuple[str, list[DepthFrame]]:
+    try:
+        from efrs_service.simulation.walk import scenario, simulate_walk  # type: ignore[import-not-found]
+
+        walk = simulate_walk(scenario("level_stairs_up_level_ramp_down", np.random.default_rng(0)), seed=0,
+                             duration_s=count / 25.0 + 1.0)
+        if len(walk.frames) >= count:
+            return "simulated walk", list(walk.frames[:count])
+    except ImportError:  # the walk simulator is not there yet
+        pass
+    rng = np.random.default_rng(0)
+    return "synthetic ground, 1% noise", [synthetic_frame(i, rng) for i in range(count)]
+
+
+def run(quick: bool) -> list[BenchResult]:
+    count = 60 if quick else 450
+    scene, frames = _frames(count)
+    cpu_ms = np.empty(len(frames))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "bench.mcap"
+        with RecordingWriter(path, source="bench") as writer:
+            for i, frame in enumerate(frames):
+                t0 = time.process_time_ns()
+                writer.write_depth(frame)
+                # The IMU samples that arrive between two frames at 100 Hz / 45 fps.
+                for k in range(2):
+                    t = frame.device_time_ns + k * IMU_PERIOD_NS
+                    writer.write_imu(ImuSample(t, frame.host_time_ns + k * IMU_PERIOD_NS,
+                                               (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 9.81), (0.0, 0.0, 0.0), i))
+                cpu_ms[i] = (time.process_time_ns() - t0) / 1e6
+        kb_per_frame = path.stat().st_size / len(frames) / 1e3
+    cpu = BenchResult("recording.cpu_per_frame", "ms", float(np.median(cpu_ms)),
+                      float(np.percentile(cpu_ms, 99)), len(frames), "mean <= 5 ms CPU per frame",
+                      float(np.mean(cpu_ms)) <= 5.0, {"mean_ms": round(float(np.mean(cpu_ms)), 3), "scene": scene})
+    size = BenchResult("recording.file_per_frame", "kB", kb_per_frame, kb_per_frame, len(frames),
+                       "<= 60 kB per frame", kb_per_frame <= 60.0, {"scene": scene})
+    return [cpu, size]
