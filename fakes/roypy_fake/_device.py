@@ -387,5 +387,3 @@ class CameraManagerBase:
 
 def bind_manager(bus: FakeBus, flavour: Flavour) -> type[CameraManagerBase]:
     return type("CameraManager", (CameraManagerBase,), {"_bus": bus, "_flavour": flavour})
-
-

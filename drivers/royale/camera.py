@@ -1,0 +1,349 @@
+"""PicoFlexxCamera: the pmd CamBoard pico flexx through Royale's `roypy`, with a reconnecting watchdog.
+
+Threads: Royale's own thread runs onNewData, which only copies the frame into the latest-value slot;
+the driver's watchdog thread is the only one besides the caller's that talks to the camera.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import threading
+import time
+from collections import deque
+from types import ModuleType, TracebackType
+from typing import Any
+
+from drivers.royale.convert import DepthConverter
+from drivers.royale.errors import RoyaleError
+from drivers.royale.loader import load_roypy
+from drivers.royale.session import Session, open_session
+from drivers.royale.usecase import Exposure, validate_exposure
+from drivers.types import DepthFrame, SensorState, SensorStatus
+
+log = logging.getLogger(__name__)
+
+_FATAL = 3  # EventSeverity ROYALE_FATAL
+_ERROR = 2
+_EVENT_CAPTURE_STREAM = 0
+_EVENT_DEVICE_DISCONNECTED = 1
+_JOIN_S = 3.0
+
+
+class PicoFlexxCamera:
+    """connect() opens the camera and starts streaming; frames via read_latest()/wait_next()."""
+
+    def __init__(
+        self,
+        *,
+        camera_id: str | None = None,
+        use_case: str | None = None,
+        exposure: Exposure = "auto",
+        watchdog_s: float = 1.0,
+        roypy_module: ModuleType | None = None,
+        reconnect_backoff_s: float = 0.2,
+        max_reconnect_backoff_s: float = 5.0,
+    ) -> None:
+        if not watchdog_s > 0:
+            raise ValueError(f"watchdog_s must be > 0, got {watchdog_s!r}")
+        if not 0 < reconnect_backoff_s <= max_reconnect_backoff_s:
+            raise ValueError(
+                "need 0 < reconnect_backoff_s <= max_reconnect_backoff_s, got "
+                f"{reconnect_backoff_s!r} and {max_reconnect_backoff_s!r}"
+            )
+        self._camera_id = camera_id
+        self._use_case = use_case
+        self._exposure = validate_exposure(exposure)
+        self._watchdog_s = float(watchdog_s)
+        self._poll_s = min(0.1, self._watchdog_s / 5)
+        self._backoff = (float(reconnect_backoff_s), float(max_reconnect_backoff_s))
+        self._roypy = roypy_module
+        self._converter = DepthConverter()
+
+        self._dev_lock = threading.RLock()  # serialises SDK calls of the caller and the watchdog
+        self._cond = threading.Condition()  # guards everything below; never held across an SDK call
+        self._session: Session | None = None
+        self._generation = 0
+        self._state = SensorState.CLOSED
+        self._latest: DepthFrame | None = None
+        self._sequence = 0
+        self._frames = 0
+        self._dropped = 0
+        self._reconnects = 0
+        self._last_error: str | None = None
+        self._lost_reason: str | None = None
+        self._last_frame_ns = 0
+        self._frame_times: deque[int] = deque(maxlen=64)
+        self._info: dict[str, object] = {}
+        self._last_event: str | None = None
+
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._watchdog: threading.Thread | None = None
+
+    # --- lifecycle ------------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Import roypy if needed, open the camera and start the watchdog. Raises what went wrong."""
+        with self._dev_lock:
+            if self._session is not None:
+                return
+            self._stop.clear()
+            self._wake.clear()
+            with self._cond:
+                self._state = SensorState.CONNECTING
+            try:
+                if self._roypy is None:
+                    self._roypy = load_roypy()
+                self._open()
+            except Exception as exc:
+                with self._cond:
+                    self._state = SensorState.FAILED
+                    self._last_error = str(exc)
+                raise
+        self._watchdog = threading.Thread(target=self._watch, name=f"royale-watchdog-{self._label()}", daemon=True)
+        self._watchdog.start()
+
+    def close(self) -> None:
+        """Stop streaming and the watchdog; safe to call any number of times."""
+        self._stop.set()
+        self._wake.set()
+        thread, self._watchdog = self._watchdog, None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(_JOIN_S)
+            if thread.is_alive():
+                log.warning("%s: watchdog did not stop within %.1f s", self._label(), _JOIN_S)
+        with self._dev_lock:
+            self._teardown()
+        with self._cond:
+            self._state = SensorState.CLOSED
+            self._latest = None
+            self._cond.notify_all()
+
+    def __enter__(self) -> PicoFlexxCamera:
+        self.connect()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # --- frames ---------------------------------------------------------------------------------
+    def read_latest(self, max_age_s: float | None = None) -> DepthFrame:
+        """The newest frame; TimeoutError if there is none or it is older than `max_age_s`."""
+        with self._cond:
+            frame, state = self._latest, self._state
+        if frame is None:
+            raise TimeoutError(f"{self._source()}: no frame available (state {state.value})")
+        if max_age_s is not None:
+            age = (time.monotonic_ns() - frame.host_time_ns) / 1e9
+            if age > max_age_s:
+                raise TimeoutError(f"{self._source()}: newest frame is {age:.3f} s old (max_age_s={max_age_s})")
+        return frame
+
+    def wait_next(self, timeout_s: float) -> DepthFrame:
+        """The first frame that arrives after this call; TimeoutError after `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            seen = self._sequence
+            while True:
+                if self._state is SensorState.CLOSED:
+                    raise RoyaleError(f"{self._source()}: camera is closed")
+                frame = self._latest
+                if frame is not None and frame.sequence > seen:
+                    return frame
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(
+                        f"{self._source()}: no new frame within {timeout_s} s (state {self._state.value})"
+                    )
+                self._cond.wait(remaining)
+
+    # --- camera settings ------------------------------------------------------------------------
+    def use_cases(self) -> list[str]:
+        """The use cases the connected camera offers."""
+        with self._dev_lock:
+            session = self._require_session()
+            return [str(u) for u in session.call("getUseCases")]
+
+    def set_use_case(self, name: str) -> None:
+        """Switch use case (validated against the camera's list), then re-apply the exposure setting."""
+        with self._dev_lock:
+            session = self._require_session()
+            session.set_use_case(name, self._exposure)
+            self._use_case = name
+            with self._cond:
+                self._last_frame_ns = time.monotonic_ns()  # the SDK pauses for eye safety on a switch
+                self._info.update(self._describe(session))
+
+    @property
+    def status(self) -> SensorStatus:
+        now = time.monotonic_ns()
+        with self._cond:
+            times = list(self._frame_times)
+            fps = 0.0
+            if len(times) >= 2 and now - times[-1] < 2 * self._watchdog_s * 1e9:
+                fps = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
+            extra: dict[str, object] = dict(self._info)
+            extra.update(
+                fps=round(fps, 2),
+                dropped=self._dropped,
+                last_event=self._last_event,
+                copy_path={None: "unknown", True: "npoints", False: "per-point"}[self._converter.uses_numpy],
+            )
+            return SensorStatus(
+                source=self._source(),
+                state=self._state,
+                frames=self._frames,
+                reconnects=self._reconnects,
+                last_error=self._last_error,
+                extra=extra,
+            )
+
+    # --- SDK callbacks (Royale's threads: copy, store, return; never call the camera) -------------
+    def _on_data(self, generation: int, data: Any) -> None:
+        host_ns = time.monotonic_ns()
+        if generation != self._generation:
+            return  # a late frame from a torn-down session
+        try:
+            frame = self._converter.convert(data, sequence=self._sequence + 1, host_time_ns=host_ns)
+        except Exception as exc:
+            with self._cond:
+                self._dropped += 1
+                dropped = self._dropped
+            if dropped == 1 or dropped % 100 == 0:
+                log.warning("%s: dropped a frame (%d so far): %s", self._label(), dropped, exc)
+            return
+        with self._cond:
+            if generation != self._generation:
+                return
+            self._sequence = frame.sequence
+            self._latest = frame
+            self._frames += 1
+            self._last_frame_ns = host_ns
+            self._frame_times.append(host_ns)
+            if self._state is not SensorState.STREAMING:
+                self._state = SensorState.STREAMING
+            self._cond.notify_all()
+
+    def _on_event(self, generation: int, severity: int, description: str, event_type: int) -> None:
+        lost = event_type == _EVENT_DEVICE_DISCONNECTED or severity >= _FATAL
+        lost |= event_type == _EVENT_CAPTURE_STREAM and severity >= _ERROR  # no frames until restarted
+        with self._cond:
+            self._last_event = f"severity {severity} type {event_type}: {description}"
+            if lost and generation == self._generation:
+                self._lost_reason = f"SDK event (severity {severity}, type {event_type}): {description}"
+        if lost:
+            self._wake.set()
+        elif severity >= 1:
+            log.warning("%s: SDK event: %s", self._label(), description)
+
+    # --- watchdog --------------------------------------------------------------------------------
+    def _watch(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(self._poll_s)
+            self._wake.clear()
+            if self._stop.is_set():
+                return
+            reason = self._health_problem()
+            if reason is not None:
+                self._recover(reason)
+
+    def _health_problem(self) -> str | None:
+        with self._cond:
+            if self._lost_reason is not None:
+                return self._lost_reason
+            age_s = (time.monotonic_ns() - self._last_frame_ns) / 1e9
+        with self._dev_lock:
+            session = self._session
+            if session is None:
+                return "no open session"
+            if not session.is_connected():
+                return "isConnected() is False: the camera was unplugged"
+        if age_s > self._watchdog_s:
+            return f"no frame for {age_s:.2f} s (watchdog {self._watchdog_s:g} s)"
+        return None
+
+    def _recover(self, reason: str) -> None:
+        log.warning("%s: camera lost: %s; reopening", self._label(), reason)
+        with self._cond:
+            self._state = SensorState.RECONNECTING
+            self._last_error = reason
+            self._latest = None  # never hand out a frame from before the loss as if it were current
+            self._frame_times.clear()
+        with self._dev_lock:
+            self._teardown()
+        delay, cap = self._backoff
+        attempts = 0
+        while not self._stop.wait(delay):
+            attempts += 1
+            try:
+                with self._dev_lock:
+                    if self._stop.is_set():
+                        return
+                    self._open()
+            except Exception as exc:
+                with self._cond:
+                    self._last_error = f"{reason}; reopen attempt {attempts} failed: {exc}"
+                log.log(logging.INFO if attempts == 1 else logging.DEBUG, "%s: reopen failed: %s", self._label(), exc)
+                delay = min(delay * 2, cap)
+                continue
+            with self._cond:
+                self._reconnects += 1
+            log.info("%s: reopened after %d attempt(s)", self._label(), attempts)
+            return
+
+    # --- helpers (call with _dev_lock held) --------------------------------------------------------
+    def _open(self) -> None:
+        with self._cond:
+            self._generation += 1
+            generation = self._generation
+            self._lost_reason = None
+        session = open_session(
+            self._roypy,
+            camera_id=self._camera_id,
+            use_case=self._use_case,
+            exposure=self._exposure,
+            on_data=functools.partial(self._on_data, generation),
+            on_event=functools.partial(self._on_event, generation),
+        )
+        with self._cond:
+            self._session = session
+            self._last_frame_ns = time.monotonic_ns()  # the first frame gets a full watchdog period
+            self._state = SensorState.CONNECTING
+            self._info = self._describe(session)
+
+    def _teardown(self) -> None:
+        with self._cond:
+            self._generation += 1  # callbacks still in flight for the old session are ignored
+            session, self._session = self._session, None
+        if session is not None:
+            session.close()
+
+    def _require_session(self) -> Session:
+        if self._session is None:
+            raise RoyaleError(f"{self._source()}: not connected")
+        return self._session
+
+    @staticmethod
+    def _describe(session: Session) -> dict[str, object]:
+        info = session.info
+        return {
+            "camera_id": info.camera_id,
+            "camera_name": info.camera_name,
+            "use_case": info.use_case,
+            "use_cases": list(info.offered_use_cases),
+            "fps_nominal": info.fps_nominal,
+            "exposure": info.exposure,
+            "width": info.width,
+            "height": info.height,
+            "lens": info.lens,
+            "royale_version": info.royale_version,
+            "sdk_events": info.event_listener,
+        }
+
+    def _label(self) -> str:
+        return str(self._info.get("camera_id") or self._camera_id or "auto")
+
+    def _source(self) -> str:
+        return f"royale:{self._label()}"
