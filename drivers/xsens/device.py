@@ -1,0 +1,361 @@
+"""`XsensImu`: configures an MTi over Xbus and streams `ImuSample`s from an acquisition thread."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import replace
+
+from drivers.types import ImuSample, SensorState, SensorStatus
+from drivers.xsens import messages as m
+from drivers.xsens.errors import MTData2Error, XsensConnectionError, XsensError
+from drivers.xsens.framing import XbusFrame
+from drivers.xsens.mtdata2 import FRAMES, PRECISIONS, XDI_BY_NAME, MTData2Packet, decode_mtdata2
+from drivers.xsens.orientation import quaternion_from_column_major, quaternion_from_euler_deg, to_enu
+from drivers.xsens.session import EVERY_PACKET_HZ, DeviceInfo, XbusSession
+
+log = logging.getLogger(__name__)
+
+DEFAULT_OUTPUTS = ("quaternion", "acceleration", "rate_of_turn")
+ORIENTATION_OUTPUTS = ("quaternion", "rotation_matrix", "euler_angles")
+SELECTABLE_OUTPUTS = (
+    *ORIENTATION_OUTPUTS, "acceleration", "free_acceleration", "rate_of_turn", "magnetic_field",
+    "delta_v", "delta_q", "temperature", "utc_time", "status_byte", "status_word",
+)  # fmt: skip
+_INTEGER_OUTPUTS = ("utc_time", "status_byte", "status_word")
+TICKS_NS = 100_000  # SampleTimeFine counts at 10 kHz
+
+
+def output_entries(outputs: Sequence[str], rate_hz: int, precision: str, frame: str) -> list[tuple[int, int]]:
+    """The SetOutputConfiguration list: PacketCounter and SampleTimeFine first, then `outputs`."""
+    unknown = [o for o in outputs if o not in SELECTABLE_OUTPUTS]
+    if unknown:
+        raise ValueError(f"unknown IMU outputs {unknown}; choose from {list(SELECTABLE_OUTPUTS)}")
+    if not any(o in ORIENTATION_OUTPUTS for o in outputs):
+        raise ValueError(f"IMU outputs need one orientation output of {list(ORIENTATION_OUTPUTS)}")
+    if precision not in PRECISIONS or frame not in FRAMES:
+        raise ValueError(f"precision must be one of {list(PRECISIONS)} and frame one of {list(FRAMES)}")
+    entries = [(XDI_BY_NAME["packet_counter"], EVERY_PACKET_HZ), (XDI_BY_NAME["sample_time_fine"], EVERY_PACKET_HZ)]
+    for name in dict.fromkeys(outputs):
+        xdi = XDI_BY_NAME[name]
+        if name in _INTEGER_OUTPUTS:
+            entries.append((xdi, EVERY_PACKET_HZ if name != "utc_time" else rate_hz))
+            continue
+        bits = PRECISIONS[precision] | (FRAMES[frame] if name in ORIENTATION_OUTPUTS else 0)
+        entries.append((xdi | bits, rate_hz))
+    return entries
+
+
+def orientation_enu(packet: MTData2Packet) -> tuple[float, float, float, float] | None:
+    """q_ENU_S from whichever orientation item the packet carries (quaternion preferred)."""
+    if packet.quaternion is not None:
+        return to_enu(packet.quaternion, packet.frames.get("quaternion", "ENU"))
+    if packet.rotation_matrix is not None:
+        return to_enu(quaternion_from_column_major(packet.rotation_matrix), packet.frames["rotation_matrix"])
+    if packet.euler_angles is not None:
+        return to_enu(quaternion_from_euler_deg(*packet.euler_angles), packet.frames["euler_angles"])
+    return None
+
+
+class _TickUnwrapper:
+    """SampleTimeFine is a 32-bit counter (wraps after ~5 days); keep it monotonic."""
+
+    def __init__(self) -> None:
+        self._epoch = 0
+        self._last: int | None = None
+
+    def __call__(self, ticks: int) -> int:
+        if self._last is not None and ticks < self._last and self._last - ticks > 1 << 31:
+            self._epoch += 1 << 32
+        self._last = ticks
+        return self._epoch + ticks
+
+
+class XsensImu:
+    """An Xsens MTi on a serial port (pyserial URL). Nothing is opened until `connect()`."""
+
+    def __init__(
+        self,
+        port_url: str,
+        *,
+        baudrate: int = 115200,
+        rate_hz: int = 100,
+        outputs: Sequence[str] = DEFAULT_OUTPUTS,
+        precision: str = "float32",
+        frame: str = "ENU",
+        history_s: float = 2.0,
+        request_timeout_s: float = 0.5,
+        config_timeout_s: float = 3.0,
+        stall_timeout_s: float = 1.0,
+        reconnect_backoff_s: tuple[float, float] = (0.1, 2.0),
+    ) -> None:
+        if not 1 <= rate_hz <= 0xFFFE:
+            raise ValueError(f"rate_hz {rate_hz} must be 1..65534")
+        if not 0 < reconnect_backoff_s[0] <= reconnect_backoff_s[1]:
+            raise ValueError(f"reconnect_backoff_s {reconnect_backoff_s} must be (first > 0, max >= first)")
+        self.port_url = port_url
+        self.baudrate = baudrate
+        self.rate_hz = rate_hz
+        self._entries = output_entries(outputs, rate_hz, precision, frame)
+        self._request_timeout_s = request_timeout_s
+        self._config_timeout_s = config_timeout_s
+        self._stall_ns = int(stall_timeout_s * 1e9)
+        self._backoff = reconnect_backoff_s
+        self._cond = threading.Condition()
+        self._latest: ImuSample | None = None
+        self._seq = 0
+        self._history: deque[ImuSample] = deque(maxlen=max(2, int(history_s * rate_hz)))
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._session: XbusSession | None = None
+        self._status = SensorStatus(source=f"xsens:{port_url}")
+        self._counts = dict.fromkeys(
+            ("gaps", "lost_packets", "decode_errors", "incomplete_packets", "device_errors", "internal_errors"), 0
+        )
+        self._base_errors = dict.fromkeys(("checksum_errors", "garbage_bytes", "length_errors", "malformed"), 0)
+        self._device: DeviceInfo | None = None
+        self._reset_stream_state()
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def connect(self) -> XsensImu:
+        """Open the port, configure the device and start streaming; raises XsensError on failure."""
+        if self._thread is not None:
+            return self
+        self._stop.clear()
+        try:
+            self._session = self._start_session()
+        except XsensError as exc:
+            self._set_state(SensorState.FAILED, str(exc))
+            raise
+        self._set_state(SensorState.STREAMING)
+        self._thread = threading.Thread(target=self._run, name=f"xsens-{self.port_url}", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=2.0)
+            if thread.is_alive():
+                log.warning("%s: acquisition thread did not stop within 2 s", self.port_url)
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
+        self._set_state(SensorState.CLOSED)
+
+    def __enter__(self) -> XsensImu:
+        return self.connect()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- consumers ---------------------------------------------------------------------------
+
+    def read_latest(self, max_age_s: float | None = None) -> ImuSample:
+        with self._cond:
+            sample = self._latest
+            state = self._status.state
+        if sample is None:
+            raise TimeoutError(f"{self._status.source}: no IMU sample yet (state {state.value})")
+        if max_age_s is not None:
+            age = (time.monotonic_ns() - sample.host_time_ns) / 1e9
+            if age > max_age_s:
+                raise TimeoutError(
+                    f"{self._status.source}: newest IMU sample is {age:.3f} s old "
+                    f"(max {max_age_s:g} s; state {state.value})"
+                )
+        return sample
+
+    def wait_next(self, timeout_s: float) -> ImuSample:
+        with self._cond:
+            seq = self._seq
+            if not self._cond.wait_for(lambda: self._seq != seq, timeout=timeout_s):
+                raise TimeoutError(
+                    f"{self._status.source}: no new IMU sample within {timeout_s:g} s "
+                    f"(state {self._status.state.value})"
+                )
+            assert self._latest is not None
+            return self._latest
+
+    def history(self) -> list[ImuSample]:
+        with self._cond:
+            return list(self._history)
+
+    @property
+    def device(self) -> DeviceInfo | None:
+        return self._device
+
+    @property
+    def status(self) -> SensorStatus:
+        with self._cond:
+            s = self._status
+            extra: dict[str, object] = dict(self._counts)
+            if self._session is not None:
+                c = self._session.splitter.counters
+                extra.update(
+                    checksum_errors=self._base_errors["checksum_errors"] + c.checksum_errors,
+                    garbage_bytes=self._base_errors["garbage_bytes"] + c.garbage_bytes,
+                    length_errors=self._base_errors["length_errors"] + c.length_errors + c.header_errors,
+                    malformed=self._base_errors["malformed"] + c.malformed,
+                )
+            else:
+                extra.update(self._base_errors)
+            if self._device is not None:
+                extra.update(product_code=self._device.product_code, device_id=f"{self._device.device_id:08X}",
+                             firmware=str(self._device.firmware))  # fmt: skip
+            return replace(s, extra=extra)
+
+    # -- acquisition thread --------------------------------------------------------------------
+
+    def _start_session(self) -> XbusSession:
+        session = XbusSession(self.port_url, self.baudrate)
+        session.open()
+        try:
+            self._device = session.start_up(
+                self._entries, timeout_s=self._request_timeout_s, config_timeout_s=self._config_timeout_s
+            )
+        except BaseException:
+            session.close()
+            raise
+        self._reset_stream_state()
+        return session
+
+    def _reset_stream_state(self) -> None:
+        self._unwrap = _TickUnwrapper()
+        self._last_counter: int | None = None
+        self._last_rx_ns = time.monotonic_ns()
+
+    def _retire_session(self, reason: str, state: SensorState) -> None:
+        session, self._session = self._session, None
+        if session is not None:
+            c = session.splitter.counters
+            with self._cond:
+                self._base_errors["checksum_errors"] += c.checksum_errors
+                self._base_errors["garbage_bytes"] += c.garbage_bytes
+                self._base_errors["length_errors"] += c.length_errors + c.header_errors
+                self._base_errors["malformed"] += c.malformed
+            session.close()
+        self._set_state(state, reason)
+
+    def _run(self) -> None:
+        try:
+            delay = self._backoff[0]
+            while not self._stop.is_set():
+                if self._session is None:
+                    if self._stop.wait(delay):
+                        break
+                    try:
+                        session = self._start_session()
+                    except XsensError as exc:
+                        delay = min(delay * 2, self._backoff[1])
+                        self._set_state(SensorState.RECONNECTING, str(exc))
+                        log.debug("%s: reconnect failed: %s", self.port_url, exc)
+                        continue
+                    with self._cond:
+                        self._session = session
+                        self._status.reconnects += 1
+                        self._history.clear()  # the device clock may have restarted
+                    self._set_state(SensorState.STREAMING)
+                    log.info("%s: IMU reconnected", self.port_url)
+                    delay = self._backoff[0]
+                    continue
+                self._step(self._session)
+        finally:
+            session, self._session = self._session, None
+            if session is not None:
+                session.close()
+
+    def _step(self, session: XbusSession) -> None:
+        try:
+            chunk = session.read_chunk()
+        except XsensConnectionError as exc:
+            log.warning("%s: IMU connection lost: %s", self.port_url, exc)
+            self._retire_session(str(exc), SensorState.RECONNECTING)
+            return
+        now = time.monotonic_ns()
+        frames = session.splitter.feed(chunk) if chunk else []
+        if not frames:
+            # Noise alone (wrong baud rate, a hung device echoing junk) counts as silence.
+            if now - self._last_rx_ns > self._stall_ns:
+                msg = f"no frame from the IMU for {(now - self._last_rx_ns) / 1e9:.2f} s; restarting it"
+                log.warning("%s: %s", self.port_url, msg)
+                self._set_state(SensorState.STALE, msg)
+                self._retire_session(msg, SensorState.RECONNECTING)
+            return
+        self._last_rx_ns = now
+        try:
+            for frame in frames:
+                self._handle(frame, now)
+        except Exception as exc:  # a bug here must not kill acquisition; count it and keep reading
+            with self._cond:
+                self._counts["internal_errors"] += 1
+            log.exception("%s: unexpected error handling IMU data: %s", self.port_url, exc)
+
+    def _handle(self, frame: XbusFrame, host_ns: int) -> None:
+        if frame.mid == m.MTDATA2:
+            try:
+                packet = decode_mtdata2(frame.data)
+                sample = self._sample(packet, host_ns)
+            except (MTData2Error, ValueError) as exc:
+                with self._cond:
+                    self._counts["decode_errors"] += 1
+                    self._status.last_error = f"bad MTData2: {exc}"
+                return
+            if sample is not None:
+                self._publish(sample)
+        elif frame.mid == m.ERROR:
+            text = str(m.decode_error(frame.data)) if frame.data else "Error without code"
+            log.warning("%s: device reported %s", self.port_url, text)
+            with self._cond:
+                self._counts["device_errors"] += 1
+                self._status.last_error = f"device reported {text}"
+        elif frame.mid == m.WAKEUP:
+            # The MT rebooted (power dip): left alone it enters Measurement with its stored settings.
+            log.warning("%s: IMU sent WakeUp (it restarted)", self.port_url)
+            self._unwrap = _TickUnwrapper()
+            self._last_counter = None
+
+    def _sample(self, packet: MTData2Packet, host_ns: int) -> ImuSample | None:
+        q = orientation_enu(packet)
+        if q is None or packet.sample_time_fine is None:
+            with self._cond:
+                self._counts["incomplete_packets"] += 1
+            return None
+        pc = packet.packet_counter
+        if pc is not None:
+            if self._last_counter is not None:
+                missing = (pc - self._last_counter - 1) & 0xFFFF
+                if missing:
+                    with self._cond:
+                        self._counts["gaps"] += 1
+                        self._counts["lost_packets"] += missing
+            self._last_counter = pc
+        return ImuSample(
+            device_time_ns=self._unwrap(packet.sample_time_fine) * TICKS_NS,
+            host_time_ns=host_ns,
+            quaternion=q,
+            acceleration=packet.acceleration,  # type: ignore[arg-type]
+            rate_of_turn=packet.rate_of_turn,  # type: ignore[arg-type]
+            packet_counter=pc,
+        )
+
+    def _publish(self, sample: ImuSample) -> None:
+        with self._cond:
+            self._latest = sample
+            self._history.append(sample)
+            self._seq += 1
+            self._status.frames += 1
+            if self._status.state is not SensorState.STREAMING:
+                self._status.state = SensorState.STREAMING
+            self._cond.notify_all()
+
+    def _set_state(self, state: SensorState, error: str | None = None) -> None:
+        with self._cond:
+            self._status.state = state
+            if error is not None:
+                self._status.last_error = error
