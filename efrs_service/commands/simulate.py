@@ -6,9 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from tqdm import tqdm
-
 from efrs_service.config import load_config
+from efrs_service.progress import progress
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,7 +37,7 @@ def run_paper(args: argparse.Namespace) -> int:
         raise UsageError(f"--per-class must be at least 1, got {args.per_class}")
     config = load_config(args.config).pipeline
     total = 5 * args.per_class
-    samples = list(tqdm(iter_database(args.per_class, args.seed), total=total, desc="paper db", unit="sample"))
+    samples = list(progress(iter_database(args.per_class, args.seed), total=total, desc="paper db", unit="sample"))
     path = write_database(samples, args.out, config.geometry.window_m, config.geometry.pixel_m)
     errors = evaluate_paper_features(
         samples, config.stairs.inlier_distance_m, config.stairs.min_line_points, config.geometry.window_m

@@ -1,0 +1,68 @@
+"""Offline inputs for `efrs process` / `efrs evaluate`: recorded or simulated sensor streams.
+
+Every input becomes one stream of DepthFrame and ImuSample objects in host receive order, the
+order the live service saw them in, plus the per-frame truth where the input carries it.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers.types import DepthFrame, ImuSample
+
+
+class InputError(ValueError):
+    """An input file that cannot be read as a sensor stream; the message names the file."""
+
+
+@dataclass
+class SensorStream:
+    path: Path
+    items: Iterator[DepthFrame | ImuSample]
+    truths: list[Any] = field(default_factory=list)  # one per frame where known, in frame order
+    transitions: list[Any] = field(default_factory=list)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def merge_by_host_time(frames: list[DepthFrame], imu: list[ImuSample]) -> Iterator[DepthFrame | ImuSample]:
+    # On equal receive times the IMU sample goes first: it was available to the frame.
+    keyed_imu = ((s.host_time_ns, 0, i, s) for i, s in enumerate(imu))
+    keyed_frames = ((f.host_time_ns, 1, i, f) for i, f in enumerate(frames))
+    for *_, item in heapq.merge(keyed_imu, keyed_frames):
+        yield item
+
+
+def _open_walk(path: Path) -> SensorStream:
+    from efrs_service.simulation.walk_io import load_walk
+
+    walk = load_walk(path)
+    return SensorStream(
+        path, merge_by_host_time(walk.frames, walk.imu), list(walk.truths), list(walk.transitions), dict(walk.meta)
+    )
+
+
+def _open_recording(path: Path) -> SensorStream:
+    from efrs_service.recording import RecordingReader
+
+    reader = RecordingReader(path)
+    return SensorStream(path, reader.sensor_stream(), reader.truths(), reader.transitions(), reader.metadata())
+
+
+def open_input(path: Path | str) -> SensorStream:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    openers = {".npz": _open_walk, ".mcap": _open_recording}
+    opener = openers.get(path.suffix.lower())
+    if opener is None:
+        raise InputError(f"{path}: unknown input type {path.suffix!r}; expected one of {sorted(openers)}")
+    try:
+        return opener(path)
+    except InputError:
+        raise
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"{path}: cannot be read as a sensor stream ({exc})") from exc

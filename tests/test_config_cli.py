@@ -1,0 +1,95 @@
+"""Configuration checking and the CLI's exit codes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from efrs_service.cli import main
+from efrs_service.config import ConfigError, load_config, parse_config
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_shipped_config_loads_with_paper_parameters() -> None:
+    config = load_config(ROOT / "config.yaml")
+    g = config.pipeline.geometry
+    assert (g.slab_half_width_m, g.window_m, g.pixel_m, g.image_size) == (0.1, 1.0, 0.01, 100)
+    assert config.pipeline.filter.median_window_indoor == 7
+    assert config.pipeline.filter.median_window_outdoor == 11
+
+
+def test_unknown_key_names_the_key_and_the_allowed_ones() -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_config({"pipeline": {"geometry": {"slab_width": 0.2}}})
+    assert "pipeline.geometry.slab_width" in str(err.value)
+    assert "slab_half_width_m" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("data", "fragments"),
+    [
+        ({"pipeline": {"geometry": {"pixel_m": 0}}}, ["pipeline.geometry.pixel_m", "greater than 0.001"]),
+        ({"pipeline": {"filter": {"median_window_indoor": 8}}}, ["median_window_indoor", "odd"]),
+        ({"pipeline": {"stairs": {"inlier_distance_m": 0.5}}}, ["inlier_distance_m", "less than or equal to 0.1"]),
+        ({"source": {"kind": "usb"}}, ["source", "simulated", "replay", "live"]),
+        ({"pipeline": {"mount": {"camera_to_imu": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}}}, ["camera_to_imu", "rotation"]),
+    ],
+)
+def test_bad_values_name_key_and_range(data, fragments) -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_config(data)
+    for fragment in fragments:
+        assert fragment in str(err.value)
+
+
+def test_unreadable_and_non_mapping_config(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "missing.yaml")
+    bad = tmp_path / "list.yaml"
+    bad.write_text("- 1\n- 2\n")
+    with pytest.raises(ConfigError, match="top level must be a mapping"):
+        load_config(bad)
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("pipeline: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(broken)
+
+
+def test_cli_exits_2_on_bad_config(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "c.yaml"
+    bad.write_text("pipeline:\n  geometry:\n    window_m: -3\n")
+    assert main(["--config", str(bad), "simulate", "paper", "--out", str(tmp_path / "o"), "--per-class", "1"]) == 2
+    assert "pipeline.geometry.window_m" in capsys.readouterr().err
+
+
+def test_cli_exits_2_on_missing_input(tmp_path: Path, capsys) -> None:
+    assert main(["process", str(tmp_path / "nope.mcap")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    other = tmp_path / "x.txt"
+    other.write_text("hello")
+    assert main(["process", str(other)]) == 2
+    assert "unknown input type" in capsys.readouterr().err
+
+
+def test_python_dash_m_works() -> None:
+    out = subprocess.run([sys.executable, "-m", "efrs_service", "--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.startswith("efrs ")
+
+
+def test_simulate_paper_writes_database_and_errors(tmp_path: Path, capsys) -> None:
+    assert main(["simulate", "paper", "--out", str(tmp_path), "--per-class", "20"]) == 0
+    db = np.load(tmp_path / "paper_db.npz")
+    assert db["images"].shape == (100, 100, 100) and db["images"].dtype == np.uint8
+    assert list(db["class_names"]) == ["level_ground", "up_stairs", "down_stairs", "up_ramp", "down_ramp"]
+    assert db["point_offsets"][-1] == db["points_xz"].shape[0]
+    errors = json.loads((tmp_path / "feature_errors.json").read_text())
+    assert errors["slope_up_ramp"]["max_pct"] < 2.0
+    assert errors["width_down_stairs"]["max_pct"] < 2.0
+    assert errors["height_up_stairs"]["max_pct"] < 5.0
+    assert "slope_up_ramp" in capsys.readouterr().out
