@@ -85,8 +85,13 @@ class SyncConfig(_Strict):
     clock_window_s: float = Field(
         10.0, gt=0.0, le=600.0, description="sliding window of the device-to-host clock offset estimate"
     )
-    camera_delay_ms: float = Field(
-        0.0, ge=0.0, le=200.0, description="known delay from mid-exposure to the camera's timestamp"
+    # The clock estimates map a device time to its earliest possible receipt; these fixed
+    # latencies (from the event to that receipt) are invisible to them and must be calibrated.
+    camera_latency_ms: float = Field(
+        0.0, ge=0.0, le=200.0, description="fixed delay from a frame's exposure to its fastest receipt"
+    )
+    imu_latency_ms: float = Field(
+        0.0, ge=0.0, le=200.0, description="fixed delay from an IMU sample to its fastest receipt"
     )
 
 

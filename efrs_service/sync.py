@@ -204,15 +204,19 @@ def pair_interpolated(
     max_age_ns: int,
     camera_clock: ClockOffsetEstimator,
     imu_clock: ClockOffsetEstimator,
-    camera_delay_ns: int = 0,
+    camera_latency_ns: int = 0,
+    imu_latency_ns: int = 0,
 ) -> ImuSample | None:
-    """The orientation at the frame's exposure (its device timestamp minus `camera_delay_ns`),
-    mapped through both clocks' host offsets into the IMU clock, from samples received by
-    the frame's receipt."""
+    """The orientation at the frame's exposure, from samples received by the frame's receipt.
+
+    The frame's device time maps to the host time of its fastest possible receipt; less the
+    camera's fixed latency that is the exposure in host time; plus the IMU's fixed latency,
+    mapped back through the IMU clock's offset, it is the IMU device time to interpolate at.
+    """
     if camera_clock.offset_ns is None or imu_clock.offset_ns is None:
         return None
-    exposure_host = camera_clock.to_host(frame.device_time_ns - camera_delay_ns)
-    target = imu_clock.to_device(exposure_host)
+    exposure_host = camera_clock.to_host(frame.device_time_ns) - camera_latency_ns
+    target = imu_clock.to_device(exposure_host + imu_latency_ns)
     return interpolate_at(history.received_by(frame.host_time_ns), target, max_age_ns)
 
 
@@ -234,7 +238,8 @@ class Synchroniser:
         self.imu_clock = ClockOffsetEstimator(self.config.clock_window_s)
         self.stats = SyncStats()
         self._max_age_ns = int(self.config.imu_max_age_ms * 1e6)
-        self._camera_delay_ns = int(self.config.camera_delay_ms * 1e6)
+        self._camera_latency_ns = int(self.config.camera_latency_ms * 1e6)
+        self._imu_latency_ns = int(self.config.imu_latency_ms * 1e6)
 
     def add_imu(self, sample: ImuSample) -> None:
         self.imu_clock.update(sample.device_time_ns, sample.host_time_ns)
@@ -247,7 +252,7 @@ class Synchroniser:
         else:
             sample = pair_interpolated(
                 frame, self.history, self._max_age_ns, self.camera_clock, self.imu_clock,
-                self._camera_delay_ns,
+                self._camera_latency_ns, self._imu_latency_ns,
             )
         self.stats.frames += 1
         if sample is None:
