@@ -71,10 +71,10 @@ def test_round_trip_is_bit_exact_after_quantisation(tmp_path: Path, frames: list
         imu = list(r.imu_samples())
         truths = list(r.truths())
         estimates = list(r.estimates())
-        assert r.metadata["efrs.sensors"] == {"camera": {"id": "0005-4804"}}
-        assert r.metadata["efrs.config"] == {"sync": {"method": "slerp"}}
-        assert r.transitions == [[1.5, "level_ground", "up_stairs"]]
-        assert r.metadata["efrs.recording"]["source"] == "test"
+        assert r.metadata()["efrs.sensors"] == {"camera": {"id": "0005-4804"}}
+        assert r.metadata()["efrs.config"] == {"sync": {"method": "slerp"}}
+        assert r.transitions() == [[1.5, "level_ground", "up_stairs"]]
+        assert r.metadata()["efrs.recording"]["source"] == "test"
     assert len(got) == len(frames)
     for g, f in zip(got, frames, strict=True):
         q = quantise(f)

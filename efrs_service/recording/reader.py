@@ -67,21 +67,28 @@ class RecordingReader:
         self.recovered = False
         self.damage: str | None = None
         self._file: Any = None
-        self._seeking: SeekingReader | None = None
-        self._stream: list[tuple[int, int, str, bytes]] = []  # (log_time, order, topic, data)
+        self._healthy = False  # summary intact: read through the index, a file handle per iteration
+        self._stats: tuple[int, int, int] | None = None  # (count, first, last log time)
+        self._stream: list[tuple[int, int, str, bytes]] = []  # recovered: (log_time, order, topic, data)
         self._rays: dict[int, np.ndarray] = {}
-        self.metadata: dict[str, dict[str, Any]] = {}
+        self._metadata: dict[str, dict[str, Any]] = {}
         self.profile = ""
         self.library = ""
         try:
-            self._file = open(self.path, "rb")  # noqa: SIM115 - held until close()
+            self._file = open(self.path, "rb")  # noqa: SIM115 - closed below
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot open recording ({exc.strerror})") from None
         try:
             self._open()
-        except BaseException:
+        finally:
             self._file.close()
-            raise
+            self._file = None
+        for message in self._raw(topics=[schemas.TOPIC_RAYS]):
+            try:
+                rays_id, rays = codec.decode_rays(message[2])
+            except codec.CodecError as exc:
+                raise RecordingError(f"{self.path}: bad ray table: {exc}") from None
+            self._rays[rays_id] = rays
 
     # -- opening -----------------------------------------------------------------------
 
@@ -104,9 +111,12 @@ class RecordingReader:
             summary, header, metadata = None, None, []
             self.damage = f"{type(exc).__name__}: {exc}"
         if summary is not None and header is not None:
-            self._seeking = seeking
+            self._healthy = True
             self._set_header(header)
             channels = summary.channels.values()
+            if summary.statistics is not None:
+                st = summary.statistics
+                self._stats = (st.message_count, st.message_start_time, st.message_end_time)
             for record in metadata:
                 self._add_metadata(record)
         else:
@@ -114,12 +124,9 @@ class RecordingReader:
         topics = {c.topic for c in channels}
         if schemas.TOPIC_DEPTH not in topics and schemas.TOPIC_IMU not in topics:
             raise self._reject(f"MCAP file (profile {self.profile!r}) without EFRS channels")
-        if schemas.META_RECORDING not in self.metadata:
+        if schemas.META_RECORDING not in self._metadata:
             raise self._reject(f"MCAP file has no {schemas.META_RECORDING} metadata")
-        self.unix_offset_ns = int(self.metadata[schemas.META_RECORDING]["monotonic_to_unix_ns"])
-        for message in self._raw(topics=[schemas.TOPIC_RAYS]):
-            rays_id, rays = codec.decode_rays(message[2])
-            self._rays[rays_id] = rays
+        self.unix_offset_ns = int(self._metadata[schemas.META_RECORDING]["monotonic_to_unix_ns"])
 
     def _set_header(self, header: Header) -> None:
         self.profile, self.library = header.profile, header.library
@@ -133,7 +140,7 @@ class RecordingReader:
                 values[key] = json.loads(text)
             except ValueError:
                 values[key] = text
-        self.metadata[record.name] = values
+        self._metadata[record.name] = values
 
     def _recover(self) -> list[Channel]:
         """Read record by record until the damage; keep everything before it."""
@@ -174,13 +181,14 @@ class RecordingReader:
     ) -> Iterator[tuple[int, str, bytes]]:
         """(log_time, topic, data) in log-time order, start inclusive, end exclusive."""
         wanted = None if topics is None else set(topics)
-        if self._seeking is not None:
+        if self._healthy:
             try:
-                for _schema, channel, message in self._seeking.iter_messages(
-                    topics=None if wanted is None else sorted(wanted),
-                    starting_at=start_log, ending_before=end_log, log_time_order=True,
-                ):
-                    yield message.log_time, channel.topic, message.data
+                with open(self.path, "rb") as f:
+                    for _schema, channel, message in SeekingReader(f).iter_messages(
+                        topics=None if wanted is None else sorted(wanted),
+                        starting_at=start_log, ending_before=end_log, log_time_order=True,
+                    ):
+                        yield message.log_time, channel.topic, message.data
             except _READ_ERRORS as exc:
                 raise RecordingError(f"{self.path}: damaged recording ({type(exc).__name__}: {exc})") from None
             return
@@ -233,13 +241,43 @@ class RecordingReader:
         for m in self.messages(["imu"], start_ns, end_ns):
             yield m.value
 
-    def estimates(self) -> Iterator[dict[str, Any]]:
-        for m in self.messages(["estimate"]):
-            yield m.value
+    def sensor_stream(self) -> Iterator[DepthFrame | ImuSample]:
+        """Depth frames and IMU samples in receipt order, as the live service saw them; on
+        equal receipt times the IMU sample first (it was available to the frame)."""
+        pending: list[DepthFrame] = []
+        pending_time: int | None = None
+        for m in self.messages(["depth", "imu"]):
+            if pending and m.log_time_ns != pending_time:
+                yield from pending
+                pending = []
+            if m.kind == "imu":
+                yield m.value
+            else:
+                pending.append(m.value)
+                pending_time = m.log_time_ns
+        yield from pending
 
-    def truths(self) -> Iterator[dict[str, Any]]:
-        for m in self.messages(["truth"]):
-            yield m.value
+    def estimates(self) -> list[dict[str, Any]]:
+        """Estimate.to_dict() of each recorded estimate, in frame order."""
+        return [m.value for m in self.messages(["estimate"])]
+
+    def truths(self) -> list[dict[str, Any]]:
+        """The simulator's truth per frame (with its frame's `host_time_ns`), in frame order."""
+        return [m.value for m in self.messages(["truth"])]
+
+    def metadata(self) -> dict[str, dict[str, Any]]:
+        """Every metadata record by name (efrs.recording, efrs.sensors, efrs.config, efrs.walk,
+        efrs.summary when closed properly), values JSON-decoded."""
+        return {name: dict(values) for name, values in self._metadata.items()}
+
+    def transitions(self) -> list[Any]:
+        """The simulated walk's terrain transitions (efrs.walk metadata), [] if none."""
+        return list(self._metadata.get(schemas.META_WALK, {}).get("transitions") or [])
+
+    def timeline(self, kinds: Iterable[str] = ("depth", "imu")) -> list[tuple[int, str]]:
+        """(host_time_ns, kind) of every message of `kinds` in order, without decoding them."""
+        topics = [KIND_TOPICS[k] for k in kinds]
+        return [(t - self.unix_offset_ns, _KINDS[topic]) for t, topic, _ in self._raw(topics)]
 
     def frame_at(self, host_time_ns: int, window_s: float = 1.0) -> DepthFrame | None:
         """The last depth frame received at or before `host_time_ns` (within `window_s`)."""
@@ -251,26 +289,18 @@ class RecordingReader:
 
     def time_range_ns(self) -> tuple[int, int] | None:
         """(first, last) host receipt time of any message, or None for an empty recording."""
-        if self._seeking is not None:
-            summary = self._seeking.get_summary()
-            stats = summary.statistics if summary is not None else None
-            if stats is None or stats.message_count == 0:
+        if self._healthy:
+            if self._stats is None or self._stats[0] == 0:
                 return None
-            return stats.message_start_time - self.unix_offset_ns, stats.message_end_time - self.unix_offset_ns
+            return self._stats[1] - self.unix_offset_ns, self._stats[2] - self.unix_offset_ns
         if not self._stream:
             return None
         return self._stream[0][0] - self.unix_offset_ns, self._stream[-1][0] - self.unix_offset_ns
 
-    @property
-    def transitions(self) -> list[Any]:
-        return list(self.metadata.get(schemas.META_WALK, {}).get("transitions") or [])
-
     # -- lifecycle ---------------------------------------------------------------------
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        """Nothing stays open between iterations; this drops a recovered file's messages."""
         self._stream = []
 
     def __enter__(self) -> RecordingReader:
