@@ -170,11 +170,13 @@ class PicoFlexxCamera:
         """Switch use case (validated against the camera's list), then re-apply the exposure setting."""
         with self._dev_lock:
             session = self._require_session()
-            session.set_use_case(name, self._exposure)
-            self._use_case = name
-            with self._cond:
-                self._last_frame_ns = time.monotonic_ns()  # the SDK pauses for eye safety on a switch
-                self._info.update(self._describe(session))
+            try:
+                session.set_use_case(name, self._exposure)
+                self._use_case = name
+            finally:
+                with self._cond:
+                    self._last_frame_ns = time.monotonic_ns()  # the SDK pauses for eye safety on a switch
+                    self._info.update(self._describe(session))
 
     @property
     def status(self) -> SensorStatus:

@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers.royale.errors import CameraNotFoundError, CameraSdkError
+from drivers.royale.errors import CameraNotFoundError, CameraSdkError, ExposureError
 from drivers.royale.usecase import Exposure, apply_exposure, choose_use_case, parse_fps
 
 log = logging.getLogger(__name__)
@@ -136,10 +136,18 @@ class Session:
     def set_use_case(self, requested: str, exposure: Exposure) -> None:
         offered = [str(u) for u in self.call("getUseCases")]
         name = choose_use_case(requested, offered, self.info.use_case, self._streams_of)
+        previous = self.info.use_case
         self.call("setUseCase", name)
-        self.info.use_case = name
         self.info.offered_use_cases = offered
-        self.info.exposure = apply_exposure(self.call, self.roypy, exposure, name)
+        try:
+            self.info.exposure = apply_exposure(self.call, self.roypy, exposure, name)
+        except ExposureError:
+            # The new use case's limits exclude the exposure: go back to a working configuration.
+            if previous in offered and previous != name:
+                self.call("setUseCase", previous)
+                self.info.exposure = apply_exposure(self.call, self.roypy, exposure, previous)
+            raise
+        self.info.use_case = name
         self.info.fps_nominal = self._fps(name)
 
     def _streams_of(self, name: str) -> int:

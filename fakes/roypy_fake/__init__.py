@@ -4,7 +4,7 @@
 IDepthDataListener, DepthData, RuntimeError texts, SWIG constants) for one of the wrapper builds the
 reference describes. Frames come from a supplied source or a synthetic tilted ground plane, on the
 fake's own capture thread at the use case's frame rate. The module's `fake_bus` (not part of the
-real API) holds the cameras and their test hooks: `unplug()`, `replug()`, `stall()`, `resume()`, and
+real API) holds the cameras and their test hooks: `unplug()`, `replug()`, `stall()`, `resume()`, `raise_event()`, and
 `violations`, the API misuse the fake saw (calls from inside callbacks, a listener that was
 garbage-collected while registered, a DepthData kept past its callback, exceptions out of onNewData).
 """
@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import types
 
+import numpy as np
+
 from fakes.roypy_fake import _status
-from fakes.roypy_fake._data import DepthData, ExposurePair, Flavour
+from fakes.roypy_fake._data import DepthData, ExposurePair, Flavour, make_depth_data
 from fakes.roypy_fake._device import FakeCameraDevice, IDepthDataListener, PythonEventListener, bind_manager
 from fakes.roypy_fake._hardware import PICO_FLEXX_USE_CASES, FakeBus, FakeCameraHardware, FakeUseCase
 from fakes.roypy_fake._scene import FAKE_LENS, FrameSource, tilted_plane
@@ -56,6 +58,11 @@ def make_roypy(flavour: str = "4.11", bus: FakeBus | None = None) -> types.Modul
     return module
 
 
+def depth_data(flavour: str, points: object, confidence: object, **kwargs: object) -> DepthData:
+    """A DepthData of the named wrapper build, for tests and benchmarks of onNewData code."""
+    return make_depth_data(FLAVOURS[flavour], np.asarray(points), np.asarray(confidence), **kwargs)  # type: ignore[arg-type]
+
+
 __all__ = [
     "FAKE_LENS",
     "FLAVOURS",
@@ -68,6 +75,7 @@ __all__ = [
     "FakeUseCase",
     "Flavour",
     "FrameSource",
+    "depth_data",
     "make_roypy",
     "tilted_plane",
 ]

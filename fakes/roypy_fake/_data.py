@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -74,7 +75,7 @@ class DepthData:
         self._h, self._w = h, w
         self._xyz = points.reshape(-1, 3)
         self._conf = confidence.reshape(-1)
-        z = self._xyz[:, 2].astype(np.float64)
+        z = np.nan_to_num(self._xyz[:, 2].astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         self._noise = (0.005 + 0.002 * z * z).astype(np.float32)
         self._gray = np.clip(4000.0 / np.maximum(z * z, 0.05), 0, 65535).astype(np.uint16)
         self._ts = time_stamp_us if flavour.int_timestamp else _SwigPointer("std::chrono::microseconds *")
@@ -173,3 +174,30 @@ class DepthDataWithNumpy(DepthData):
 
     def npoints(self) -> np.ndarray:
         return self._npoints()
+
+
+def make_depth_data(
+    flavour: Flavour,
+    points: np.ndarray,
+    confidence: np.ndarray,
+    *,
+    time_stamp_us: int | None = None,
+    stream_id: int = 57082,
+    exposure_times: list[int] | None = None,
+    on_violation: Callable[[str], None] | None = None,
+) -> DepthData:
+    """A DepthData as the given wrapper build would hand it to onNewData."""
+    cls = DepthDataWithNumpy if flavour.npoints_channels is not None else DepthData
+    return cls(
+        flavour=flavour,
+        points=points,
+        confidence=confidence,
+        time_stamp_us=time.time_ns() // 1000 if time_stamp_us is None else time_stamp_us,
+        stream_id=stream_id,
+        exposure_times=[200, 500, 500] if exposure_times is None else exposure_times,
+        on_violation=on_violation if on_violation is not None else _ignore,
+    )
+
+
+def _ignore(message: str) -> None:
+    pass

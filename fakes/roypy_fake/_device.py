@@ -9,7 +9,7 @@ import weakref
 from typing import Any
 
 from fakes.roypy_fake import _status as st
-from fakes.roypy_fake._data import DepthData, DepthDataWithNumpy, ExposurePair, Flavour
+from fakes.roypy_fake._data import DepthData, ExposurePair, Flavour, make_depth_data
 from fakes.roypy_fake._hardware import FakeBus, FakeCameraHardware, FakeUseCase
 
 _JOIN_S = 2.0
@@ -61,6 +61,8 @@ class FakeCameraDevice:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._sequence = 0
+        self._stalled = False
+        self._pending_events: list[tuple[int, str, int]] = []
         hw._attach(self)
 
     # --- guards ---------------------------------------------------------------------------------
@@ -301,7 +303,9 @@ class FakeCameraDevice:
                 self._dead = True
                 self._fire_event(st.SEVERITY_FATAL, "Device disconnected", st.EVENT_DEVICE_DISCONNECTED)
                 return
-            if self._hw.stalled:
+            while self._pending_events:
+                self._fire_event(*self._pending_events.pop(0))
+            if self._stalled:
                 continue
             try:
                 frame = self._hw.next_frame()
@@ -327,12 +331,10 @@ class FakeCameraDevice:
         uc = self._use_case
         stream = uc.streams[self._sequence % len(uc.streams)]
         self._sequence += 1
-        cls = DepthDataWithNumpy if self._flavour.npoints_channels is not None else DepthData
-        data = cls(
-            flavour=self._flavour,
-            points=points,
-            confidence=confidence,
-            time_stamp_us=time.time_ns() // 1000,
+        data = make_depth_data(
+            self._flavour,
+            points,
+            confidence,
             stream_id=stream,
             exposure_times=[200, self._exposure_time, self._exposure_time],
             on_violation=self._bus.record_violation,

@@ -67,7 +67,6 @@ class FakeCameraHardware:
         self.lens = lens
         self._lock = threading.Lock()
         self._plugged = True
-        self._stalled = False
         self._frames: Iterator[Frame] = frame_iterator(frame_source, width, height)
         self._devices: weakref.WeakSet[FakeCameraDevice] = weakref.WeakSet()
         self.frames_delivered = 0
@@ -76,10 +75,6 @@ class FakeCameraHardware:
     @property
     def plugged(self) -> bool:
         return self._plugged
-
-    @property
-    def stalled(self) -> bool:
-        return self._stalled
 
     def unplug(self) -> None:
         """Pull the cable: frames stop, the SDK reports a disconnect, device calls raise."""
@@ -95,11 +90,19 @@ class FakeCameraHardware:
             self._plugged = True
 
     def stall(self) -> None:
-        """Keep the camera connected but stop delivering frames (a hung stream)."""
-        self._stalled = True
+        """The open devices keep reporting connected but deliver no frames (a hung stream that a fresh
+        open clears)."""
+        for device in self.live_devices():
+            device._stalled = True
 
     def resume(self) -> None:
-        self._stalled = False
+        for device in self.live_devices():
+            device._stalled = False
+
+    def raise_event(self, severity: int, description: str, event_type: int) -> None:
+        """Have Royale's thread report an event to the open devices' event listeners."""
+        for device in self.live_devices():
+            device._pending_events.append((severity, description, event_type))
 
     def set_frame_source(self, source: FrameSource | None) -> None:
         with self._lock:
