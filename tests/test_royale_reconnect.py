@@ -1,0 +1,125 @@
+"""Watchdog: unplug, hung stream, SDK events -> torn down and reopened with bounded backoff."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from drivers.royale import PicoFlexxCamera
+from drivers.types import SensorState
+from fakes.roypy_fake import make_roypy
+
+FAST = {"watchdog_s": 0.4, "reconnect_backoff_s": 0.05, "max_reconnect_backoff_s": 0.2}
+
+
+@pytest.fixture(params=["4.11", "5.12"])
+def roypy(request):
+    module = make_roypy(request.param)
+    yield module
+    module.fake_bus.shutdown()
+    assert module.fake_bus.violations == []
+
+
+@pytest.fixture
+def camera(roypy):
+    hw = roypy.fake_bus.add_camera()
+    cam = PicoFlexxCamera(roypy_module=roypy, **FAST)
+    cam.connect()
+    cam.wait_next(2.0)
+    yield cam, hw
+    cam.close()
+
+
+def wait_for(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+def test_unplug_then_replug(camera, roypy):
+    cam, hw = camera
+    t0 = time.monotonic()
+    hw.unplug()
+    assert wait_for(lambda: cam.status.state is SensorState.RECONNECTING, 1.0)
+    assert "unplugged" in cam.status.last_error or "SDK event" in cam.status.last_error
+    with pytest.raises(TimeoutError):
+        cam.read_latest()  # nothing from before the unplug is handed out as current
+    time.sleep(0.3)
+    assert cam.status.state is SensorState.RECONNECTING
+    assert "reopen attempt" in cam.status.last_error
+    hw.replug()
+    frame = cam.wait_next(3.0)
+    assert time.monotonic() - t0 < 5.0
+    assert frame.points.shape == (171, 224, 3)
+    status = cam.status
+    assert status.state is SensorState.STREAMING and status.reconnects == 1
+    device = [d for d in hw.live_devices() if d.isConnected()]
+    assert len(device) == 1
+    # the new device object got the same configuration
+    assert device[0].getCurrentUseCase() == "MODE_5_45FPS_500"
+    assert device[0].getExposureMode() == roypy.ExposureMode_AUTOMATIC
+
+
+def test_hung_stream_is_reopened_after_the_watchdog_time(camera):
+    cam, hw = camera
+    created = hw.devices_created
+    hw.stall()
+    t0 = time.monotonic()
+    assert wait_for(lambda: cam.status.reconnects == 1, 3.0)
+    elapsed = time.monotonic() - t0
+    assert FAST["watchdog_s"] * 0.9 < elapsed < 2.5
+    assert "no frame for" in cam.status.last_error
+    assert hw.devices_created == created + 1
+    assert cam.wait_next(2.0).points.shape == (171, 224, 3)
+
+
+def test_set_use_case_survives_reconnect(camera):
+    cam, hw = camera
+    cam.set_use_case("MODE_9_25FPS_450")
+    hw.unplug()
+    hw.replug()
+    assert wait_for(lambda: cam.status.reconnects == 1, 3.0)
+    live = [d for d in hw.live_devices() if d.isConnected()]
+    assert live[0].getCurrentUseCase() == "MODE_9_25FPS_450"
+
+
+def test_backoff_is_bounded(camera, roypy):
+    cam, hw = camera
+    hw.unplug()
+    assert wait_for(lambda: cam.status.state is SensorState.RECONNECTING, 1.0)
+    before = roypy.fake_bus.managers_created
+    time.sleep(1.0)
+    attempts = roypy.fake_bus.managers_created - before
+    # 0.05, 0.1, 0.2, 0.2, ... s: about 6 in a second; not a busy loop, not given up
+    assert 3 <= attempts <= 12
+    t0 = time.monotonic()
+    cam.close()
+    assert time.monotonic() - t0 < 1.0  # prompt even while reconnecting
+    assert cam.status.state is SensorState.CLOSED
+    assert not [t for t in threading.enumerate() if t.name.startswith(("royale-", "roypy-fake"))]
+
+
+def test_sdk_error_event_triggers_reopen():
+    r5 = make_roypy("5.12")
+    try:
+        hw = r5.fake_bus.add_camera()
+        with PicoFlexxCamera(roypy_module=r5, **FAST) as cam:
+            cam.wait_next(2.0)
+            # CAPTURE_STREAM + ERROR: "no frames until the next startCapture"; the camera stays connected
+            hw.raise_event(r5.EventSeverity_ROYALE_ERROR, "stream stopped", r5.EventType_ROYALE_CAPTURE_STREAM)
+            assert wait_for(lambda: cam.status.reconnects == 1, 2.0)
+            assert cam.status.last_error.startswith("SDK event")
+            assert "stream stopped" in cam.status.extra["last_event"]
+            assert cam.wait_next(2.0).points.shape == (171, 224, 3)
+            hw.raise_event(r5.EventSeverity_ROYALE_INFO, "raw frame stats", r5.EventType_ROYALE_RAW_FRAME_STATS)
+            assert wait_for(lambda: "raw frame stats" in (cam.status.extra["last_event"] or ""), 1.0)
+            time.sleep(0.1)
+            assert cam.status.reconnects == 1  # an INFO event is no reason to reopen
+        assert r5.fake_bus.violations == []
+    finally:
+        r5.fake_bus.shutdown()
