@@ -1,0 +1,428 @@
+"""Replay fakes: a recording played back through the drivers' interface, one thread each.
+
+`ReplayCamera` stands in for `drivers.royale.PicoFlexxCamera` and `ReplayImu` for
+`drivers.xsens.XsensImu` (connect/close/read_latest/wait_next/status, context managers).
+Timing, chosen per `ReplayClock`:
+- realtime: paced to the recorded receipt times (times `speed`);
+- fast: as fast as the threads go, still in recorded order;
+- stepped: nothing moves until the test calls `step()`.
+Sources sharing one clock deliver in the recorded relative order, whatever the mode.
+Delivered items keep their device times; host times are shifted by one constant (the
+replay's start minus the recording's first receipt), so ages and intervals stay right.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Generic, Literal, TypeVar
+
+from drivers.types import DepthFrame, ImuSample, SensorState, SensorStatus
+from efrs_service.recording import RecordingError, RecordingReader
+
+log = logging.getLogger(__name__)
+
+Timing = Literal["realtime", "fast", "stepped"]
+TIMINGS: tuple[str, ...] = ("realtime", "fast", "stepped")
+_JOIN_S = 3.0
+_POLL_S = 0.1
+
+T = TypeVar("T", DepthFrame, ImuSample)
+
+
+class ReplayFinished(EOFError):
+    """The recording has been played to its end."""
+
+
+class ReplayClock:
+    """Hands out turns to the replay sources of one recording, in recorded order.
+
+    It starts when every kind in `kinds` has a connected source (or on `start()` /
+    the first `step()`); events of kinds without a connected source are skipped.
+    """
+
+    def __init__(
+        self, path: str | Path, timing: Timing = "realtime", *, speed: float = 1.0,
+        kinds: tuple[str, ...] = ("depth", "imu"),
+    ) -> None:
+        if timing not in TIMINGS:
+            raise ValueError(f"replay timing must be one of {TIMINGS}, got {timing!r}")
+        if not speed > 0:
+            raise ValueError(f"replay speed must be > 0, got {speed!r}")
+        unknown = set(kinds) - {"depth", "imu"}
+        if unknown or not kinds:
+            raise ValueError(f"replay kinds must be depth and/or imu, got {kinds!r}")
+        self.path = Path(path)
+        self.timing: Timing = timing
+        self.speed = float(speed)
+        self.kinds = tuple(kinds)
+        reader = RecordingReader(self.path)
+        self._timeline = reader.timeline(self.kinds)
+        self._by_kind: dict[str, list[int]] = {k: [] for k in self.kinds}
+        for index, (_t, kind) in enumerate(self._timeline):
+            self._by_kind[kind].append(index)
+        self._first_ns = self._timeline[0][0] if self._timeline else 0
+        self._cond = threading.Condition()
+        self._attached: set[str] = set()
+        self._started = False
+        self._start_mono = 0
+        self._next = 0
+        self._allowed = 0
+        self._last_ns: int | None = None
+        # What was delivered, in order: (timeline index, kind). Tests check the ordering.
+        self.delivered: collections.deque[tuple[int, str]] = collections.deque(maxlen=100_000)
+
+    # -- queries -----------------------------------------------------------------------
+
+    @property
+    def offset_ns(self) -> int:
+        """Added to every recorded host time on delivery."""
+        with self._cond:
+            return self._start_mono - self._first_ns if self._started else 0
+
+    def count(self, kind: str) -> int:
+        return len(self._by_kind.get(kind, []))
+
+    def now_ns(self) -> int:
+        """The replay's present in host time: the real clock in realtime mode, else the
+        (shifted) receipt time of the last event delivered."""
+        if self.timing == "realtime":
+            return time.monotonic_ns()
+        with self._cond:
+            if self._last_ns is None:
+                return self._start_mono
+            return self._last_ns + self._start_mono - self._first_ns
+
+    @property
+    def finished(self) -> bool:
+        with self._cond:
+            return self._next >= len(self._timeline)
+
+    # -- control -----------------------------------------------------------------------
+
+    def start(self) -> None:
+        with self._cond:
+            self._start_locked()
+
+    def _start_locked(self) -> None:
+        if not self._started:
+            self._started = True
+            self._start_mono = time.monotonic_ns()
+            self._skip_unattached()
+            self._cond.notify_all()
+
+    def attach(self, kind: str) -> None:
+        if kind not in self._by_kind:
+            raise ValueError(f"this replay clock plays {self.kinds}, not {kind!r}")
+        with self._cond:
+            if kind in self._attached:
+                raise RuntimeError(f"a {kind} source is already connected to this replay clock")
+            self._attached.add(kind)
+            if self._attached >= set(self.kinds):
+                self._start_locked()
+            self._skip_unattached()
+            self._cond.notify_all()
+
+    def detach(self, kind: str) -> None:
+        with self._cond:
+            self._attached.discard(kind)
+            self._skip_unattached()
+            self._cond.notify_all()
+
+    def step(self, kind: str | None = None, timeout_s: float = 5.0) -> str:
+        """Stepped mode: let the next event (of `kind`, with everything recorded before it)
+        be delivered, and wait until it has been. Returns the kind delivered."""
+        if self.timing != "stepped":
+            raise RuntimeError(f"step() needs timing='stepped'; this replay is {self.timing!r}")
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            self._start_locked()
+            target = self._next
+            while target < len(self._timeline) and (
+                self._timeline[target][1] not in self._attached
+                or (kind is not None and self._timeline[target][1] != kind)
+            ):
+                target += 1
+            if target >= len(self._timeline):
+                raise ReplayFinished(f"replay:{self.path}: no {kind or 'event'} left to step to")
+            if self._timeline[target][1] not in self._attached:
+                raise RuntimeError(f"no {kind} source is connected to step")
+            self._allowed = max(self._allowed, target + 1)
+            self._cond.notify_all()
+            while self._next <= target:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"replay:{self.path}: event {target} not delivered within {timeout_s} s")
+                self._cond.wait(min(remaining, _POLL_S))
+            return self._timeline[target][1]
+
+    # -- used by the sources' threads ----------------------------------------------------
+
+    @property
+    def timeline(self) -> list[tuple[int, str]]:
+        """(recorded host time, kind) of every event this clock plays, in order."""
+        return list(self._timeline)
+
+    def index(self, kind: str, nth: int) -> int:
+        return self._by_kind[kind][nth]
+
+    def wait_turn(self, index: int, stop: threading.Event) -> bool | None:
+        """Block until event `index` may be delivered: True; None if it was skipped (its
+        source was not connected when its turn came); False if `stop` was set."""
+        with self._cond:
+            while True:
+                if stop.is_set():
+                    return False
+                if index < self._next:
+                    return None
+                if index == self._next and self._started:
+                    if self.timing == "fast":
+                        return True
+                    if self.timing == "stepped":
+                        if index < self._allowed:
+                            return True
+                    else:
+                        due = self._start_mono + (self._timeline[index][0] - self._first_ns) / self.speed
+                        remaining = (due - time.monotonic_ns()) / 1e9
+                        if remaining <= 0:
+                            return True
+                        self._cond.wait(min(remaining, _POLL_S))
+                        continue
+                self._cond.wait(_POLL_S)
+
+    def done(self, index: int) -> None:
+        with self._cond:
+            if index + 1 > self._next:
+                self._next = index + 1
+                self._last_ns = self._timeline[index][0]
+                self.delivered.append((index, self._timeline[index][1]))
+            self._skip_unattached()
+            self._cond.notify_all()
+
+    def _skip_unattached(self) -> None:
+        if not self._started:
+            return  # sources may still be connecting: nothing is skipped yet
+        while self._next < len(self._timeline) and self._timeline[self._next][1] not in self._attached:
+            self._next += 1
+
+
+class _ReplaySource(Generic[T]):
+    kind = ""
+    noun = ""
+
+    def __init__(
+        self, path: str | Path, timing: Timing | None = None, *, clock: ReplayClock | None = None,
+        speed: float = 1.0, history_size: int = 1024,
+    ) -> None:
+        path = Path(path)
+        if clock is None:
+            clock = ReplayClock(path, timing or "realtime", speed=speed, kinds=(self.kind,))
+        elif clock.path != path:
+            raise ValueError(f"replay clock plays {clock.path}, not {path}")
+        elif timing is not None and timing != clock.timing:
+            raise ValueError(f"timing {timing!r} differs from the shared clock's {clock.timing!r}")
+        if clock.count(self.kind) == 0:
+            raise RecordingError(f"{path}: recording has no {self.noun}s to replay")
+        self.path = path
+        self.clock = clock
+        self._cond = threading.Condition()
+        self._latest: T | None = None
+        self._delivered = 0
+        self._skipped = 0
+        self._history: collections.deque[T] = collections.deque(maxlen=history_size)
+        self._times: collections.deque[int] = collections.deque(maxlen=64)
+        self._state = SensorState.CLOSED
+        self._last_error: str | None = None
+        self._finished = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------
+
+    def connect(self) -> _ReplaySource[T]:
+        if self._thread is not None:
+            return self
+        with self._cond:
+            self._state = SensorState.CONNECTING
+            self._finished = False
+        self._stop.clear()
+        self.clock.attach(self.kind)
+        self._thread = threading.Thread(target=self._run, name=f"replay-{self.kind}-{self.path.name}", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self.clock.detach(self.kind)
+            thread.join(_JOIN_S)
+            if thread.is_alive():
+                log.warning("replay:%s: %s thread did not stop within %.1f s", self.path, self.kind, _JOIN_S)
+        with self._cond:
+            self._state = SensorState.CLOSED
+            self._latest = None
+            self._cond.notify_all()
+
+    def __enter__(self) -> _ReplaySource[T]:
+        return self.connect()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # -- consumers ---------------------------------------------------------------------
+
+    def read_latest(self, max_age_s: float | None = None) -> T:
+        """The newest item; TimeoutError if there is none or it is older than `max_age_s`
+        (by the replay's clock)."""
+        with self._cond:
+            item, state = self._latest, self._state
+        if item is None:
+            raise TimeoutError(f"{self._source()}: no {self.noun} available (state {state.value})")
+        if max_age_s is not None:
+            age = (self.clock.now_ns() - item.host_time_ns) / 1e9
+            if age > max_age_s:
+                raise TimeoutError(f"{self._source()}: newest {self.noun} is {age:.3f} s old (max_age_s={max_age_s})")
+        return item
+
+    def wait_next(self, timeout_s: float) -> T:
+        """The first item delivered after this call; TimeoutError after `timeout_s`,
+        ReplayFinished once the recording is played out."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            seen = self._delivered
+            while self._delivered == seen:
+                if self._state is SensorState.CLOSED:
+                    raise RuntimeError(f"{self._source()}: replay is closed")
+                if self._finished:
+                    raise ReplayFinished(f"{self._source()}: recording played to its end")
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"{self._source()}: no new {self.noun} within {timeout_s} s")
+                self._cond.wait(min(remaining, _POLL_S))
+            assert self._latest is not None
+            return self._latest
+
+    def step(self, timeout_s: float = 5.0) -> T:
+        """Stepped mode: deliver this source's next item (and all recorded before it); return it."""
+        if self._thread is None:
+            raise RuntimeError(f"{self._source()}: connect() before step()")
+        self.clock.step(self.kind, timeout_s)
+        with self._cond:
+            assert self._latest is not None
+            return self._latest
+
+    def history(self) -> list[T]:
+        with self._cond:
+            return list(self._history)
+
+    @property
+    def status(self) -> SensorStatus:
+        with self._cond:
+            times = list(self._times)
+            rate = 0.0
+            if len(times) >= 2 and times[-1] > times[0]:
+                rate = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
+            return SensorStatus(
+                source=self._source(),
+                state=self._state,
+                frames=self._delivered,
+                reconnects=0,
+                last_error=self._last_error,
+                extra={
+                    "fake": True,
+                    "timing": self.clock.timing,
+                    "speed": self.clock.speed,
+                    "recorded": self.clock.count(self.kind),
+                    "skipped": self._skipped,
+                    "finished": self._finished,
+                    "fps": round(rate, 2),
+                },
+            )
+
+    # -- the replay thread ---------------------------------------------------------------
+
+    def _source(self) -> str:
+        return f"replay:{self.path}"
+
+    def _shift(self, item: T, offset_ns: int) -> T:
+        raise NotImplementedError
+
+    def _items(self, reader: RecordingReader) -> Any:
+        raise NotImplementedError
+
+    def _run(self) -> None:
+        try:
+            reader = RecordingReader(self.path)
+            with self._cond:
+                self._state = SensorState.STREAMING
+            for nth, item in enumerate(self._items(reader)):
+                index = self.clock.index(self.kind, nth)
+                turn = self.clock.wait_turn(index, self._stop)
+                if turn is False:
+                    return
+                if turn is None:
+                    with self._cond:
+                        self._skipped += 1
+                    continue
+                shifted = self._shift(item, self.clock.offset_ns)
+                with self._cond:
+                    self._latest = shifted
+                    self._delivered += 1
+                    self._history.append(shifted)
+                    self._times.append(time.monotonic_ns())
+                    self._cond.notify_all()
+                self.clock.done(index)
+            with self._cond:
+                self._finished = True
+                self._state = SensorState.STALE
+                self._cond.notify_all()
+        except Exception as exc:  # the thread must report, not die silently
+            log.error("replay:%s: %s replay failed: %s", self.path, self.kind, exc)
+            with self._cond:
+                self._state = SensorState.FAILED
+                self._last_error = str(exc)
+                self._cond.notify_all()
+            self.clock.detach(self.kind)
+
+
+class ReplayCamera(_ReplaySource[DepthFrame]):
+    """Depth frames of a recording, through PicoFlexxCamera's interface."""
+
+    kind = "depth"
+    noun = "frame"
+
+    def _items(self, reader: RecordingReader) -> Any:
+        return reader.frames()
+
+    def _shift(self, item: DepthFrame, offset_ns: int) -> DepthFrame:
+        return DepthFrame(item.device_time_ns, item.host_time_ns + offset_ns, item.points, item.confidence,
+                          item.sequence)
+
+
+class ReplayImu(_ReplaySource[ImuSample]):
+    """IMU samples of a recording, through XsensImu's interface."""
+
+    kind = "imu"
+    noun = "IMU sample"
+
+    def _items(self, reader: RecordingReader) -> Any:
+        return reader.imu_samples()
+
+    def _shift(self, item: ImuSample, offset_ns: int) -> ImuSample:
+        return ImuSample(item.device_time_ns, item.host_time_ns + offset_ns, item.quaternion, item.acceleration,
+                         item.rate_of_turn, item.packet_counter)
+
+
+def open_replay(
+    path: str | Path, timing: Timing = "realtime", speed: float = 1.0
+) -> tuple[ReplayCamera, ReplayImu]:
+    """A camera and an IMU replaying one recording on a shared clock (not yet connected)."""
+    clock = ReplayClock(path, timing, speed=speed)
+    return ReplayCamera(path, clock=clock), ReplayImu(path, clock=clock)
