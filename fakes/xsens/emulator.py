@@ -176,6 +176,10 @@ class MtiEmulator:
         """The device hangs: no data, no replies, input ignored, for `seconds`."""
         self._call(lambda: setattr(self, "_stall_until_ns", time.monotonic_ns() + int(seconds * 1e9)))
 
+    def reboot(self) -> None:
+        """A power dip: the MT restarts (WakeUp, counters from zero) behind the same open port."""
+        self._call(self._boot)
+
     def unplug(self) -> None:
         """USB cable out: the pty and the port path disappear; the host's reads fail."""
         self._call(self._power_off)
@@ -184,9 +188,11 @@ class MtiEmulator:
         """Cable back in: a new pty behind the same port path, and a fresh power-up (WakeUp)."""
         self._call(self._power_on)
 
-    def intact_counters(self, since_ns: int = 0) -> list[int]:
+    def intact_counters(self, since_ns: int = 0, until_ns: int | None = None) -> list[int]:
+        """Packet counters of the MTData2 messages that went out intact in [since_ns, until_ns]."""
+        until = until_ns if until_ns is not None else time.monotonic_ns()
         with self._lock:
-            return [p.packet_counter for p in self.sent if p.intact and p.write_ns >= since_ns]
+            return [p.packet_counter for p in self.sent if p.intact and since_ns <= p.write_ns <= until]
 
     def _call(self, fn: Callable[[], None], timeout_s: float = 2.0) -> None:
         if self._thread is None:
