@@ -372,11 +372,15 @@ class _ReplaySource(Generic[T]):
                         self._skipped += 1
                     continue
                 shifted = self._shift(item, self.clock.offset_ns)
+                last = nth == self.clock.count(self.kind) - 1
                 with self._cond:
                     self._latest = shifted
                     self._delivered += 1
                     self._history.append(shifted)
                     self._times.append(time.monotonic_ns())
+                    if last:  # before the clock hears of it, so a finished clock means finished sources
+                        self._finished = True
+                        self._state = SensorState.STALE
                     self._cond.notify_all()
                 self.clock.done(index)
             with self._cond:

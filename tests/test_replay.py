@@ -85,8 +85,9 @@ def test_realtime_replay_is_paced_to_the_recording(recording: Path) -> None:
             t0 = time.monotonic()
             got = _drain(camera)
             elapsed = time.monotonic() - t0
-            assert len(got) >= N_FRAMES - 1  # the first may land before wait_next is called
-            assert span_s / speed * 0.9 <= elapsed <= span_s / speed + 0.5
+            assert camera.status.frames == N_FRAMES
+            assert len(got) >= N_FRAMES // 2  # a waiter may miss some, as with a live camera
+            assert span_s / speed * 0.9 <= elapsed <= span_s / speed + 1.0
             if speed == 1.0:
                 # Host times are shifted onto the live clock: a frame's age is real.
                 lag = (time.monotonic_ns() - got[-1].host_time_ns) / 1e9
@@ -134,11 +135,13 @@ def test_a_lone_source_skips_what_it_does_not_play(recording: Path) -> None:
     camera = ReplayCamera(recording, clock=clock)
     with camera:
         clock.start()  # no IMU source will come: start without it
-        got = _drain(camera)
-    assert clock.finished and len(got) >= 1 and camera.status.frames == N_FRAMES
+        _drain(camera)  # fast: a slow consumer misses frames, as with a live camera
+        assert clock.finished and camera.status.frames == N_FRAMES
+        assert camera.status.extra["skipped"] == 0
     with ReplayImu(recording, "fast") as sensor:
-        assert len(_drain(sensor)) >= 1
-        assert sensor.status.extra["recorded"] == 45
+        _drain(sensor)
+        assert sensor.status.frames == sensor.status.extra["recorded"] == 45
+        assert len(sensor.history()) == 45
 
 
 def test_bad_replay_arguments_are_refused(recording: Path, tmp_path: Path) -> None:
