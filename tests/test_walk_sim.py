@@ -121,23 +121,42 @@ STAIRS = [
 ]
 
 
+def stair_levels(slab: np.ndarray, first_riser_x: float, h: float, sign: float) -> set[int]:
+    """Check every slab point lies on 0.30 x 0.15 stairs (6 treads, 7 risers) seen from height h;
+    return the treads (0 = floor before the flight) seen with at least 30 points."""
+    risers = first_riser_x + 0.30 * np.arange(7)
+    tread_index = np.searchsorted(risers, slab[:, 0], side="right")
+    tread_z = -h + sign * 0.15 * tread_index
+    on_tread = np.abs(slab[:, 2] - tread_z) < 1e-3
+    on_riser = np.min(np.abs(slab[:, 0:1] - risers[None, :]), axis=1) < 1e-3
+    assert np.all(on_tread | on_riser), "points off the stairs' surface"
+    seen = tread_index[on_tread]
+    return {int(i) for i in np.unique(seen) if np.sum(seen == i) >= 30}
+
+
 @pytest.mark.parametrize("pitch", [20.0, 40.0, 60.0])
 @pytest.mark.parametrize("heading", [0.0, 90.0, 217.0])
 def test_stair_treads_appear_at_their_heights(pitch, heading):
     h, d = 0.5, 0.6  # camera 0.5 m above the floor, 0.4 m before the first riser
     frame, imu = render_static(STAIRS, h, pitch, heading_deg=heading, distance_m=d)
     g = ground_points(frame, imu)
-    slab = g[np.abs(g[:, 1]) < 0.1]
-    risers = 1.0 - d + 0.30 * np.arange(7)  # 6 treads between 7 risers
-    tread_index = np.searchsorted(risers, slab[:, 0], side="right")  # 0 = floor before the flight
-    tread_z = -h + 0.15 * tread_index
-    on_tread = np.abs(slab[:, 2] - tread_z) < 1e-3
-    on_riser = np.min(np.abs(slab[:, 0:1] - risers[None, :]), axis=1) < 1e-3
-    assert np.all(on_tread | on_riser), "points off the stairs' surface"
-    levels = {int(i) for i in np.unique(tread_index[on_tread]) if np.sum(tread_index[on_tread] == i) >= 30}
-    # The lowest ray reaches the floor before the first riser only when pitched down enough.
+    levels = stair_levels(g[np.abs(g[:, 1]) < 0.1], 1.0 - d, h, 1.0)
+    # The lowest ray reaches the floor before the first riser only when pitched down enough,
+    # and at 40 deg the top ray still ends on the second riser.
     expected = {20.0: {1, 2, 3}, 40.0: {0, 1}, 60.0: {0, 1}}[pitch]
     assert expected <= levels
+
+
+def test_camera_right_above_a_riser_and_down_stairs():
+    frame, imu = render_static(STAIRS, 0.5, 50.0, heading_deg=45.0, distance_m=1.0)
+    g = ground_points(frame, imu)
+    # Above the first riser the camera is 0.5 m above its top, i.e. over tread 1.
+    assert {1, 2} <= stair_levels(g[np.abs(g[:, 1]) < 0.1], 0.0, 0.65, 1.0)
+    down = [TerrainSegment(LEVEL, 1.0), TerrainSegment(Terrain.DOWN_STAIRS, 1.8, tread_m=0.30, riser_m=0.15),
+            TerrainSegment(LEVEL, 3.0)]
+    frame, imu = render_static(down, 0.5, 45.0, heading_deg=300.0, distance_m=1.1, roll_deg=-4.0)
+    g = ground_points(frame, imu)
+    assert {2, 3, 4, 7} <= stair_levels(g[np.abs(g[:, 1]) < 0.1], -0.1, 0.35, -1.0)
 
 
 def test_imu_is_100hz_with_monotonic_clocks(short_walk):

@@ -244,6 +244,7 @@ class FrameTruth:
     next_transition: int | None  # index into the walk's transitions of the next one ahead
     class_fractions: tuple[float, ...] = ()  # share of the window per class, in Terrain order
     window_visible: bool = True  # False: no slab point in view, window starts at the foot
+    window_start_x_m: float = 0.0  # x_min: how far ahead of the camera (ground frame) the window starts
     camera_s_m: float = 0.0
     camera_height_m: float = 0.0  # above the surface directly below the camera
     pitch_deg: float = 0.0  # optical axis below the horizon
@@ -312,7 +313,9 @@ def frame_truth(
     y = -math.sin(yaw) * rel_s + math.cos(yaw) * rel_u
     slab = np.abs(y) < SLAB_HALF_WIDTH_M
     in_view = bool(slab.any())
-    start = float(pts[slab][np.argmin(x[slab]), 0]) if in_view else float(pose.position[0])
+    nearest = int(np.argmin(np.where(slab, x, np.inf))) if in_view else -1
+    start = float(pts[nearest, 0]) if in_view else float(pose.position[0])
+    x_min = float(x[nearest]) if in_view else 0.0
     fractions, seg = profile.coverage(start, start + WINDOW_M)
     label = Terrain(int(np.argmax(fractions)))
     slope = width = height = None
@@ -329,7 +332,7 @@ def frame_truth(
         window_start_s=start, window_end_s=start + WINDOW_M,
         slope_deg=slope, stair_width_m=width, stair_height_m=height,
         next_transition=nxt if nxt < len(transition_times) else None,
-        class_fractions=tuple(float(f) for f in fractions), window_visible=in_view,
+        class_fractions=tuple(float(f) for f in fractions), window_visible=in_view, window_start_x_m=x_min,
         camera_s_m=float(pose.position[0]), camera_height_m=float(pose.position[2]) - z_below,
         pitch_deg=pitch, roll_deg=roll, yaw_deg=math.degrees(yaw),
     )
