@@ -52,6 +52,8 @@ def test_unplug_then_replug(camera, roypy):
     time.sleep(0.3)
     assert cam.status.state is SensorState.RECONNECTING
     assert "reopen attempt" in cam.status.last_error
+    cam.connect()  # while the watchdog is reconnecting: no second session, no second watchdog
+    assert len([t for t in threading.enumerate() if t.name.startswith("royale-watchdog")]) == 1
     hw.replug()
     frame = cam.wait_next(3.0)
     assert time.monotonic() - t0 < 5.0

@@ -85,8 +85,8 @@ class PicoFlexxCamera:
     def connect(self) -> None:
         """Import roypy if needed, open the camera and start the watchdog. Raises what went wrong."""
         with self._dev_lock:
-            if self._session is not None:
-                return
+            if self._session is not None or (self._watchdog is not None and self._watchdog.is_alive()):
+                return  # open, or the watchdog is already reopening it
             self._stop.clear()
             self._wake.clear()
             with self._cond:

@@ -77,12 +77,14 @@ def _split_npoints(arr: np.ndarray, height: int, width: int) -> tuple[np.ndarray
         )
     # 6 channels: x y z noise gray confidence (4.x); 5: x y z gray confidence (5.x). Confidence is last.
     conf = arr[..., arr.shape[2] - 1]
-    if arr.shape[2] == 5 and conf.max(initial=0.0) <= 1.0:
+    lo, hi = conf.min(), conf.max()
+    if arr.shape[2] == 5 and hi <= 1.0:
         # Royale 5's point cloud states confidence in [0, 1]; if npoints() follows it, rescale to 0..255.
-        conf = conf * 255.0
-    confidence = np.clip(np.nan_to_num(conf, nan=0.0), 0.0, 255.0).astype(np.uint8)
+        conf, hi = conf * 255.0, hi * 255.0
+    if not (lo >= 0.0 and hi <= 255.0):  # also catches NaN, which would make the uint8 cast undefined
+        conf = np.clip(np.nan_to_num(conf, nan=0.0), 0.0, 255.0)
     points = np.ascontiguousarray(arr[..., :3], dtype=np.float32)
-    return points, confidence
+    return points, conf.astype(np.uint8)
 
 
 def _per_point(data: Any, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -97,7 +99,7 @@ def _per_point(data: Any, height: int, width: int) -> tuple[np.ndarray, np.ndarr
 
 def _mask_invalid(points: np.ndarray, confidence: np.ndarray) -> None:
     """Confidence 0 is the SDK's invalid mark; a non-finite point is invalid too. Invalid xyz reads 0."""
-    finite = np.isfinite(points).all(axis=2)
-    if not finite.all():
+    if not np.isfinite(points).all():  # rare: the per-pixel test costs more than the whole copy
+        finite = np.isfinite(points[..., 0]) & np.isfinite(points[..., 1]) & np.isfinite(points[..., 2])
         confidence[~finite] = 0
     points[confidence == 0] = 0.0
