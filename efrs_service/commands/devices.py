@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 from pathlib import Path
 
 from serial.tools import list_ports
@@ -51,7 +52,12 @@ def probe(url: str, baudrate: int, timeout_s: float) -> list[str]:
     session = XbusSession(url, baudrate)
     session.open()
     try:
-        was_measuring = session.goto_config(timeout_s=timeout_s)
+        # Listen first: GoToConfig is usually acknowledged before the next MTData2 would have come.
+        deadline = time.monotonic() + 0.15
+        streaming = False
+        while time.monotonic() < deadline and not streaming:
+            streaming = any(f.mid == xm.MTDATA2 for f in session.read_frames())
+        was_measuring = session.goto_config(timeout_s=timeout_s) or streaming
         did, code, fw = session.identify()
         lines = [f"{url}: Xsens {code}", f"  device id  {did:08X}", f"  firmware   {fw}"]
         if was_measuring:
