@@ -57,7 +57,7 @@ from efrs_service.simulation.raycast import (
     raycast,
     render_frame,
 )
-from efrs_service.simulation.terrain import TerrainProfile, TerrainSegment
+from efrs_service.simulation.terrain import TerrainProfile, TerrainSegment, builtin_segments
 
 __all__ = [
     "DEFAULT_MOUNT",
@@ -136,45 +136,6 @@ class WalkScenario:
         return cls(d["name"], segments, d["environment"], float(d["fps"]), tuple(d["walls_m"]))
 
 
-def _level(rng: np.random.Generator, lo: float, hi: float) -> TerrainSegment:
-    return TerrainSegment(Terrain.LEVEL_GROUND, float(rng.uniform(lo, hi)))
-
-
-def _stairs(kind: Terrain, rng: np.random.Generator, sizes: str) -> TerrainSegment:
-    tread_range, riser_range = {
-        "indoor": ((0.27, 0.32), (0.15, 0.18)),
-        "outdoor": ((0.30, 0.40), (0.10, 0.16)),
-        "any": ((0.25, 0.40), (0.10, 0.20)),
-    }[sizes]
-    tread = float(rng.uniform(*tread_range))
-    return TerrainSegment(kind, int(rng.integers(5, 12)) * tread, tread_m=tread, riser_m=float(rng.uniform(*riser_range)))
-
-
-def _ramp(kind: Terrain, rng: np.random.Generator, sizes: str) -> TerrainSegment:
-    steepest = 10.0 if sizes == "indoor" else 16.0
-    sign = 1.0 if kind is Terrain.UP_RAMP else -1.0
-    return TerrainSegment(kind, float(rng.uniform(3.0, 6.0)), slope_deg=sign * float(rng.uniform(4.0, steepest)))
-
-
-def _random_segments(rng: np.random.Generator) -> list[TerrainSegment]:
-    segments = [_level(rng, 3.0, 5.0)]
-    previous: Terrain | None = None
-    for _ in range(int(rng.integers(5, 9))):
-        choices = [k for k in Terrain if k is not Terrain.LEVEL_GROUND and k is not previous]
-        kind = Terrain(int(rng.choice(choices)))
-        # A ramp running straight into stairs of the same direction (or back) happens; anything
-        # else gets a landing in between.
-        same_way = previous is not None and (previous in (Terrain.UP_RAMP, Terrain.UP_STAIRS)) == (
-            kind in (Terrain.UP_RAMP, Terrain.UP_STAIRS)
-        ) and previous.is_stairs != kind.is_stairs
-        if previous is not None and not (same_way and rng.random() < 0.3):
-            segments.append(_level(rng, 2.0, 5.0))
-        segments.append(_stairs(kind, rng, "any") if kind.is_stairs else _ramp(kind, rng, "any"))
-        previous = kind
-    segments.append(_level(rng, 4.0, 6.0))
-    return segments
-
-
 def scenario(
     name: str,
     rng: np.random.Generator | None = None,
@@ -195,18 +156,7 @@ def scenario(
     if env not in ENVIRONMENT_FPS:
         raise ValueError(f"environment must be indoor or outdoor, got {env!r}")
     rng = rng if rng is not None else np.random.default_rng(0)
-    sizes = env
-    up_stairs = _stairs(Terrain.UP_STAIRS, rng, sizes)
-    down_stairs = _stairs(Terrain.DOWN_STAIRS, rng, sizes)
-    up_ramp, down_ramp = _ramp(Terrain.UP_RAMP, rng, sizes), _ramp(Terrain.DOWN_RAMP, rng, sizes)
-    if base == "level":
-        segments = [TerrainSegment(Terrain.LEVEL_GROUND, 80.0)]
-    elif base == "level_stairs_up_level_ramp_down":
-        segments = [_level(rng, 4, 6), up_stairs, _level(rng, 3, 5), down_ramp, _level(rng, 4, 6)]
-    elif base == "ramp_up_level_stairs_down":
-        segments = [_level(rng, 4, 6), up_ramp, _level(rng, 3, 5), down_stairs, _level(rng, 4, 6)]
-    else:
-        segments = _random_segments(rng)
+    segments = builtin_segments(base, rng, env)
     if env == "indoor":
         walls: tuple[float | None, float | None] = (float(rng.uniform(0.6, 1.0)), float(rng.uniform(0.6, 1.0)))
     else:
