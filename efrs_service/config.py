@@ -127,8 +127,39 @@ class LiveSource(_Strict):
     imu_port: str = Field("/dev/ttyUSB0", min_length=1, description="pyserial URL of the Xsens MTi")
     imu_baudrate: int = Field(115200, gt=0)
     imu_rate_hz: int = Field(100, ge=1, le=400)
+    imu_outputs: tuple[
+        Literal[
+            "quaternion", "rotation_matrix", "euler_angles", "acceleration", "free_acceleration", "rate_of_turn",
+            "magnetic_field", "delta_v", "delta_q", "temperature", "utc_time", "status_byte", "status_word",
+        ],
+        ...,
+    ] = Field(
+        ("quaternion", "acceleration", "rate_of_turn"),
+        description="MTData2 outputs at imu_rate_hz (PacketCounter and SampleTimeFine are always added)",
+    )  # fmt: skip
+    imu_precision: Literal["float32", "fp1220", "fp1632", "float64"] = "float32"
+    imu_frame: Literal["ENU", "NED", "NWU"] = Field("ENU", description="device's local frame; samples are ENU")
+    imu_request_timeout_s: float = Field(0.5, gt=0.0, le=10.0, description="per Xbus request")
+    imu_config_timeout_s: float = Field(3.0, gt=0.0, le=30.0, description="GoToConfig retries for this long")
+    imu_stall_timeout_s: float = Field(1.0, gt=0.0, le=30.0, description="no frame this long -> restart the IMU")
+    imu_reconnect_backoff_s: tuple[float, float] = Field((0.1, 2.0), description="first and longest retry delay")
+    imu_history_s: float = Field(2.0, gt=0.0, le=60.0, description="IMU samples kept for interpolation")
     camera_id: str | None = None
     camera_use_case: str | None = None
+
+    @field_validator("imu_outputs")
+    @classmethod
+    def _needs_orientation(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        if not {"quaternion", "rotation_matrix", "euler_angles"} & set(value):
+            raise ValueError("needs one of quaternion, rotation_matrix, euler_angles")
+        return value
+
+    @field_validator("imu_reconnect_backoff_s")
+    @classmethod
+    def _backoff_order(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 < value[0] <= value[1] <= 60.0:
+            raise ValueError("must be (first, longest) with 0 < first <= longest <= 60 s")
+        return value
 
 
 Source = Annotated[SimulatedSource | ReplaySource | LiveSource, Field(discriminator="kind")]
