@@ -222,7 +222,10 @@ def test_lens_parameters_where_the_sdk_offers_them(opened):
             cam = opened(module)
             assert cam.status.extra["lens"] is None
             assert cam.wait_next(2.0).points.shape == (171, 224, 3)
-        assert opened(old).status.extra["copy_path"] in ("unknown", "per-point")
+        slow = opened(old)
+        frame = slow.wait_next(2.0)
+        assert slow.status.extra["copy_path"] == "per-point"  # 3.21 has no npoints()
+        assert frame.device_time_ns == 0  # and no integer timeStamp: no made-up device time
     finally:
         old.fake_bus.shutdown()
         broken.fake_bus.shutdown()

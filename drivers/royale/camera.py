@@ -100,8 +100,10 @@ class PicoFlexxCamera:
                     self._state = SensorState.FAILED
                     self._last_error = str(exc)
                 raise
-        self._watchdog = threading.Thread(target=self._watch, name=f"royale-watchdog-{self._label()}", daemon=True)
-        self._watchdog.start()
+            self._watchdog = threading.Thread(
+                target=self._watch, name=f"royale-watchdog-{self._label()}", daemon=True
+            )
+            self._watchdog.start()
 
     def close(self) -> None:
         """Stop streaming and the watchdog; safe to call any number of times."""
