@@ -5,11 +5,14 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import struct
 import time
 import tty
 
 import pytest
 import serial
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.types import SensorState
 from drivers.xsens import (
@@ -20,6 +23,7 @@ from drivers.xsens import (
     XsensTimeoutError,
 )
 from drivers.xsens import messages as m
+from drivers.xsens.framing import XbusFrame
 from fakes.xsens import MtiEmulator, RecordedMotion
 
 
@@ -247,3 +251,30 @@ def test_bad_arguments_are_rejected_before_any_io():
         XsensImu("/dev/null", outputs=("acceleration",))
     with pytest.raises(ValueError, match="precision"):
         XsensImu("/dev/null", precision="float16")
+
+
+_ITEM_SIZES = {0x1020: 2, 0x1060: 4, 0x2010: 16, 0x2012: 24, 0x2021: 36, 0x2033: 24, 0x4020: 12, 0x8020: 12,
+               0x7010: 5, 0xE020: 4}  # fmt: skip
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(sorted(_ITEM_SIZES)), st.randoms()), max_size=8), st.binary(max_size=40))
+def test_any_mtdata2_content_is_handled_without_escaping(items, tail):
+    imu = XsensImu("loop://")  # never connected: only the frame handler runs
+    data = b"".join(
+        struct.pack(">HB", xdi, _ITEM_SIZES[xdi]) + rnd.randbytes(_ITEM_SIZES[xdi]) for xdi, rnd in items
+    )
+    for payload in (data, data + tail):
+        imu._handle(XbusFrame(m.MTDATA2, payload), time.monotonic_ns())
+    imu._handle(XbusFrame(m.ERROR, b""), 0)
+    imu._handle(XbusFrame(m.ERROR, tail), 0)
+    for sample in imu.history():
+        assert math.isclose(sum(c * c for c in sample.quaternion), 1.0, rel_tol=1e-6)
+        assert all(math.isfinite(v) for v in (sample.acceleration or ()) + (sample.rate_of_turn or ()))
+    status = imu.status
+    assert status.frames == len(imu.history()) and status.extra["internal_errors"] == 0
+
+
+def test_loop_url_opens_and_an_echo_is_not_an_ack():
+    with pytest.raises(XsensTimeoutError, match=r"loop://: no GoToConfigAck .*received: GoToConfig x"):
+        XsensImu("loop://", config_timeout_s=0.3).connect()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -326,6 +327,10 @@ class XsensImu:
             with self._cond:
                 self._counts["incomplete_packets"] += 1
             return None
+        for name in ("acceleration", "rate_of_turn"):
+            values = getattr(packet, name)
+            if values is not None and not all(math.isfinite(v) for v in values):
+                raise ValueError(f"non-finite {name} {values}")
         pc = packet.packet_counter
         if pc is not None:
             if self._last_counter is not None:
