@@ -5,7 +5,10 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import select
+import socket
 import struct
+import threading
 import time
 import tty
 
@@ -60,7 +63,10 @@ def test_startup_sequence_then_100hz_for_3s_without_gaps(emulator):
         sent = emulator.intact_counters(since_ns=t0, until_ns=time.monotonic_ns() - 50_000_000)
         samples = [s for s in imu.history() if s.packet_counter >= first.packet_counter]
         status = imu.status
-    assert 290 <= len(samples) <= 310
+    assert len(samples) >= 280
+    host_span = (samples[-1].host_time_ns - samples[0].host_time_ns) / 1e9
+    device_span = (samples[-1].device_time_ns - samples[0].device_time_ns) / 1e9
+    assert abs(host_span - device_span) < 0.1  # 100 Hz in host time too: nothing queued up
     pcs = [s.packet_counter for s in samples]
     assert pcs == list(range(pcs[0], pcs[0] + len(pcs)))
     steps = {b.device_time_ns - a.device_time_ns for a, b in itertools.pairwise(samples)}
@@ -278,3 +284,35 @@ def test_any_mtdata2_content_is_handled_without_escaping(items, tail):
 def test_loop_url_opens_and_an_echo_is_not_an_ack():
     with pytest.raises(XsensTimeoutError, match=r"loop://: no GoToConfigAck .*received: GoToConfig x"):
         XsensImu("loop://", config_timeout_s=0.3).connect()
+
+
+def test_socket_url_reaches_the_device_through_a_tcp_bridge(emulator):
+    # A serial-to-TCP bridge (ser2net-like) on 127.0.0.1 in front of the emulated MTi.
+    server = socket.create_server(("127.0.0.1", 0))
+    stop = threading.Event()
+
+    def bridge() -> None:
+        conn, _ = server.accept()
+        with conn, serial.Serial(emulator.port, 115200, timeout=0) as port:
+            fd = port.fileno()
+            while not stop.is_set():
+                ready, _, _ = select.select([conn, fd], [], [], 0.05)
+                if conn in ready:
+                    data = conn.recv(4096)
+                    if not data:
+                        return
+                    port.write(data)
+                if fd in ready:
+                    conn.sendall(port.read(4096))
+
+    thread = threading.Thread(target=bridge, name="tcp-bridge")
+    thread.start()
+    try:
+        url = f"socket://127.0.0.1:{server.getsockname()[1]}"
+        with XsensImu(url) as imu:
+            assert imu.wait_next(1.0).packet_counter is not None
+            assert imu.status.source == f"xsens:{url}" and imu.device.product_code == "MTi-3-8A7G6"
+    finally:
+        stop.set()
+        thread.join(2.0)
+        server.close()

@@ -116,7 +116,9 @@ class XsensImu:
         self._counts = dict.fromkeys(
             ("gaps", "lost_packets", "decode_errors", "incomplete_packets", "device_errors", "internal_errors"), 0
         )
-        self._base_errors = dict.fromkeys(("checksum_errors", "garbage_bytes", "length_errors", "malformed"), 0)
+        self._base_errors = dict.fromkeys(
+            ("checksum_errors", "garbage_bytes", "length_errors", "header_errors", "malformed"), 0
+        )
         self._device: DeviceInfo | None = None
         self._reset_stream_state()
 
@@ -201,7 +203,8 @@ class XsensImu:
                 extra.update(
                     checksum_errors=self._base_errors["checksum_errors"] + c.checksum_errors,
                     garbage_bytes=self._base_errors["garbage_bytes"] + c.garbage_bytes,
-                    length_errors=self._base_errors["length_errors"] + c.length_errors + c.header_errors,
+                    length_errors=self._base_errors["length_errors"] + c.length_errors,
+                    header_errors=self._base_errors["header_errors"] + c.header_errors,
                     malformed=self._base_errors["malformed"] + c.malformed,
                 )
             else:
@@ -238,7 +241,8 @@ class XsensImu:
             with self._cond:
                 self._base_errors["checksum_errors"] += c.checksum_errors
                 self._base_errors["garbage_bytes"] += c.garbage_bytes
-                self._base_errors["length_errors"] += c.length_errors + c.header_errors
+                self._base_errors["length_errors"] += c.length_errors
+                self._base_errors["header_errors"] += c.header_errors
                 self._base_errors["malformed"] += c.malformed
             session.close()
         self._set_state(state, reason)
