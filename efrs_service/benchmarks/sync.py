@@ -131,6 +131,55 @@ def sync_errors_deg(
     return np.asarray(errors), unpaired
 
 
+def walk_sync_errors_deg(
+    method: str, scenario_name: str = "level_stairs_up_level_ramp_down", seed: int = 0,
+    duration_s: float = 20.0, noise: bool = False, calibrated: bool = False,
+) -> tuple[np.ndarray, int, float]:
+    """The same measure on the walk simulator's gait and clocks, without rendering frames:
+    (errors in degrees, frames paired with nothing, peak body rate deg/s). Truth is the IMU
+    orientation at each frame's exposure without the IMU's attitude error; `noise` adds that
+    error to what the IMU reports. `calibrated` tells the synchroniser the simulator's fastest
+    receipts (camera 5 ms, IMU 1 ms)."""
+    from efrs_service.simulation.gait import matrix_to_quaternion, rot_z
+    from efrs_service.simulation.walk import WalkPlan, scenario
+
+    plan = WalkPlan(scenario(scenario_name, np.random.default_rng(seed)), seed, duration_s=duration_s, noise=noise)
+    truth_r = rot_z(np.radians(plan.heading_deg)) @ plan.trajectory.rotation_at(plan.frame_times) @ plan.mount.T
+    truth = matrix_to_quaternion(truth_r)
+    events: list[tuple[int, int, int]] = [(int(h), 0, j) for j, h in enumerate(plan.imu_host_ns)]
+    events += [(int(h), 1, k) for k, h in enumerate(plan.frame_host_ns)]
+    events.sort()
+    config = SyncConfig(
+        method=method,  # type: ignore[arg-type]
+        camera_latency_ms=5.0 if calibrated else 0.0,
+        imu_latency_ms=1.0 if calibrated else 0.0,
+    )
+    sync = Synchroniser(config)
+    errors: list[float] = []
+    unpaired = 0
+    for _host, kind, index in events:
+        if kind == 0:
+            sync.add_imu(plan.imu_sample(index))
+            continue
+        t_ns = round(plan.frame_times[index] * 1e9)
+        frame = DepthFrame(plan.camera_epoch_ns + t_ns, int(plan.frame_host_ns[index]), _EMPTY_POINTS, _EMPTY_CONF,
+                           index)
+        paired = sync.pair(frame)
+        if plan.frame_times[index] < 1.0:
+            continue  # clock estimates warming up
+        if paired is None:
+            unpaired += 1
+            continue
+        errors.append(math.degrees(quat.angle_between(paired.quaternion, tuple(truth[index]))))
+    gyro = np.degrees(np.linalg.norm(np.asarray(plan.imu_gyro), axis=1))
+    return np.asarray(errors), unpaired, float(gyro.max())
+
+
+def _result(name: str, errors: np.ndarray, extra: dict[str, float | str]) -> BenchResult:
+    return BenchResult(name, "deg", float(np.median(errors)), float(np.percentile(errors, 99)), len(errors),
+                       None, None, {"max_deg": round(float(errors.max()), 3), **extra})
+
+
 def run(quick: bool) -> list[BenchResult]:
     duration = 10.0 if quick else 60.0
     model = SwingModel()
@@ -145,9 +194,24 @@ def run(quick: bool) -> list[BenchResult]:
         ):
             errors, unpaired = sync_errors_deg(method, duration_s=duration, model=model, camera_link=link,
                                                calibrated=calibrated)
-            results.append(BenchResult(
-                f"sync.error_{label}.cam{cam_latency:g}ms", "deg", float(np.median(errors)),
-                float(np.percentile(errors, 99)), len(errors), None, None,
-                {"max_deg": round(float(errors.max()), 3), "unpaired": unpaired, "peak_rate_deg_s": peak},
-            ))
+            results.append(_result(f"sync.swing.{label}.cam{cam_latency:g}ms", errors,
+                                   {"unpaired": unpaired, "peak_rate_deg_s": peak}))
+    # Each seed draws a new phase of the IMU samples against the frames, which decides how
+    # close the newest sample happens to be: pool several.
+    seeds = range(2) if quick else range(8)
+    walk_s = 15.0 if quick else 30.0
+    for method, calibrated, noise, label in (
+        ("latest", False, False, "latest_paper"),
+        ("slerp", False, False, "slerp_uncalibrated"),
+        ("slerp", True, False, "slerp_calibrated"),
+        ("latest", False, True, "latest_paper.with_imu_error"),
+        ("slerp", False, True, "slerp_uncalibrated.with_imu_error"),
+    ):
+        runs = [walk_sync_errors_deg(method, seed=seed, duration_s=walk_s, noise=noise, calibrated=calibrated)
+                for seed in seeds]
+        errors = np.concatenate([r[0] for r in runs])
+        unpaired = sum(r[1] for r in runs)
+        walk_peak = max(r[2] for r in runs)
+        results.append(_result(f"sync.walk.{label}", errors,
+                               {"unpaired": unpaired, "peak_rate_deg_s": round(walk_peak, 1)}))
     return results
