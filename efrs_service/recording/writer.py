@@ -89,12 +89,12 @@ class RecordingWriter:
             self._register()
             self._mcap.add_metadata(
                 schemas.META_RECORDING,
-                {
-                    "format_version": str(codec.FORMAT_VERSION),
-                    "monotonic_to_unix_ns": str(self._unix_offset_ns),
+                _json_values({
+                    "format_version": codec.FORMAT_VERSION,
+                    "monotonic_to_unix_ns": self._unix_offset_ns,
                     "source": self._source,
                     "writer": f"efrs-service {__version__}",
-                },
+                }),
             )
             self._mcap.add_metadata(schemas.META_SENSORS, _json_values(self._sensors))
             self._mcap.add_metadata(schemas.META_CONFIG, _json_values(self._config))
@@ -115,9 +115,7 @@ class RecordingWriter:
                 self._closed = True
                 return
             try:
-                self._mcap.add_metadata(
-                    schemas.META_SUMMARY, {k: str(v) for k, v in sorted(self._counts.items())}
-                )
+                self._mcap.add_metadata(schemas.META_SUMMARY, _json_values(dict(sorted(self._counts.items()))))
                 self._mcap.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())

@@ -1,0 +1,238 @@
+"""`efrs record --out FILE`: depth frames and IMU samples into an MCAP recording until stopped.
+
+Sources: `live` (the pico flexx and the Xsens MTi named in the config's live source),
+`simulated` (the walk simulator, paced in real time unless --fast) or `replay` (a recording
+played back through the replay fakes). Stops on Ctrl-C, SIGTERM or --duration, and always
+closes the file properly. A status line (frames, rate, size) goes to stderr at most twice a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from drivers.types import DepthFrame, ImuSample
+from efrs_service.config import Config, LiveSource, ReplaySource, load_config
+
+log = logging.getLogger(__name__)
+
+_STATUS_PERIOD_S = 0.5
+_PLAIN_STATUS_PERIOD_S = 5.0  # when stderr is not a terminal: whole lines, less often
+_FRAME_TIMEOUT_S = 1.0
+
+
+class _Camera(Protocol):
+    def wait_next(self, timeout_s: float) -> DepthFrame: ...
+    def close(self) -> None: ...
+
+
+class _Imu(Protocol):
+    def history(self) -> list[ImuSample]: ...
+    def close(self) -> None: ...
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("record", help="record depth frames and IMU samples to an MCAP file")
+    p.add_argument("--out", type=Path, required=True, help="recording to write (.mcap)")
+    p.add_argument("--source", choices=("live", "simulated", "replay"), default=None,
+                   help="default: live if the config's source is live, else simulated")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--scenario", default="level_stairs_up_level_ramp_down", help="simulated walk scenario")
+    p.add_argument("--seed", type=int, default=None, help="simulated walk seed (default: the config's)")
+    p.add_argument("--fast", action="store_true", help="simulated: do not pace to real time")
+    p.add_argument("--replay", type=Path, default=None, help="replay source: the recording to play")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.set_defaults(func=run)
+
+
+class StatusLine:
+    """frames, rate and file size on stderr, rewritten in place on a terminal."""
+
+    def __init__(self, path: Path, stream: Any = None) -> None:
+        self._path = path
+        self._stream = stream if stream is not None else sys.stderr
+        self._tty = bool(getattr(self._stream, "isatty", lambda: False)())
+        self._period = _STATUS_PERIOD_S if self._tty else _PLAIN_STATUS_PERIOD_S
+        self._t0 = time.monotonic()
+        self._last = -1e9
+        self._rate_mark = (self._t0, 0)
+        self.rate = 0.0
+
+    def update(self, frames: int, imu: int, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last < self._period:
+            return
+        mark_t, mark_frames = self._rate_mark
+        if now > mark_t:
+            self.rate = (frames - mark_frames) / (now - mark_t)
+        self._rate_mark = (now, frames)
+        self._last = now
+        size = self._path.stat().st_size / 1e6 if self._path.exists() else 0.0
+        text = (f"recording {self._path.name}: {frames} frames, {imu} IMU samples, "
+                f"{self.rate:5.1f} fps, {size:7.2f} MB, {now - self._t0:6.1f} s")
+        if self._tty:
+            self._stream.write("\r" + text + "\x1b[K")
+        else:
+            self._stream.write(text + "\n")
+        self._stream.flush()
+
+    def finish(self) -> None:
+        if self._tty:
+            self._stream.write("\n")
+            self._stream.flush()
+
+
+def record_sensors(
+    writer: Any, camera: _Camera, imu: _Imu, stop: threading.Event, duration_s: float | None,
+    on_progress: Callable[[int, int], None] = lambda frames, imu: None,
+) -> tuple[int, int]:
+    """Write every frame the camera delivers and every IMU sample (taken from the IMU's
+    history, so none is lost between frames) until `stop` or `duration_s`."""
+    frames = samples = 0
+    last_imu: int | None = None
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+
+    def drain_imu() -> None:
+        nonlocal last_imu, samples
+        for s in imu.history():
+            if last_imu is None or s.device_time_ns > last_imu:
+                writer.write_imu(s)
+                last_imu = s.device_time_ns
+                samples += 1
+
+    while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+        try:
+            frame = camera.wait_next(_FRAME_TIMEOUT_S if deadline is None
+                                     else max(0.01, min(_FRAME_TIMEOUT_S, deadline - time.monotonic())))
+        except TimeoutError:
+            drain_imu()
+            on_progress(frames, samples)
+            continue
+        except EOFError:  # a replay played to its end
+            break
+        drain_imu()
+        writer.write_depth(frame)
+        frames += 1
+        on_progress(frames, samples)
+    drain_imu()
+    return frames, samples
+
+
+def _record_simulated(writer: Any, config: Config, args: argparse.Namespace, stop: threading.Event,
+                      status: StatusLine) -> tuple[int, int]:
+    from efrs_service.simulation.walk import WalkPlan, scenario
+
+    source = config.source
+    seed = args.seed if args.seed is not None else getattr(source, "seed", 0)
+    environment = getattr(source, "environment", "indoor")
+    plan = WalkPlan(scenario(args.scenario, np.random.default_rng(seed), environment=environment), seed,
+                    duration_s=args.duration)
+    frames = samples = 0
+    t0_wall = time.monotonic_ns()
+    t0_host: int | None = None
+    for step in plan.steps():
+        if stop.is_set():
+            break
+        if t0_host is None:
+            t0_host = step.frame.host_time_ns
+        if not args.fast:
+            due = t0_wall + (step.frame.host_time_ns - t0_host)
+            if stop.wait(max(0.0, (due - time.monotonic_ns()) / 1e9)):
+                break
+        for s in step.imu:
+            writer.write_imu(s)
+        samples += len(step.imu)
+        writer.write_depth(step.frame)
+        writer.write_truth(step.truth.to_dict(), step.frame.host_time_ns)
+        frames += 1
+        status.update(frames, samples)
+    return frames, samples
+
+
+def _open_live(source: LiveSource) -> tuple[Any, Any, dict[str, Any]]:
+    from efrs_service.cli import UsageError
+
+    try:
+        from drivers.royale import PicoFlexxCamera
+        from drivers.xsens import XsensImu
+    except ImportError as exc:
+        raise UsageError(f"live recording needs the sensor drivers, which cannot be imported: {exc}") from None
+    camera = PicoFlexxCamera(camera_id=source.camera_id, use_case=source.camera_use_case)
+    imu = XsensImu(source.imu_port, baudrate=source.imu_baudrate, rate_hz=source.imu_rate_hz)
+    return camera, imu, {"camera": {"driver": "royale", "id": source.camera_id, "use_case": source.camera_use_case},
+                         "imu": {"driver": "xsens", "port": source.imu_port, "rate_hz": source.imu_rate_hz}}
+
+
+def _install_sigterm(stop: threading.Event) -> Callable[[], None]:
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
+    return lambda: signal.signal(signal.SIGTERM, previous)
+
+
+def run(args: argparse.Namespace) -> int:
+    from efrs_service.cli import UsageError
+    from efrs_service.recording import RecordingWriter
+    from efrs_service.recording.schemas import TOPIC_DEPTH, TOPIC_IMU
+
+    config = load_config(args.config)
+    kind = args.source or ("live" if isinstance(config.source, LiveSource) else "simulated")
+    if args.duration is not None and not args.duration > 0:
+        raise UsageError(f"--duration must be > 0 s, got {args.duration}")
+    if args.out.exists() and not args.force:
+        raise UsageError(f"{args.out} exists; pass --force to overwrite it")
+    if not args.out.parent.is_dir():
+        raise UsageError(f"{args.out.parent} is not a directory")
+    camera = imu = None
+    sensors: dict[str, Any] = {}
+    if kind == "live":
+        live = config.source if isinstance(config.source, LiveSource) else LiveSource()
+        camera, imu, sensors = _open_live(live)
+    elif kind == "replay":
+        from fakes.replay import open_replay
+
+        path = args.replay or (config.source.path if isinstance(config.source, ReplaySource) else None)
+        if path is None:
+            raise UsageError("--source replay needs --replay FILE (or a replay source in the config)")
+        camera, imu = open_replay(path, timing="realtime")
+        sensors = {"camera": {"driver": "replay", "file": str(path)}, "imu": {"driver": "replay", "file": str(path)}}
+    stop = threading.Event()
+    restore = _install_sigterm(stop)
+    status = StatusLine(args.out)
+    try:
+        if camera is not None and imu is not None:
+            try:
+                camera.connect()
+                imu.connect()
+            except Exception as exc:
+                print(f"efrs record: cannot start the {kind} sensors: {exc}", file=sys.stderr)
+                return 1
+        with RecordingWriter(args.out, source=kind, sensors=sensors,
+                             config=config.model_dump(mode="json")) as writer:
+            try:
+                if camera is not None and imu is not None:
+                    record_sensors(writer, camera, imu, stop, args.duration, status.update)
+                else:
+                    _record_simulated(writer, config, args, stop, status)
+            except KeyboardInterrupt:
+                log.debug("stopped by Ctrl-C")  # a normal way to end a recording
+            frames, samples = writer.counts.get(TOPIC_DEPTH, 0), writer.counts.get(TOPIC_IMU, 0)
+    finally:
+        for device in (camera, imu):
+            if device is not None:
+                device.close()
+        restore()
+    status.update(frames, samples, force=True)
+    status.finish()
+    print(f"recorded {frames} frames and {samples} IMU samples to {args.out}", file=sys.stderr)
+    return 0
