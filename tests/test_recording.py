@@ -280,3 +280,18 @@ def test_bad_frames_are_refused_by_name(tmp_path: Path, frames: list[DepthFrame]
     w.close()  # idempotent
     with pytest.raises(RuntimeError, match="not open"):
         w.write_imu(_imu(0))
+
+
+def test_sensor_stream_is_in_receipt_order_imu_first_on_ties(tmp_path: Path, frames: list[DepthFrame]) -> None:
+    path = tmp_path / "ties.mcap"
+    f = frames[0]
+    tie = ImuSample(7, f.host_time_ns, (1.0, 0.0, 0.0, 0.0))
+    later = ImuSample(8, f.host_time_ns + 1, (1.0, 0.0, 0.0, 0.0))
+    with RecordingWriter(path, unix_offset_ns=OFFSET) as w:
+        w.write_depth(f)  # written before the IMU sample received at the same instant
+        w.write_imu(tie)
+        w.write_imu(later)
+    with RecordingReader(path) as r:
+        items = list(r.sensor_stream())
+    assert [type(i).__name__ for i in items] == ["ImuSample", "DepthFrame", "ImuSample"]
+    assert items[0] == tie and items[2] == later

@@ -194,3 +194,17 @@ def test_measured_sync_error_slerp_beats_the_papers_pairing() -> None:
     assert np.median(slerp) < 0.2 and np.percentile(slerp, 99) < 0.5
     assert np.median(latest) > 5 * np.median(slerp)
     assert np.percentile(latest, 99) > 3.0
+
+
+def test_sync_error_on_simulated_walks() -> None:
+    from efrs_service.benchmarks.sync import walk_sync_errors_deg
+
+    latest = np.concatenate([walk_sync_errors_deg("latest", seed=s, duration_s=6.0)[0] for s in (0, 1)])
+    slerp, unpaired, peak = walk_sync_errors_deg("slerp", seed=1, duration_s=6.0, calibrated=True)
+    assert peak > 150.0 and unpaired == 0
+    # The simulator's clocks have unknown offsets and jittery latencies; with its fixed
+    # latencies calibrated, interpolation is exact to a fraction of a tenth of a degree.
+    assert np.median(slerp) < 0.05 and np.percentile(slerp, 99) < 0.2
+    assert np.percentile(latest, 99) > 5 * np.percentile(slerp, 99)
+    uncalibrated, _, _ = walk_sync_errors_deg("slerp", seed=1, duration_s=6.0)
+    assert np.percentile(uncalibrated, 99) < np.percentile(latest, 99)

@@ -44,23 +44,27 @@ def synthetic_frame(
                       confidence=conf, sequence=index)
 
 
-def _frames(count: int) -> tuple[str, list[DepthFrame]]:
+def _scenes(count: int) -> list[tuple[str, list[DepthFrame]]]:
+    """The first `count` frames of an indoor and an outdoor simulated walk (falls back to
+    `synthetic_frame` without the simulator)."""
     try:
-        from efrs_service.simulation.walk import scenario, simulate_walk  # type: ignore[import-not-found]
+        from efrs_service.simulation.walk import WalkPlan, scenario
+    except ImportError:
+        rng = np.random.default_rng(0)
+        return [("synthetic", [synthetic_frame(i, rng) for i in range(count)])]
+    scenes = []
+    for env in ("indoor", "outdoor"):
+        plan = WalkPlan(scenario(f"level_stairs_up_level_ramp_down_{env}", np.random.default_rng(0)), 0)
+        frames = []
+        for step in plan.steps():
+            frames.append(step.frame)
+            if len(frames) >= count:
+                break
+        scenes.append((f"walk_{env}", frames))
+    return scenes
 
-        walk = simulate_walk(scenario("level_stairs_up_level_ramp_down", np.random.default_rng(0)), seed=0,
-                             duration_s=count / 25.0 + 1.0)
-        if len(walk.frames) >= count:
-            return "simulated walk", list(walk.frames[:count])
-    except ImportError:  # the walk simulator is not there yet
-        pass
-    rng = np.random.default_rng(0)
-    return "synthetic ground, 1% noise", [synthetic_frame(i, rng) for i in range(count)]
 
-
-def run(quick: bool) -> list[BenchResult]:
-    count = 60 if quick else 450
-    scene, frames = _frames(count)
+def _measure(scene: str, frames: list[DepthFrame]) -> list[BenchResult]:
     cpu_ms = np.empty(len(frames))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
@@ -75,9 +79,21 @@ def run(quick: bool) -> list[BenchResult]:
                                                (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 9.81), (0.0, 0.0, 0.0), i))
                 cpu_ms[i] = (time.process_time_ns() - t0) / 1e6
         kb_per_frame = path.stat().st_size / len(frames) / 1e3
-    cpu = BenchResult("recording.cpu_per_frame", "ms", float(np.median(cpu_ms)),
-                      float(np.percentile(cpu_ms, 99)), len(frames), "mean <= 5 ms CPU per frame",
-                      float(np.mean(cpu_ms)) <= 5.0, {"mean_ms": round(float(np.mean(cpu_ms)), 3), "scene": scene})
-    size = BenchResult("recording.file_per_frame", "kB", kb_per_frame, kb_per_frame, len(frames),
-                       "<= 60 kB per frame", kb_per_frame <= 60.0, {"scene": scene})
-    return [cpu, size]
+    mean = float(np.mean(cpu_ms))
+    return [
+        BenchResult(f"recording.cpu_per_frame.{scene}", "ms", float(np.median(cpu_ms)),
+                    float(np.percentile(cpu_ms, 99)), len(frames), "mean <= 5 ms CPU per frame",
+                    mean <= 5.0, {"mean_ms": round(mean, 3)}),
+        BenchResult(f"recording.file_per_frame.{scene}", "kB", kb_per_frame, kb_per_frame, len(frames),
+                    "<= 60 kB per frame", kb_per_frame <= 60.0),
+    ]
+
+
+def run(quick: bool) -> list[BenchResult]:
+    count = 40 if quick else 300
+    results: list[BenchResult] = []
+    for scene, frames in _scenes(count):
+        results.extend(_measure(scene, frames))
+    rng = np.random.default_rng(0)
+    results.extend(_measure("synthetic_1pct_noise", [synthetic_frame(i, rng) for i in range(count)]))
+    return results
