@@ -23,7 +23,7 @@ META_WALK = "efrs.walk"
 META_SUMMARY = "efrs.summary"
 
 DEPTH_LAYOUT = """efrs.DepthFrame (zrp1), little-endian:
-header 48 bytes: char[4] 'EFD1'; u16 version=1; u16 flags=0; u16 width; u16 height;
+header 44 bytes (<4sHHHHqqqII): char[4] 'EFD1'; u16 version=1; u16 flags=0; u16 width; u16 height;
  i64 device_time_ns; i64 host_time_ns (monotonic at receipt); i64 sequence; u32 rays_id; u32 body_length
 body: zstd frame -> 7*W*H bytes: low bytes then high bytes of three u16 planes P0,P1,P2 (each H rows x W),
  then confidence u8 (H x W).
