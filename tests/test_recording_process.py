@@ -83,7 +83,9 @@ def test_bundled_recording_processes_like_its_frames_fed_directly(walk) -> None:
         frames, imu = list(r.frames()), list(r.imu_samples())
         truths, transitions = r.truths(), r.transitions()
         assert r.metadata()["efrs.walk"]["description"] == walk.description
-    assert len(truths) == len(frames) and len(imu) > 3 * len(frames) * 0.9 * 15 / 25
+    assert len(truths) == len(frames)
+    duration_s = (frames[-1].host_time_ns - frames[0].host_time_ns) / 1e9
+    assert len(imu) >= 0.95 * 100.0 * duration_s  # 100 Hz, none lost
     labels = {t["label"] for t in truths}
     assert len(labels) >= 3
     assert [t["to_class"] for t in transitions][-1] == "level_ground" and len(transitions) == 4
