@@ -86,7 +86,10 @@ def test_round_trip_is_bit_exact_after_quantisation(tmp_path: Path, frames: list
         assert np.abs(g.points - f.points).max() <= 0.0005 + 1e-6
     assert imu == [_imu(i) for i in range(len(frames) * 4)]
     assert [t["slope_deg"] for t in truths] == [0.5 * i for i in range(len(frames))]
-    assert truths[0]["host_time_ns"] == frames[0].host_time_ns
+    assert set(truths[0]) == {"terrain", "slope_deg"}
+    with RecordingReader(path) as r:
+        first = next(r.messages(["truth"]))
+    assert first.host_time_ns == frames[0].host_time_ns and first.value == truths[0]
     assert [e["sequence"] for e in estimates] == [f.sequence for f in frames]
     assert estimates[0]["probabilities"] == [0.1, 0.9]
 

@@ -15,7 +15,7 @@ from efrs_service.inputs import merge_by_host_time, open_input
 from efrs_service.offline import run_stream
 from efrs_service.pipeline import Pipeline
 from efrs_service.recording import RecordingReader, RecordingWriter, quantise
-from efrs_service.simulation.walk import WalkPlan, scenario
+from efrs_service.simulation.walk import FrameTruth, Transition, WalkPlan, scenario
 from efrs_service.sync import Synchroniser
 from fakes.make_recordings import MAX_TOTAL_BYTES, RECORDINGS_DIR, WALKS
 
@@ -86,7 +86,8 @@ def test_bundled_recording_processes_like_its_frames_fed_directly(walk) -> None:
     assert len(truths) == len(frames)
     duration_s = (frames[-1].host_time_ns - frames[0].host_time_ns) / 1e9
     assert len(imu) >= 0.95 * 100.0 * duration_s  # 100 Hz, none lost
-    labels = {t["label"] for t in truths}
+    labels = {FrameTruth.from_dict(t).label for t in truths}
+    assert Transition.from_dict(transitions[0]).to_class.label in ("up_stairs", "up_ramp")
     assert len(labels) >= 3
     assert [t["to_class"] for t in transitions][-1] == "level_ground" and len(transitions) == 4
     config = PipelineConfig()

@@ -37,7 +37,8 @@ class RecordingError(Exception):
 @dataclass(frozen=True, slots=True)
 class RecordedMessage:
     """One message: `kind` is depth | imu | estimate | truth; `value` a DepthFrame, an
-    ImuSample, or a dict (Estimate.to_dict() / simulator truth)."""
+    ImuSample, or a dict (Estimate.to_dict() / simulator truth). A truth belongs to the frame
+    received at `host_time_ns`."""
 
     kind: str
     topic: str
@@ -208,9 +209,12 @@ class RecordingReader:
                 return codec.decode_depth(data, self._rays[rays_id])
             if topic == schemas.TOPIC_IMU:
                 return codec.decode_imu(data)
-            return json.loads(data)
-        except (codec.CodecError, ValueError) as exc:
-            raise RecordingError(f"{self.path}: bad {topic} message: {exc}") from None
+            value = json.loads(data)
+            if topic == schemas.TOPIC_TRUTH:
+                return value["truth"]
+            return value
+        except (codec.CodecError, ValueError, KeyError, TypeError) as exc:
+            raise RecordingError(f"{self.path}: bad {topic} message: {exc!r}") from None
 
     def messages(
         self,
@@ -262,7 +266,8 @@ class RecordingReader:
         return [m.value for m in self.messages(["estimate"])]
 
     def truths(self) -> list[dict[str, Any]]:
-        """The simulator's truth per frame (with its frame's `host_time_ns`), in frame order."""
+        """The simulator's truth per frame as written (FrameTruth.to_dict()), in frame order;
+        `messages(["truth"])` gives each with its frame's host_time_ns."""
         return [m.value for m in self.messages(["truth"])]
 
     def metadata(self) -> dict[str, dict[str, Any]]:

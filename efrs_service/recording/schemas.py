@@ -70,8 +70,9 @@ TRUTH_SCHEMA = {
     "title": "efrs.Truth",
     "type": "object",
     "description": "simulator ground truth for the frame received at host_time_ns",
-    "properties": {"host_time_ns": {"type": "integer"}},
-    "required": ["host_time_ns"],
+    "properties": {"host_time_ns": {"type": "integer", "description": "receipt time of the frame"},
+                   "truth": {"type": "object", "description": "the simulator's FrameTruth.to_dict()"}},
+    "required": ["host_time_ns", "truth"],
 }
 
 

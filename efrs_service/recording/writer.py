@@ -170,7 +170,7 @@ class RecordingWriter:
 
     def write_truth(self, truth: dict[str, Any], host_time_ns: int) -> None:
         """Simulator ground truth for the frame received at `host_time_ns`."""
-        payload = codec.dumps({"host_time_ns": int(host_time_ns), **truth})
+        payload = codec.dumps({"host_time_ns": int(host_time_ns), "truth": truth})
         with self._lock:
             self._add(self._require_open(), schemas.TOPIC_TRUTH, host_time_ns, payload, 0)
 
