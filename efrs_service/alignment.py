@@ -63,3 +63,22 @@ def valid_points(points: np.ndarray, confidence: np.ndarray, max_range_m: float)
 def to_ground(points_cam: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """(N, 3) camera points -> (N, 3) ground-frame points, float32."""
     return (points_cam @ rotation.T.astype(np.float32)).astype(np.float32, copy=False)
+
+
+def ground_slab(
+    frame_points: np.ndarray, confidence: np.ndarray, rotation: np.ndarray, half_width_m: float, max_range_m: float
+) -> tuple[np.ndarray, int]:
+    """Stages 1 and 2 fused: (M, 2) ground (x, z) of the slab, and how many pixels measured anything.
+
+    The slab test needs only the ground y of each point, so the full rotation is applied to the
+    few slab points only. NaN coordinates fail every comparison and drop out on their own.
+    """
+    flat = frame_points.reshape(-1, 3)
+    y = flat @ rotation[1].astype(np.float32)
+    measured = (confidence.reshape(-1) > 0) & np.isfinite(y)
+    keep = measured & (np.abs(y) < half_width_m)
+    selected = flat[keep]
+    range_sq = np.einsum("ij,ij->i", selected, selected)
+    selected = selected[(range_sq <= max_range_m * max_range_m) & (range_sq > 0.0)]
+    xz = selected @ rotation[(0, 2), :].T.astype(np.float32)
+    return np.ascontiguousarray(xz), int(np.count_nonzero(measured))

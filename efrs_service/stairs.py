@@ -19,6 +19,7 @@ class TreadLine:
     x_max: float
     inliers: int
     x_min: float = float("nan")
+    columns: int = 0  # distinct x cells the line's inliers occupy
 
     @property
     def extent_m(self) -> float:
@@ -60,6 +61,61 @@ def horizontal_lines(points_xz: np.ndarray, d: float, count: int) -> list[TreadL
     return lines
 
 
+def tread_lines(
+    points_xz: np.ndarray, d: float, count: int, column_m: float = 0.01, rows_per_band: int = 8
+) -> list[TreadLine]:
+    """Eq. 5's greedy line search, with a line's support counted in occupied x cells.
+
+    A ToF camera samples a riser it faces ten times more densely than a tread it sees at a
+    grazing angle, so counting raw points picks slices of risers. Counting each centimetre of
+    x once makes the support the horizontal extent, which is what a tread has and a riser
+    lacks. The search stays exact: every band start on a z grid of 2d / rows_per_band is
+    scored at once from column-wise cumulative sums.
+    """
+    n = points_xz.shape[0]
+    if n == 0:
+        return []
+    x = points_xz[:, 0]
+    z = points_xz[:, 1]
+    step = 2.0 * d / rows_per_band
+    z_rows = ((z - z.min()) / step).astype(np.intp)
+    x_cols = ((x - x.min()) / column_m).astype(np.intp)
+    occupied = np.zeros((int(z_rows.max()) + rows_per_band + 1, int(x_cols.max()) + 1), dtype=np.int32)
+    occupied[z_rows, x_cols] = 1
+    alive = np.ones(n, dtype=bool)
+    lines: list[TreadLine] = []
+    for _ in range(count):
+        cumulative = np.cumsum(occupied, axis=0)
+        in_band = cumulative[rows_per_band:] - cumulative[:-rows_per_band]
+        in_band = np.vstack((cumulative[rows_per_band - 1 : rows_per_band], in_band))
+        scores = np.count_nonzero(in_band, axis=1)
+        start = int(np.argmax(scores))
+        if scores[start] == 0:
+            break
+        members = alive & (z_rows >= start) & (z_rows < start + rows_per_band)
+        # The band is as tall as the noise allows; the tread's own height is where its columns
+        # crowd within half of it, so the ends of risers at the band's edges drop out.
+        half = rows_per_band // 2
+        core_scores = [
+            np.count_nonzero(occupied[start + k : start + k + half].any(axis=0)) for k in range(rows_per_band - half + 1)
+        ]
+        core = start + int(np.argmax(core_scores))
+        core_members = alive & (z_rows >= core) & (z_rows < core + half)
+        band_x, band_z, band_cols = x[core_members], z[core_members], x_cols[core_members]
+        # Median with each column weighted once, so a riser's dense column does not pull it.
+        weights = 1.0 / np.bincount(band_cols)[band_cols]
+        order = np.argsort(band_z)
+        cumulative_w = np.cumsum(weights[order])
+        z_median = float(band_z[order][np.searchsorted(cumulative_w, 0.5 * cumulative_w[-1])])
+        band_x = x[members]
+        lines.append(TreadLine(z_median, float(band_x.max()), int(members.sum()), float(band_x.min()), int(scores[start])))
+        alive &= ~members
+        # A tread thicker than the band (noise, a slight tilt) would be found again just above
+        # or below: clear a band's height on either side too. Risers are far taller than that.
+        occupied[max(0, start - rows_per_band) : start + 2 * rows_per_band] = 0
+    return lines
+
+
 def paper_stairs(points_xz: np.ndarray, d: float) -> StairEstimate | None:
     """Eq. 5 exactly: the two strongest lines, whatever they are; kept as the reference."""
     lines = horizontal_lines(points_xz, d, 2)
@@ -87,8 +143,9 @@ def estimate_stairs(
     min_line_points: int,
     max_lines: int = 4,
     min_riser_m: float = 0.05,
-    min_tread_m: float = 0.03,
+    min_tread_m: float = 0.08,
     edge_margin_m: float = 0.03,
+    column_m: float = 0.01,
 ) -> StairEstimate | None:
     """Tread width and riser height from horizontal lines found as eq. 5 finds them.
 
@@ -101,8 +158,8 @@ def estimate_stairs(
     """
     lines = [
         line
-        for line in horizontal_lines(points_xz, d, max_lines)
-        if line.inliers >= min_line_points and line.extent_m >= min_tread_m
+        for line in tread_lines(points_xz, d, max_lines, column_m)
+        if line.inliers >= min_line_points and line.columns * column_m >= min_tread_m
     ]
     lines.sort(key=lambda line: line.z_median)
     pairs = [
@@ -112,13 +169,13 @@ def estimate_stairs(
     ]
     if not pairs:
         return None
-    strongest = max(pairs, key=lambda pair: min(pair[0].inliers, pair[1].inliers))
+    strongest = max(pairs, key=lambda pair: min(pair[0].columns, pair[1].columns))
     closed = [
         pair
         for pair in pairs
         if all(tread_end_in_view(line, points_xz, d, edge_margin_m) for line in pair)
     ]
-    widest_evidence = max(closed, key=lambda pair: min(pair[0].inliers, pair[1].inliers)) if closed else None
+    widest_evidence = max(closed, key=lambda pair: min(pair[0].columns, pair[1].columns)) if closed else None
     width = None
     if widest_evidence is not None:
         low, high = widest_evidence
