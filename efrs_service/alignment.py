@@ -65,19 +65,50 @@ def to_ground(points_cam: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     return (points_cam @ rotation.T.astype(np.float32)).astype(np.float32, copy=False)
 
 
+def flying_pixels(depth: np.ndarray, confidence: np.ndarray, index: np.ndarray, width: int, jump: float) -> np.ndarray:
+    """Which of the pixels `index` (into the flattened H x W image) are mixed depth at an edge.
+
+    A ToF pixel that straddles a depth edge reports a depth between the two surfaces, so it
+    differs from both neighbours along one image axis; a pixel on a real surface differs from
+    at most one (at an edge) or from neither. `jump` is the difference that counts, as a
+    fraction of the pixel's depth; invalid neighbours count as no evidence.
+    """
+    n = depth.size
+    centre = depth[index]
+    limit = jump * np.abs(centre)
+    column = index % width
+
+    def differs(offset: int, inside: np.ndarray) -> np.ndarray:
+        neighbour = np.where(inside, index + offset, index)
+        return inside & (confidence[neighbour] > 0) & (np.abs(depth[neighbour] - centre) > limit)
+
+    horizontal = differs(-1, column > 0) & differs(1, column < width - 1)
+    vertical = differs(-width, index >= width) & differs(width, index < n - width)
+    return horizontal | vertical
+
+
 def ground_slab(
-    frame_points: np.ndarray, confidence: np.ndarray, rotation: np.ndarray, half_width_m: float, max_range_m: float
+    frame_points: np.ndarray,
+    confidence: np.ndarray,
+    rotation: np.ndarray,
+    half_width_m: float,
+    max_range_m: float,
+    flying_pixel_jump: float = 0.0,
 ) -> tuple[np.ndarray, int]:
     """Stages 1 and 2 fused: (M, 2) ground (x, z) of the slab, and how many pixels measured anything.
 
     The slab test needs only the ground y of each point, so the full rotation is applied to the
     few slab points only. NaN coordinates fail every comparison and drop out on their own.
+    Mixed-depth pixels (see `flying_pixels`) are dropped when `flying_pixel_jump` > 0.
     """
     flat = frame_points.reshape(-1, 3)
+    flat_confidence = confidence.reshape(-1)
     y = flat @ rotation[1].astype(np.float32)
-    measured = (confidence.reshape(-1) > 0) & np.isfinite(y)
-    keep = measured & (np.abs(y) < half_width_m)
-    selected = flat[keep]
+    measured = (flat_confidence > 0) & np.isfinite(y)
+    index = np.flatnonzero(measured & (np.abs(y) < half_width_m))
+    if flying_pixel_jump > 0.0 and index.size:
+        index = index[~flying_pixels(flat[:, 2], flat_confidence, index, confidence.shape[1], flying_pixel_jump)]
+    selected = flat[index]
     range_sq = np.einsum("ij,ij->i", selected, selected)
     selected = selected[(range_sq <= max_range_m * max_range_m) & (range_sq > 0.0)]
     xz = selected @ rotation[(0, 2), :].T.astype(np.float32)

@@ -48,6 +48,10 @@ class GeometryConfig(_Strict):
     pixel_m: float = Field(0.01, gt=0.001, le=0.1, description="eq. 3: size of one image pixel")
     min_slab_points: int = Field(50, ge=3, le=100_000, description="fewer slab points -> invalid estimate")
     max_range_m: float = Field(4.0, gt=0.1, le=10.0, description="points farther than this are dropped")
+    flying_pixel_jump: float = Field(
+        0.05, ge=0.0, le=1.0, description="depth jump (fraction of depth) to both neighbours marking a mixed pixel; 0 = off"
+    )
+
 
     @property
     def image_size(self) -> int:
@@ -145,7 +149,9 @@ class LiveSource(_Strict):
     imu_reconnect_backoff_s: tuple[float, float] = Field((0.1, 2.0), description="first and longest retry delay")
     imu_history_s: float = Field(2.0, gt=0.0, le=60.0, description="IMU samples kept for interpolation")
     camera_id: str | None = None
-    camera_use_case: str | None = None
+    camera_use_case: str | None = Field(None, description="Royale use case; default: the camera's 45 fps mode")
+    camera_exposure: Literal["auto", "manual"] | int = Field("auto", description="auto, manual, or a time in us")
+    camera_watchdog_s: float = Field(1.0, gt=0.0, le=30.0, description="no frame this long -> reopen the camera")
 
     @field_validator("imu_outputs")
     @classmethod

@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.alignment import OrientationError, ground_rotation, valid_points
+from efrs_service.alignment import OrientationError, ground_rotation, ground_slab
 from efrs_service.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.classifier import Classifier, GeometricStandInClassifier
 from efrs_service.config import FilterConfig, PipelineConfig
@@ -90,13 +90,12 @@ class Pipeline:
             rotation = ground_rotation(imu.quaternion, self._mount)
         except OrientationError:
             return invalid(InvalidReason.BAD_ORIENTATION)
-        points = valid_points(frame.points, frame.confidence, geometry.max_range_m)
-        if points.shape[0] == 0:
+        slab, measured = ground_slab(
+            frame.points, frame.confidence, rotation, geometry.slab_half_width_m, geometry.max_range_m,
+            geometry.flying_pixel_jump,
+        )  # fmt: skip
+        if measured == 0:
             return invalid(InvalidReason.NO_POINTS)
-        # Stage 1+2 fused: the slab test needs only ground y, so x and z are computed for slab points only.
-        y = points @ rotation[1].astype(np.float32)
-        slab_cam = points[np.abs(y) < geometry.slab_half_width_m]
-        slab = slab_cam @ rotation[(0, 2), :].T.astype(np.float32)
         t1 = clock()
         timings["align_slab"] = (t1 - t0) / 1e6
         if slab.shape[0] < geometry.min_slab_points:

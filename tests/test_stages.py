@@ -176,3 +176,28 @@ def test_raw_and_bad_probabilities() -> None:
         CausalMedianFilter(7).update(np.array([np.nan, 0, 0, 0, 1]))
     with pytest.raises(ValueError, match="odd"):
         CausalMedianFilter(6)
+
+
+def test_flying_pixels_between_two_surfaces_are_found() -> None:
+    from efrs_service.alignment import flying_pixels
+
+    depth = np.array([[1.0, 1.0, 1.0, 1.5, 2.0, 2.0, 2.0]])
+    confidence = np.full(depth.shape, 100, np.uint8)
+    flags = flying_pixels(depth.ravel(), confidence.ravel(), np.arange(7), 7, 0.05)
+    # Only the pixel between the near and the far surface; the two edge pixels are real.
+    assert flags.tolist() == [False, False, False, True, False, False, False]
+    # An invalid neighbour is no evidence of mixing.
+    confidence[0, 4] = 0
+    assert not flying_pixels(depth.ravel(), confidence.ravel(), np.array([3]), 7, 0.05)[0]
+
+
+def test_tread_lines_count_columns_not_points() -> None:
+    from efrs_service.stairs import tread_lines
+
+    rng = np.random.default_rng(0)
+    tread = np.column_stack((np.linspace(0.0, 0.3, 60), 0.15 + rng.normal(0, 0.002, 60)))
+    # A riser sampled ten times more densely than the tread, as a camera facing it sees it.
+    riser = np.column_stack((0.3 + rng.normal(0, 0.003, 600), np.linspace(0.15, 0.30, 600)))
+    lines = tread_lines(np.vstack((tread, riser)), 0.02, 1)
+    assert lines[0].z_median == pytest.approx(0.15, abs=0.005)
+    assert lines[0].columns >= 29
