@@ -94,14 +94,15 @@ def tread_lines(
             break
         members = alive & (z_rows >= start) & (z_rows < start + rows_per_band)
         # The band is as tall as the noise allows; the tread's own height is where its columns
-        # crowd within half of it, so the ends of risers at the band's edges drop out.
+        # crowd within half of it, and the median is taken within +-d of there.
         half = rows_per_band // 2
         core_scores = [
             np.count_nonzero(occupied[start + k : start + k + half].any(axis=0)) for k in range(rows_per_band - half + 1)
         ]
         core = start + int(np.argmax(core_scores))
-        core_members = alive & (z_rows >= core) & (z_rows < core + half)
-        band_x, band_z, band_cols = x[core_members], z[core_members], x_cols[core_members]
+        centre = z.min() + (core + 0.5 * half) * step
+        around = alive & (np.abs(z - centre) <= d)
+        band_z, band_cols = z[around], x_cols[around]
         # Median with each column weighted once, so a riser's dense column does not pull it.
         weights = 1.0 / np.bincount(band_cols)[band_cols]
         order = np.argsort(band_z)

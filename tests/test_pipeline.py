@@ -8,11 +8,25 @@ import numpy as np
 import pytest
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.classes import CLASS_NAMES
-from efrs_service.config import PipelineConfig, parse_config
+from efrs_service.classes import CLASS_NAMES, Terrain
+from efrs_service.config import parse_config
 from efrs_service.estimate import Estimate, InvalidReason
 from efrs_service.pipeline import FrameError, Pipeline
-from tests.scenes import pose_scene, surface_profile
+from efrs_service.simulation.walk import TerrainSegment, render_static
+
+SEGMENTS = {
+    "level": (TerrainSegment(Terrain.LEVEL_GROUND, 4.0),),
+    "ramp": (TerrainSegment(Terrain.LEVEL_GROUND, 0.2), TerrainSegment(Terrain.UP_RAMP, 4.0, slope_deg=12.0)),
+    "stairs": (
+        TerrainSegment(Terrain.LEVEL_GROUND, 0.5),
+        TerrainSegment(Terrain.UP_STAIRS, 2.4, tread_m=0.30, riser_m=0.15),
+    ),
+}
+
+
+def scene(kind: str, pitch_deg: float = 30.0, heading_deg: float = 0.0, noise: bool = False):
+    """A raster frame of hand-made terrain as the pico flexx sees it, and its IMU sample."""
+    return render_static(SEGMENTS[kind], 0.5, pitch_deg, heading_deg=heading_deg, noise=noise, seed=1)
 
 
 def make_pipeline(**filter_overrides) -> Pipeline:
@@ -21,7 +35,7 @@ def make_pipeline(**filter_overrides) -> Pipeline:
 
 
 def test_ramp_scene_gives_valid_estimate_with_slope() -> None:
-    frame, imu = pose_scene(surface_profile("ramp", slope_deg=12.0, start=0.0), 30.0, heading_deg=200.0)
+    frame, imu = scene("ramp", 30.0, heading_deg=200.0)
     est = make_pipeline().process(frame, imu)
     assert est.valid and est.reason is None
     assert est.raw_class == "up_ramp" and est.filtered_class == "up_ramp"
@@ -32,7 +46,7 @@ def test_ramp_scene_gives_valid_estimate_with_slope() -> None:
 
 
 def test_stairs_scene_gives_dimensions() -> None:
-    frame, imu = pose_scene(surface_profile("stairs", tread=0.3, riser=0.15, start=0.3), 25.0, heading_deg=77.0)
+    frame, imu = scene("stairs", 25.0, heading_deg=77.0)
     est = make_pipeline().process(frame, imu)
     assert est.filtered_class == "up_stairs"
     assert est.slope_deg is None
@@ -42,14 +56,14 @@ def test_stairs_scene_gives_dimensions() -> None:
 
 def test_sequence_numbers_count_every_frame() -> None:
     pipeline = make_pipeline()
-    frame, imu = pose_scene(surface_profile("level"), 30.0)
+    frame, imu = scene("level")
     seqs = [pipeline.process(frame, imu).sequence for _ in range(3)]
     seqs.append(pipeline.process(frame, None).sequence)
     assert seqs == [0, 1, 2, 3]
 
 
 def test_estimate_round_trips_through_dict() -> None:
-    frame, imu = pose_scene(surface_profile("level"), 30.0)
+    frame, imu = scene("level")
     est = make_pipeline().process(frame, imu)
     assert Estimate.from_dict(est.to_dict()) == est
     bad = make_pipeline().process(frame, None)
@@ -60,7 +74,7 @@ def blank_frame(h: int = 171, w: int = 224) -> DepthFrame:
     return DepthFrame(1, 2, np.zeros((h, w, 3), np.float32), np.zeros((h, w), np.uint8))
 
 
-LEVEL_IMU = pose_scene(surface_profile("level"), 30.0)[1]
+LEVEL_IMU = scene("level")[1]
 
 
 def test_all_invalid_frame_is_invalid_estimate_without_class() -> None:
@@ -70,7 +84,7 @@ def test_all_invalid_frame_is_invalid_estimate_without_class() -> None:
 
 
 def test_nan_points_are_dropped_not_propagated() -> None:
-    frame, imu = pose_scene(surface_profile("level"), 30.0)
+    frame, imu = scene("level")
     points = frame.points.copy()
     points[::3] = np.nan
     est = make_pipeline().process(dataclasses.replace(frame, points=points), imu)
@@ -80,7 +94,7 @@ def test_nan_points_are_dropped_not_propagated() -> None:
 
 
 def test_too_few_points_in_slab() -> None:
-    frame, imu = pose_scene(surface_profile("level"), 30.0)
+    frame, imu = scene("level")
     # Keep only points far to the side.
     confidence = np.where(np.abs(frame.points[..., 0]) > 0.12, frame.confidence, 0).astype(np.uint8)
     est = make_pipeline().process(dataclasses.replace(frame, confidence=confidence), imu)
@@ -88,7 +102,7 @@ def test_too_few_points_in_slab() -> None:
 
 
 def test_missing_or_degenerate_imu() -> None:
-    frame, _ = pose_scene(surface_profile("level"), 30.0)
+    frame, _ = scene("level")
     assert make_pipeline().process(frame, None).reason == InvalidReason.STALE_IMU
     zero = ImuSample(0, 0, (0.0, 0.0, 0.0, 0.0))
     assert make_pipeline().process(frame, zero).reason == InvalidReason.BAD_ORIENTATION
@@ -112,8 +126,8 @@ def test_wrong_shape_or_dtype_is_frame_error(points, confidence, message) -> Non
 
 
 def test_invalid_frames_do_not_feed_the_filter() -> None:
-    pipeline = Pipeline(PipelineConfig())
-    frame, imu = pose_scene(surface_profile("level"), 30.0)
+    pipeline = Pipeline(parse_config({"pipeline": {"filter": {"kind": "median_causal"}}}).pipeline)
+    frame, imu = scene("level")
     for _ in range(3):
         assert pipeline.process(frame, imu).filtered_class == "level_ground"
     labels_before = list(pipeline.filter._labels)
@@ -124,6 +138,6 @@ def test_invalid_frames_do_not_feed_the_filter() -> None:
 def test_classifier_garbage_is_reported_not_used() -> None:
     config = parse_config({"pipeline": {"filter": {"kind": "raw"}}}).pipeline
     pipeline = Pipeline(config, classifier=lambda image: np.array([np.nan, 0, 0, 0, 0]))
-    frame, imu = pose_scene(surface_profile("level"), 30.0)
+    frame, imu = scene("level")
     with pytest.raises(RuntimeError, match="classifier returned"):
         pipeline.process(frame, imu)
