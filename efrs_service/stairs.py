@@ -61,6 +61,40 @@ def horizontal_lines(points_xz: np.ndarray, d: float, count: int) -> list[TreadL
     return lines
 
 
+class _Grid:
+    """The window's points on a z-row by x-column occupancy grid (no sorting of the points).
+
+    Rows are 2d / rows_per_band tall, columns `column_m` wide. Per row it keeps the farthest
+    occupied column, with running maxima from below and from above for the tread-end tests.
+    """
+
+    def __init__(self, points_xz: np.ndarray, d: float, column_m: float, rows_per_band: int) -> None:
+        self.x = points_xz[:, 0]
+        self.z = points_xz[:, 1]
+        self.d = d
+        self.rows_per_band = rows_per_band
+        self.step = 2.0 * d / rows_per_band
+        self.column_m = column_m
+        self.z0 = float(self.z.min())
+        self.x0 = float(self.x.min())
+        self.rows = ((self.z - self.z0) / self.step).astype(np.intp)
+        self.cols = ((self.x - self.x0) / column_m).astype(np.intp)
+        n_rows = int(self.rows.max()) + rows_per_band + 1
+        self.occupied = np.zeros((n_rows, int(self.cols.max()) + 1), dtype=np.int32)
+        self.occupied[self.rows, self.cols] = 1
+        any_col = self.occupied.any(axis=1)
+        last_col = self.occupied.shape[1] - 1 - np.argmax(self.occupied[:, ::-1], axis=1)
+        row_max_col = np.where(any_col, last_col, -1)
+        self.max_col_up_to = np.maximum.accumulate(row_max_col)
+        self.max_col_from = np.maximum.accumulate(row_max_col[::-1])[::-1]
+
+    def row_of(self, z: float) -> int:
+        return int(np.floor((z - self.z0) / self.step))
+
+    def col_of(self, x: float) -> int:
+        return int(np.floor((x - self.x0) / self.column_m))
+
+
 def tread_lines(
     points_xz: np.ndarray, d: float, count: int, column_m: float = 0.01, rows_per_band: int = 8
 ) -> list[TreadLine]:
@@ -72,48 +106,47 @@ def tread_lines(
     lacks. The search stays exact: every band start on a z grid of 2d / rows_per_band is
     scored at once from column-wise cumulative sums.
     """
-    n = points_xz.shape[0]
-    if n == 0:
+    if points_xz.shape[0] == 0:
         return []
-    x = points_xz[:, 0]
-    z = points_xz[:, 1]
-    step = 2.0 * d / rows_per_band
-    z_rows = ((z - z.min()) / step).astype(np.intp)
-    x_cols = ((x - x.min()) / column_m).astype(np.intp)
-    occupied = np.zeros((int(z_rows.max()) + rows_per_band + 1, int(x_cols.max()) + 1), dtype=np.int32)
-    occupied[z_rows, x_cols] = 1
-    alive = np.ones(n, dtype=bool)
+    return _tread_lines(_Grid(points_xz, d, column_m, rows_per_band), count)
+
+
+def _count_in_windows(cumulative: np.ndarray, height: int) -> np.ndarray:
+    """Occupied columns of every run of `height` rows, indexed by the run's first row."""
+    per_column = np.vstack((cumulative[height - 1 : height], cumulative[height:] - cumulative[:-height]))
+    return np.count_nonzero(per_column, axis=1)
+
+
+def _weighted_median_z(z: np.ndarray, cols: np.ndarray, lo: float, resolution: float) -> float:
+    """Median of z with each x column weighted once, on a `resolution` histogram (no sort)."""
+    weights = 1.0 / np.bincount(cols)[cols]
+    bins = ((z - lo) / resolution).astype(np.intp)
+    cumulative = np.cumsum(np.bincount(bins, weights=weights))
+    return lo + (int(np.searchsorted(cumulative, 0.5 * cumulative[-1])) + 0.5) * resolution
+
+
+def _tread_lines(grid: _Grid, count: int) -> list[TreadLine]:
+    k, d = grid.rows_per_band, grid.d
+    cumulative = np.cumsum(grid.occupied, axis=0)
+    scores = _count_in_windows(cumulative, k)
+    half = k // 2
+    half_scores = _count_in_windows(cumulative, half)
     lines: list[TreadLine] = []
     for _ in range(count):
-        cumulative = np.cumsum(occupied, axis=0)
-        in_band = cumulative[rows_per_band:] - cumulative[:-rows_per_band]
-        in_band = np.vstack((cumulative[rows_per_band - 1 : rows_per_band], in_band))
-        scores = np.count_nonzero(in_band, axis=1)
         start = int(np.argmax(scores))
-        if scores[start] == 0:
+        if scores[start] <= 0:
             break
-        members = alive & (z_rows >= start) & (z_rows < start + rows_per_band)
         # The band is as tall as the noise allows; the tread's own height is where its columns
         # crowd within half of it, and the median is taken within +-d of there.
-        half = rows_per_band // 2
-        core_scores = [
-            np.count_nonzero(occupied[start + k : start + k + half].any(axis=0)) for k in range(rows_per_band - half + 1)
-        ]
-        core = start + int(np.argmax(core_scores))
-        centre = z.min() + (core + 0.5 * half) * step
-        around = alive & (np.abs(z - centre) <= d)
-        band_z, band_cols = z[around], x_cols[around]
-        # Median with each column weighted once, so a riser's dense column does not pull it.
-        weights = 1.0 / np.bincount(band_cols)[band_cols]
-        order = np.argsort(band_z)
-        cumulative_w = np.cumsum(weights[order])
-        z_median = float(band_z[order][np.searchsorted(cumulative_w, 0.5 * cumulative_w[-1])])
-        band_x = x[members]
-        lines.append(TreadLine(z_median, float(band_x.max()), int(members.sum()), float(band_x.min()), int(scores[start])))
-        alive &= ~members
+        core = start + int(np.argmax(half_scores[start : start + k - half + 1]))
+        centre = grid.z0 + (core + 0.5 * half) * grid.step
+        members = np.abs(grid.z - centre) <= d
+        band_x = grid.x[members]
+        z_median = _weighted_median_z(grid.z[members], grid.cols[members], centre - d, d / 40.0)
+        lines.append(TreadLine(z_median, float(band_x.max()), int(band_x.size), float(band_x.min()), int(scores[start])))
         # A tread thicker than the band (noise, a slight tilt) would be found again just above
-        # or below: clear a band's height on either side too. Risers are far taller than that.
-        occupied[max(0, start - rows_per_band) : start + 2 * rows_per_band] = 0
+        # or below: bands within a band's height of this one are out. Risers are far taller.
+        scores[max(0, start - 2 * k + 1) : start + 2 * k] = -1
     return lines
 
 
@@ -126,16 +159,18 @@ def paper_stairs(points_xz: np.ndarray, d: float) -> StairEstimate | None:
     return StairEstimate(abs(second.x_max - first.x_max), abs(second.z_median - first.z_median), (first, second))
 
 
-def tread_end_in_view(line: TreadLine, points_xz: np.ndarray, d: float, margin_m: float) -> bool:
+def tread_end_in_view(line: TreadLine, grid: _Grid, margin_m: float) -> bool:
     """True when the line visibly ends at a riser going up or a drop to a lower tread.
 
     Otherwise its x_max is where the field of view or the window cut it, which says nothing
-    about the tread.
+    about the tread. Judged on the grid: a riser is something above the line (beyond d) that
+    reaches back to the line's end, a drop is something below it that lies beyond the end.
     """
-    x, z = points_xz[:, 0], points_xz[:, 1]
-    riser_up = (x >= line.x_max - margin_m) & (z > line.z_median + d)
-    drop_down = (x > line.x_max) & (z < line.z_median - d)
-    return bool(np.any(riser_up | drop_down))
+    above = grid.row_of(line.z_median + grid.d) + 1
+    below = grid.row_of(line.z_median - grid.d) - 1
+    riser_up = above < grid.max_col_from.shape[0] and grid.max_col_from[max(above, 0)] >= grid.col_of(line.x_max - margin_m)
+    drop_down = below >= 0 and grid.max_col_up_to[min(below, grid.max_col_up_to.shape[0] - 1)] > grid.col_of(line.x_max)
+    return bool(riser_up or drop_down)
 
 
 def estimate_stairs(
@@ -157,9 +192,12 @@ def estimate_stairs(
     visibly end (otherwise width is None: unknown, not guessed). A band of points with almost no
     extent in x is a slice of a riser, not a tread, and is ignored.
     """
+    if points_xz.shape[0] == 0:
+        return None
+    grid = _Grid(points_xz, d, column_m, rows_per_band=8)
     lines = [
         line
-        for line in tread_lines(points_xz, d, max_lines, column_m)
+        for line in _tread_lines(grid, max_lines)
         if line.inliers >= min_line_points and line.columns * column_m >= min_tread_m
     ]
     lines.sort(key=lambda line: line.z_median)
@@ -174,7 +212,7 @@ def estimate_stairs(
     closed = [
         pair
         for pair in pairs
-        if all(tread_end_in_view(line, points_xz, d, edge_margin_m) for line in pair)
+        if all(tread_end_in_view(line, grid, edge_margin_m) for line in pair)
     ]
     widest_evidence = max(closed, key=lambda pair: min(pair[0].columns, pair[1].columns)) if closed else None
     width = None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from efrs_service.alignment import ground_rotation, valid_points
+from efrs_service.alignment import ground_rotation, ground_slab
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms, time_calls
 from efrs_service.classes import NUM_CLASSES, Terrain
 from efrs_service.config import PipelineConfig
@@ -58,10 +58,9 @@ def run(quick: bool) -> list[BenchResult]:
 
     def align(item):
         frame, imu, _ = item
-        r = ground_rotation(imu.quaternion, mount)
-        pts = valid_points(frame.points, frame.confidence, geometry.max_range_m)
-        y = pts @ r[1].astype(np.float32)
-        return pts[np.abs(y) < geometry.slab_half_width_m] @ r[(0, 2), :].T.astype(np.float32)
+        rotation = ground_rotation(imu.quaternion, mount)
+        return ground_slab(frame.points, frame.confidence, rotation, geometry.slab_half_width_m,
+                           geometry.max_range_m, geometry.flying_pixel_jump)[0]  # fmt: skip
 
     slabs = [align(item) for item in pairs]
     windows = [crop_window(s, geometry.window_m) for s in slabs]
