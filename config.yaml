@@ -1,12 +1,35 @@
 # EFRS service configuration. Every key is checked at start-up: an unknown key or an
 # out-of-range value stops the service with a message naming it (exit code 2).
 
-# Where frames and IMU samples come from: simulated | replay | live
+# Where frames and IMU samples come from: replay | simulated | live. With no hardware
+# configured the service replays a bundled recording (relative paths: from the project root).
 source:
-  kind: simulated
-  seed: 0
-  duration_s: 20.0
-  environment: indoor
+  kind: replay
+  path: fakes/recordings/indoor_level_stairs_up_level_ramp_down.mcap
+  timing: realtime           # realtime | fast | stepped
+# source:
+#   kind: simulated          # render a walk on the fly
+#   seed: 0
+#   duration_s: 20.0
+#   environment: indoor
+# source:
+#   kind: live
+#   imu_port: /dev/serial/by-id/usb-Xsens_...-if00-port0   # any pyserial URL
+#   imu_baudrate: 115200
+#   imu_rate_hz: 100
+#   imu_outputs: [quaternion, acceleration, rate_of_turn]  # + rotation_matrix, euler_angles, free_acceleration,
+#                          # magnetic_field, delta_v, delta_q, temperature, utc_time, status_byte, status_word
+#   imu_precision: float32        # float32 | fp1220 | fp1632 | float64
+#   imu_frame: ENU                # device's local frame (ENU | NED | NWU); samples are always ENU
+#   imu_request_timeout_s: 0.5    # per Xbus request
+#   imu_config_timeout_s: 3.0     # GoToConfig retried for this long at start-up
+#   imu_stall_timeout_s: 1.0      # no frame this long -> restart the IMU
+#   imu_reconnect_backoff_s: [0.1, 2.0]   # first and longest retry delay
+#   imu_history_s: 2.0            # samples kept for interpolation at camera timestamps
+#   camera_id: null               # null: the first pico flexx found
+#   camera_use_case: null         # null: the camera's 45 fps mode
+#   camera_exposure: auto         # auto | manual | exposure time in microseconds
+#   camera_watchdog_s: 1.0        # no frame this long -> reopen the camera
 
 pipeline:
   frame_rate_hz: 25.0
@@ -23,6 +46,7 @@ pipeline:
     pixel_m: 0.01            # eq. 3
     min_slab_points: 50
     max_range_m: 4.0
+    flying_pixel_jump: 0.05  # mixed-depth pixels at edges: depth jump to both neighbours, fraction of depth
   stairs:
     # eq. 5's d. The paper prints 0.1 m, but a band of +-0.1 m spans two treads of a
     # 0.15 m riser; +-0.02 m holds one tread under ToF noise.
@@ -34,6 +58,12 @@ pipeline:
     median_window_indoor: 7
     median_window_outdoor: 11
   sync:
+    method: slerp            # slerp: orientation at the frame's time (default) | latest: the paper's
     imu_max_age_ms: 50.0
+    clock_window_s: 10.0
+    # Fixed parts of each link's latency, invisible in the timestamps: calibrate them for
+    # real hardware. These are the simulator's (camera 5-15 ms, IMU 1-3 ms after the event).
+    camera_latency_ms: 5.0
+    imu_latency_ms: 1.0
   classifier:
     kind: geometric_stand_in

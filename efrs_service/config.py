@@ -122,8 +122,12 @@ class SimulatedSource(_Strict):
 
 class ReplaySource(_Strict):
     kind: Literal["replay"] = "replay"
-    path: Path
+    path: Path = Field(description="recording (.mcap) or simulated walk (.npz); relative paths from the project root")
     timing: Literal["realtime", "fast", "stepped"] = "realtime"
+
+    @property
+    def resolved_path(self) -> Path:
+        return self.path if self.path.is_absolute() else DEFAULT_CONFIG_PATH.parent / self.path
 
 
 class LiveSource(_Strict):

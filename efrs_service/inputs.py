@@ -47,9 +47,12 @@ def _open_walk(path: Path) -> SensorStream:
 
 def _open_recording(path: Path) -> SensorStream:
     from efrs_service.recording import RecordingReader
+    from efrs_service.simulation.walk import FrameTruth, Transition
 
     reader = RecordingReader(path)
-    return SensorStream(path, reader.sensor_stream(), reader.truths(), reader.transitions(), reader.metadata())
+    truths = [FrameTruth.from_dict(t) for t in reader.truths()]
+    transitions = [Transition.from_dict(t) for t in reader.transitions()]
+    return SensorStream(path, reader.sensor_stream(), truths, transitions, reader.metadata())
 
 
 def open_input(path: Path | str) -> SensorStream:
@@ -60,9 +63,11 @@ def open_input(path: Path | str) -> SensorStream:
     opener = openers.get(path.suffix.lower())
     if opener is None:
         raise InputError(f"{path}: unknown input type {path.suffix!r}; expected one of {sorted(openers)}")
+    from efrs_service.recording import RecordingError
+
     try:
         return opener(path)
     except InputError:
         raise
-    except (OSError, ValueError, KeyError) as exc:
+    except (RecordingError, OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(f"{path}: cannot be read as a sensor stream ({exc})") from exc

@@ -25,7 +25,7 @@ def _stream(source, scenario_name: str):
     from efrs_service.inputs import SensorStream, merge_by_host_time, open_input
 
     if isinstance(source, ReplaySource):
-        return open_input(source.path)
+        return open_input(source.resolved_path)
     from efrs_service.simulation.walk import scenario, simulate_walk
 
     sc = scenario(scenario_name, np.random.default_rng(source.seed))
