@@ -77,7 +77,9 @@ def test_record_refuses_what_it_cannot_do(tmp_path: Path, capsys: pytest.Capture
     assert main(["record", "--out", str(tmp_path / "x.mcap"), "--duration", "0"]) == 2
     assert main(["record", "--out", str(tmp_path / "no" / "x.mcap"), "--duration", "1"]) == 2
     assert "is not a directory" in capsys.readouterr().err
-    assert main(["record", "--out", str(tmp_path / "r.mcap"), "--source", "replay"]) == 2
+    simulated_config = tmp_path / "simulated.yaml"
+    simulated_config.write_text("source:\n  kind: simulated\n")
+    assert main(["--config", str(simulated_config), "record", "--out", str(tmp_path / "r.mcap"), "--source", "replay"]) == 2
     assert "needs --replay FILE" in capsys.readouterr().err
     # No SDK and no serial device here: the live sensors cannot start, and no file is left.
     live = tmp_path / "live.mcap"

@@ -201,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     elif kind == "replay":
         from fakes.replay import open_replay
 
-        path = args.replay or (config.source.path if isinstance(config.source, ReplaySource) else None)
+        path = args.replay or (config.source.resolved_path if isinstance(config.source, ReplaySource) else None)
         if path is None:
             raise UsageError("--source replay needs --replay FILE (or a replay source in the config)")
         camera, imu = open_replay(path, timing="realtime")
