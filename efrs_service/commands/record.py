@@ -158,20 +158,6 @@ def _record_simulated(writer: Any, config: Config, args: argparse.Namespace, sto
     return frames, samples
 
 
-def _open_live(source: LiveSource) -> tuple[Any, Any, dict[str, Any]]:
-    from efrs_service.cli import UsageError
-
-    try:
-        from drivers.royale import PicoFlexxCamera
-        from drivers.xsens import XsensImu
-    except ImportError as exc:
-        raise UsageError(f"live recording needs the sensor drivers, which cannot be imported: {exc}") from None
-    camera = PicoFlexxCamera(camera_id=source.camera_id, use_case=source.camera_use_case)
-    imu = XsensImu(source.imu_port, baudrate=source.imu_baudrate, rate_hz=source.imu_rate_hz)
-    return camera, imu, {"camera": {"driver": "royale", "id": source.camera_id, "use_case": source.camera_use_case},
-                         "imu": {"driver": "xsens", "port": source.imu_port, "rate_hz": source.imu_rate_hz}}
-
-
 def _install_sigterm(stop: threading.Event) -> Callable[[], None]:
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
@@ -195,17 +181,21 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.out.parent} is not a directory")
     camera = imu = None
     sensors: dict[str, Any] = {}
-    if kind == "live":
-        live = config.source if isinstance(config.source, LiveSource) else LiveSource()
-        camera, imu, sensors = _open_live(live)
-    elif kind == "replay":
-        from fakes.replay import open_replay
+    if kind in ("live", "replay"):
+        from efrs_service.sensors import SensorSetupError, open_sensors
 
-        path = args.replay or (config.source.resolved_path if isinstance(config.source, ReplaySource) else None)
-        if path is None:
-            raise UsageError("--source replay needs --replay FILE (or a replay source in the config)")
-        camera, imu = open_replay(path, timing="realtime")
-        sensors = {"camera": {"driver": "replay", "file": str(path)}, "imu": {"driver": "replay", "file": str(path)}}
+        if kind == "live":
+            source = config.source if isinstance(config.source, LiveSource) else LiveSource()
+        else:
+            path = args.replay or (config.source.resolved_path if isinstance(config.source, ReplaySource) else None)
+            if path is None:
+                raise UsageError("--source replay needs --replay FILE (or a replay source in the config)")
+            source = ReplaySource(path=Path(path).resolve(), timing="realtime")
+        try:
+            pair = open_sensors(source)
+        except SensorSetupError as exc:
+            raise UsageError(str(exc)) from None
+        camera, imu, sensors = pair.camera, pair.imu, pair.description
     stop = threading.Event()
     restore = _install_sigterm(stop)
     status = StatusLine(args.out)
