@@ -10,7 +10,7 @@ import numpy as np
 
 from efrs_service.benchmarks.timing import BenchResult
 from efrs_service.classes import NUM_CLASSES, Terrain
-from efrs_service.config import PipelineConfig, parse_config
+from efrs_service.config import PipelineConfig, load_config
 from efrs_service.filters import RawArgmax
 from efrs_service.inputs import merge_by_host_time
 from efrs_service.offline import run_stream
@@ -76,7 +76,7 @@ def simulated_walks(quick: bool):
 
 
 def run(quick: bool) -> list[BenchResult]:
-    config = parse_config({}).pipeline
+    config = load_config().pipeline
     e = feature_errors(simulated_walks(quick), config)
     out = []
 

@@ -7,7 +7,7 @@ import numpy as np
 from efrs_service.alignment import ground_rotation, ground_slab
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms, time_calls
 from efrs_service.classes import NUM_CLASSES, Terrain
-from efrs_service.config import PipelineConfig
+from efrs_service.config import load_config
 from efrs_service.pipeline import Pipeline
 from efrs_service.projection import binary_image, crop_window
 from efrs_service.slope import slope_deg
@@ -35,7 +35,7 @@ def simulated_frames(quick: bool):
 
 
 def run(quick: bool) -> list[BenchResult]:
-    config = PipelineConfig()
+    config = load_config().pipeline
     geometry = config.geometry
     pairs = simulated_frames(quick)
     mount = np.asarray(config.mount.camera_to_imu)
