@@ -53,10 +53,13 @@ pipeline:
     inlier_distance_m: 0.02
     min_line_points: 10
   filter:
-    kind: median_causal      # raw | median_causal | median_centred
-    environment: indoor      # picks the window below
+    # raw | median_causal | hmm (online) | median_centred (offline only, `efrs evaluate`)
+    kind: hmm
+    environment: indoor      # picks the median window below
     median_window_indoor: 7
     median_window_outdoor: 11
+    hmm_switch_probability: 0.02   # prior chance per frame that the class ahead changes
+    hmm_min_likelihood: 0.02       # floor on each class probability: caps one frame's evidence
   sync:
     method: slerp            # slerp: orientation at the frame's time (default) | latest: the paper's
     imu_max_age_ms: 50.0
@@ -66,4 +69,5 @@ pipeline:
     camera_latency_ms: 5.0
     imu_latency_ms: 1.0
   classifier:
-    kind: geometric_stand_in
+    model: models/efrs_cnn.onnx    # relative to the project root; metadata beside it (.json)
+    intra_op_threads: 1

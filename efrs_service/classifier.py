@@ -1,53 +1,128 @@
-"""Classifiers: a binary window image in, five class probabilities out.
+"""The terrain classifier: the paper's CNN (section II.E) run by onnxruntime.
 
-`GeometricStandInClassifier` is a STAND-IN until the trained CNN ships: hand-written rules on
-the image's occupied pixels, good enough to exercise the pipeline end to end, not a product.
+A binary window image in, five class probabilities out. The model file comes with a JSON
+metadata file written by `efrs train`; the service refuses a model whose metadata does not
+match its own configuration (classes, image geometry) or whose bytes do not match the hash.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import numpy as np
+import onnxruntime as ort
 
-from efrs_service.classes import NUM_CLASSES, Terrain
-from efrs_service.slope import slope_deg
-from efrs_service.stairs import estimate_stairs, horizontal_lines
+from efrs_service.classes import CLASS_NAMES, NUM_CLASSES
+from efrs_service.config import ConfigError, PipelineConfig
+
+log = logging.getLogger(__name__)
 
 Classifier = Callable[[np.ndarray], np.ndarray]
 
+METADATA_FORMAT = "efrs-cnn/1"
 
-class GeometricStandInClassifier:
-    """Stand-in rules: two strong horizontal bands -> stairs, else the fitted slope decides."""
 
-    def __init__(self, pixel_m: float, ramp_threshold_deg: float = 3.0, riser_min_m: float = 0.06) -> None:
-        self.pixel_m = pixel_m
-        self.ramp_threshold_deg = ramp_threshold_deg
-        self.riser_min_m = riser_min_m
+class ModelError(ConfigError):
+    """The model or its metadata cannot be used; the message names the file and what is wrong."""
+
+
+def _read_metadata(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise ModelError(f"{path}: cannot read model metadata ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"{path}: model metadata is not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ModelError(f"{path}: model metadata must be a JSON object, got {type(data).__name__}")
+    return data
+
+
+def check_metadata(metadata: dict[str, Any], path: Path, config: PipelineConfig) -> None:
+    """Raises ModelError naming the first field that disagrees with the configuration."""
+    g = config.geometry
+    if metadata.get("format") != METADATA_FORMAT:
+        raise ModelError(f"{path}: metadata format = {metadata.get('format')!r}, expected {METADATA_FORMAT!r}")
+    expected = {
+        "class_names": list(CLASS_NAMES),
+        "image_size": g.image_size,
+        "pixel_m": g.pixel_m,
+        "window_m": g.window_m,
+    }
+    for key, want in expected.items():
+        if key not in metadata:
+            raise ModelError(f"{path}: model metadata lacks '{key}'")
+        got = metadata[key]
+        same = np.isclose(got, want, rtol=1e-9) if isinstance(want, float) and isinstance(got, int | float) else got == want
+        if not same:
+            raise ModelError(f"{path}: model was trained for {key} = {got!r}, but the configuration has {want!r}")
+    if not isinstance(metadata.get("sha256"), str):
+        raise ModelError(f"{path}: model metadata lacks the model file's 'sha256'")
+
+
+class OnnxClassifier:
+    """The trained CNN in one onnxruntime session, created once. Not thread-safe (one buffer)."""
+
+    def __init__(self, model_path: Path | str, metadata_path: Path | str | None, config: PipelineConfig) -> None:
+        self.model_path = Path(model_path)
+        self.metadata_path = Path(metadata_path) if metadata_path is not None else self.model_path.with_suffix(".json")
+        try:
+            blob = self.model_path.read_bytes()
+        except OSError as exc:
+            raise ModelError(f"{self.model_path}: cannot read model ({exc.strerror})") from None
+        self.metadata = _read_metadata(self.metadata_path)
+        check_metadata(self.metadata, self.metadata_path, config)
+        digest = hashlib.sha256(blob).hexdigest()
+        if digest != self.metadata["sha256"]:
+            raise ModelError(
+                f"{self.model_path}: file hash {digest[:12]}... does not match {self.metadata_path.name}'s "
+                f"{str(self.metadata['sha256'])[:12]}... (truncated, replaced or not the model this metadata describes)"
+            )
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = config.classifier.intra_op_threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(blob, options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types for unreadable graphs
+            raise ModelError(f"{self.model_path}: onnxruntime cannot load the model ({exc})") from None
+        size = config.geometry.image_size
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        if len(inputs) != 1 or len(outputs) != 1:
+            raise ModelError(f"{self.model_path}: expected one input and one output, got {len(inputs)} and {len(outputs)}")
+        in_shape, out_shape = list(inputs[0].shape), list(outputs[0].shape)
+        if len(in_shape) != 4 or in_shape[1:] != [1, size, size] or inputs[0].type != "tensor(float)":
+            raise ModelError(
+                f"{self.model_path}: input is {inputs[0].type} {in_shape}, the pipeline feeds float [N, 1, {size}, {size}]"
+            )
+        if len(out_shape) != 2 or out_shape[1] != NUM_CLASSES:
+            raise ModelError(f"{self.model_path}: output shape {out_shape}, expected [N, {NUM_CLASSES}]")
+        self.size = size
+        self._input_name, self._output_names = inputs[0].name, [outputs[0].name]
+        self._buffer = np.zeros((1, 1, size, size), dtype=np.float32)
+        self._plane = self._buffer[0, 0]
+        log.info("CNN %s loaded (sha256 %s..., %d intra-op thread(s))", self.model_path.name, digest[:12],
+                 config.classifier.intra_op_threads)  # fmt: skip
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        rows, cols = np.nonzero(image)
-        probabilities = np.full(NUM_CLASSES, 0.02, dtype=np.float32)
-        if rows.size < 10:
-            probabilities[Terrain.LEVEL_GROUND] = 0.92
-            return probabilities
-        xz = np.column_stack((cols, rows)).astype(np.float64) * self.pixel_m
-        band = 0.75 * self.pixel_m  # two pixel rows
-        lines = horizontal_lines(xz, band, 3)
-        # Stairs are mostly flat treads: a few horizontal bands hold most of the pixels, and
-        # neighbouring bands are a riser apart. A ramp spreads its pixels over many bands.
-        coverage = sum(line.inliers for line in lines) / rows.size
-        stairs = estimate_stairs(xz, band, 10, min_riser_m=self.riser_min_m, min_tread_m=0.1)
-        if coverage >= 0.5 and stairs is not None:
-            near, far = sorted(stairs.lines, key=lambda line: line.x_max)
-            label = Terrain.UP_STAIRS if far.z_median > near.z_median else Terrain.DOWN_STAIRS
-        else:
-            angle = slope_deg(xz) or 0.0
-            if angle > self.ramp_threshold_deg:
-                label = Terrain.UP_RAMP
-            elif angle < -self.ramp_threshold_deg:
-                label = Terrain.DOWN_RAMP
-            else:
-                label = Terrain.LEVEL_GROUND
-        probabilities[label] = 0.92
-        return probabilities
+        if image.shape != (self.size, self.size):
+            raise ValueError(f"image must be ({self.size}, {self.size}), got {image.shape}")
+        # One conversion into the preallocated input; onnxruntime reads the buffer in place.
+        np.copyto(self._plane, image, casting="unsafe")
+        return self.session.run(self._output_names, {self._input_name: self._buffer})[0][0]
+
+    def predict_batch(self, images: np.ndarray) -> np.ndarray:
+        """(N, S, S) uint8 -> (N, 5) probabilities (offline evaluation)."""
+        batch = np.ascontiguousarray(images[:, None], dtype=np.float32)
+        return self.session.run(self._output_names, {self._input_name: batch})[0]
+
+
+def load_classifier(config: PipelineConfig) -> OnnxClassifier:
+    return OnnxClassifier(config.classifier.model_path, config.classifier.metadata_path, config)

@@ -52,7 +52,6 @@ class GeometryConfig(_Strict):
         0.05, ge=0.0, le=1.0, description="depth jump (fraction of depth) to both neighbours marking a mixed pixel; 0 = off"
     )
 
-
     @property
     def image_size(self) -> int:
         return round(self.window_m / self.pixel_m)
@@ -64,10 +63,18 @@ class StairsConfig(_Strict):
 
 
 class FilterConfig(_Strict):
-    kind: Literal["raw", "median_causal", "median_centred"] = "median_causal"
+    kind: Literal["raw", "median_causal", "median_centred", "hmm"] = Field(
+        "hmm", description="hmm: causal Bayesian forward filter (default); median_centred is offline only"
+    )
     environment: Literal["indoor", "outdoor"] = "indoor"
     median_window_indoor: int = Field(7, ge=1, le=51, description="frames, odd")
     median_window_outdoor: int = Field(11, ge=1, le=51, description="frames, odd")
+    hmm_switch_probability: float = Field(
+        0.02, gt=0.0, lt=0.5, description="hmm: prior chance per frame that the terrain class ahead changes"
+    )
+    hmm_min_likelihood: float = Field(
+        0.02, gt=0.0, le=1.0, description="hmm: floor added to each class probability (caps one frame's evidence)"
+    )
 
     @field_validator("median_window_indoor", "median_window_outdoor")
     @classmethod
@@ -100,7 +107,19 @@ class SyncConfig(_Strict):
 
 
 class ClassifierConfig(_Strict):
-    kind: Literal["geometric_stand_in"] = "geometric_stand_in"
+    model: Path = Field(Path("models/efrs_cnn.onnx"), description="ONNX model; relative paths from the project root")
+    metadata: Path | None = Field(None, description="the model's JSON metadata (default: the model path with .json)")
+    intra_op_threads: int = Field(1, ge=1, le=64, description="onnxruntime threads for one inference")
+
+    @property
+    def model_path(self) -> Path:
+        return self.model if self.model.is_absolute() else DEFAULT_CONFIG_PATH.parent / self.model
+
+    @property
+    def metadata_path(self) -> Path:
+        if self.metadata is None:
+            return self.model_path.with_suffix(".json")
+        return self.metadata if self.metadata.is_absolute() else DEFAULT_CONFIG_PATH.parent / self.metadata
 
 
 class PipelineConfig(_Strict):

@@ -89,3 +89,71 @@ def centred_median(labels: Sequence[int], window: int) -> np.ndarray:
 
 def delay_seconds(filter_: DecisionFilter, frame_rate_hz: float) -> float:
     return filter_.delay_frames / frame_rate_hz
+
+
+class HmmForwardFilter:
+    """Causal Bayesian forward filter: the class ahead is a hidden Markov chain, the CNN's
+    probabilities are its per-frame evidence.
+
+    Each frame: prior = belief @ T, where T keeps the class with 1 - `switch_probability` and
+    moves to each other class with switch_probability / 4; belief = prior * (p + floor),
+    normalised. The floor bounds how much one frame can say (a CNN that is wrongly sure,
+    p = 0.999 for a wrong class, moves the belief by at most (1 + floor) / floor), so an
+    isolated error is outvoted by the history while a run of a few consistent frames switches.
+    Unlike a median it costs no fixed delay: a confident, consistent change switches within a
+    frame or two.
+    """
+
+    def __init__(self, switch_probability: float = 0.02, min_likelihood: float = 0.02) -> None:
+        if not 0.0 < switch_probability < 0.5:
+            raise ValueError(f"switch_probability must lie in (0, 0.5), got {switch_probability}")
+        if not 0.0 < min_likelihood <= 1.0:
+            raise ValueError(f"min_likelihood must lie in (0, 1], got {min_likelihood}")
+        self.switch_probability = switch_probability
+        self.min_likelihood = min_likelihood
+        self.name = f"hmm_{switch_probability:g}_{min_likelihood:g}"
+        off = switch_probability / (NUM_CLASSES - 1)
+        self._transition = np.full((NUM_CLASSES, NUM_CLASSES), off)
+        np.fill_diagonal(self._transition, 1.0 - switch_probability)
+        self._belief: np.ndarray | None = None
+        self._delay = self._switch_frames(0.99)
+
+    def _switch_frames(self, confidence: float) -> float:
+        """Frames to follow a change the classifier reports with `confidence`, after a long steady run."""
+        probe = HmmForwardFilter.__new__(HmmForwardFilter)
+        probe.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_belief"})
+        probe._belief = None
+        steady = np.full(NUM_CLASSES, (1.0 - confidence) / (NUM_CLASSES - 1))
+        steady[0] = confidence
+        for _ in range(200):
+            probe.update(steady)
+        changed = np.roll(steady, 1)
+        for k in range(1, 100):
+            if probe.update(changed) == 1:
+                return float(k - 1)
+        return float("inf")
+
+    @property
+    def delay_frames(self) -> float:
+        return self._delay
+
+    @property
+    def belief(self) -> np.ndarray | None:
+        return None if self._belief is None else self._belief.copy()
+
+    def update(self, probabilities: np.ndarray) -> int:
+        p = _check(probabilities)
+        likelihood = np.clip(p, 0.0, None) + self.min_likelihood
+        prior = np.full(NUM_CLASSES, 1.0 / NUM_CLASSES) if self._belief is None else self._belief @ self._transition
+        posterior = prior * likelihood
+        self._belief = posterior / posterior.sum()
+        return int(np.argmax(self._belief))
+
+    def reset(self) -> None:
+        self._belief = None
+
+
+def run_filter(filter_: DecisionFilter, probabilities: np.ndarray) -> np.ndarray:
+    """The online filter over a whole (N, 5) sequence, from a fresh state."""
+    filter_.reset()
+    return np.array([filter_.update(p) for p in probabilities], dtype=np.int64)

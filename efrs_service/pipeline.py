@@ -9,10 +9,10 @@ import numpy as np
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.alignment import OrientationError, ground_rotation, ground_slab
 from efrs_service.classes import CLASS_NAMES, NUM_CLASSES, Terrain
-from efrs_service.classifier import Classifier, GeometricStandInClassifier
+from efrs_service.classifier import Classifier, load_classifier
 from efrs_service.config import FilterConfig, PipelineConfig
 from efrs_service.estimate import Estimate, InvalidReason
-from efrs_service.filters import CausalMedianFilter, DecisionFilter, RawArgmax
+from efrs_service.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
 from efrs_service.projection import binary_image, crop_window
 from efrs_service.slope import slope_deg
 from efrs_service.stairs import estimate_stairs
@@ -41,14 +41,17 @@ def build_filter(config: FilterConfig) -> DecisionFilter:
         return RawArgmax()
     if config.kind == "median_causal":
         return CausalMedianFilter(config.median_window)
+    if config.kind == "hmm":
+        return HmmForwardFilter(config.hmm_switch_probability, config.hmm_min_likelihood)
     raise ValueError(
         f"filter kind {config.kind!r} needs the whole sequence and cannot run online; "
-        "use it in `efrs evaluate`, and raw or median_causal in the pipeline"
+        "use it in `efrs evaluate`, and raw, median_causal or hmm in the pipeline"
     )
 
 
 def build_classifier(config: PipelineConfig) -> Classifier:
-    return GeometricStandInClassifier(config.geometry.pixel_m)
+    """The CNN of `config.classifier` (ModelError, a ConfigError, if it cannot be used)."""
+    return load_classifier(config)
 
 
 class Pipeline:

@@ -1,0 +1,302 @@
+"""`efrs evaluate`: the paper's reporting on labelled sets, written as Markdown + PNGs + JSON."""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from efrs_service.classes import CLASS_NAMES, Terrain
+from efrs_service.classifier import OnnxClassifier, load_classifier
+from efrs_service.config import PipelineConfig
+from efrs_service.evaluation import metrics as M
+from efrs_service.evaluation.plots import plot_confusion, plot_filter_comparison, plot_timeline
+from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
+from efrs_service.filters import HmmForwardFilter
+from efrs_service.pipeline import Pipeline
+
+log = logging.getLogger(__name__)
+
+# The issue's targets, checked on every report.
+TARGET_PAPER = 1.0
+TARGET_WALK_FILTERED = 0.99
+TARGET_WALK_RAW = 0.97
+TARGET_LEAD_S = 0.6
+
+
+@dataclass
+class EvaluationOptions:
+    walks: int = 12
+    walk_seed: int = 9000  # not used by training (1000+ train, 5000+ validation)
+    walk_duration_s: float | None = None  # None: each scenario to its end
+    paper: bool = True
+    inputs: list[Path] = field(default_factory=list)
+    workers: int = 2
+    timelines: int = 4
+
+
+def _paper_db(classifier: OnnxClassifier, config: PipelineConfig, out: Path) -> dict[str, Any]:
+    from efrs_service.simulation.paper_db import iter_database, sample_image
+    from efrs_service.simulation.paper_eval import evaluate_paper_features
+    from efrs_service.training.dataset import paper_val_t
+
+    recipe = classifier.metadata.get("data", {}).get("recipe", {})
+    per_class = int(recipe.get("paper_per_class", 1000)) or 1000
+    seed = int(recipe.get("paper_seed", 0))
+    val_t = paper_val_t(per_class, seed, float(recipe.get("paper_val_fraction", 0.4)))
+    samples = [s for s in iter_database(per_class, seed) if s.t in val_t]
+    g = config.geometry
+    images = np.stack([sample_image(s, g.window_m, g.pixel_m) for s in samples])
+    truth = np.array([int(s.label) for s in samples])
+    predicted = classifier.predict_batch(images).argmax(axis=1)
+    m = M.confusion(truth, predicted)
+    plot_confusion(m, f"paper database, validation split ({len(samples)} images)", out / "confusion_paper_db.png")
+    features = evaluate_paper_features(samples, config.stairs.inlier_distance_m, config.stairs.min_line_points,
+                                       g.window_m).summary()  # fmt: skip
+    return {
+        "images": len(samples), "per_class": per_class, "seed": seed, "accuracy": M.accuracy(truth, predicted),
+        "per_class_accuracy": M.per_class_accuracy(m), "confusion": m.tolist(), "features": features,
+    }  # fmt: skip
+
+
+def _sequences(config: PipelineConfig, options: EvaluationOptions) -> list[LabelledSequence]:
+    from efrs_service.inputs import open_input
+    from efrs_service.training.dataset import walk_specs
+
+    out = []
+    for path in options.inputs:
+        out.append(from_stream(open_input(path), config, Pipeline(config)))
+    jobs = [(s.scenario, s.seed, options.walk_duration_s, config)
+            for s in walk_specs(options.walks, options.walk_seed, options.walk_duration_s)]  # fmt: skip
+    if jobs and options.workers > 1:
+        with multiprocessing.get_context("spawn").Pool(options.workers) as pool:
+            out += list(tqdm(pool.imap(simulated_sequence, jobs), total=len(jobs), desc="walks", unit="walk"))
+    else:
+        out += [simulated_sequence(job) for job in tqdm(jobs, desc="walks", unit="walk")]
+    return out
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def compare_filters(sequences: list[LabelledSequence], hmm: HmmForwardFilter) -> tuple[list[dict], dict]:
+    """Per filter over all sequences: accuracy (pure / all), switch delay, lead times, spurious switches."""
+    outputs = [M.filter_outputs(seq, hmm) for seq in sequences]
+    raw_switch = [dict(M.switch_frames(seq, o["raw"])) for seq, o in zip(sequences, outputs, strict=True)]
+    rows, details = [], {}
+    for spec in M.filter_specs(hmm):
+        correct_pure = total_pure = correct_all = total_all = 0
+        delays, added, leads, spurious = [], [], [], []
+        missed_switch = 0
+        for seq, outs, raw_sw in zip(sequences, outputs, raw_switch, strict=True):
+            o = outs[spec.name]
+            correct_pure += int(np.sum((o == seq.label) & seq.pure))
+            total_pure += int(seq.pure.sum())
+            correct_all += int(np.sum(o == seq.label))
+            total_all += len(o)
+            for k, j in M.switch_frames(seq, o):
+                if j is None:
+                    missed_switch += 1
+                    continue
+                delays.append(j - k)
+                if raw_sw.get(k) is not None:
+                    added.append(j - raw_sw[k])
+            leads += M.lead_times(seq, o)
+            spurious += [(seq.name, t) for t in M.spurious_switches(seq, o)]
+        detected = [lead.lead_s for lead in leads if lead.lead_s is not None]
+        row = {
+            "filter": spec.name, "online": spec.online, "nominal_delay_frames": spec.nominal_delay_frames,
+            "accuracy_pure": correct_pure / total_pure if total_pure else None,
+            "accuracy_all": correct_all / total_all if total_all else None,
+            "switch_delay_frames": _mean(delays), "added_delay_frames": _mean(added),
+            "switches_not_settled": missed_switch,
+            "transitions": len(leads), "detected": len(detected),
+            "min_lead_s": min(detected) if detected else None, "mean_lead_s": _mean(detected),
+            "spurious_switches": len(spurious),
+        }  # fmt: skip
+        rows.append(row)
+        details[spec.name] = {"lead_times": [lead.to_dict() for lead in leads],
+                              "spurious": [{"sequence": n, "t_s": t} for n, t in spurious]}  # fmt: skip
+    return rows, details
+
+
+def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out: Path,
+                  options: EvaluationOptions) -> dict[str, Any]:
+    f = config.filter
+    hmm = HmmForwardFilter(f.hmm_switch_probability, f.hmm_min_likelihood)
+    rows, details = compare_filters(sequences, hmm)
+    plot_filter_comparison(rows, out / "filter_comparison.png")
+    label = np.concatenate([s.label for s in sequences]) if sequences else np.zeros(0, np.int64)
+    pure = np.concatenate([s.pure for s in sequences]) if sequences else np.zeros(0, bool)
+    raw = np.concatenate([s.raw for s in sequences]) if sequences else np.zeros(0, np.int64)
+    online = np.concatenate([s.online for s in sequences]) if sequences else np.zeros(0, np.int64)
+    m_raw, m_online = M.confusion(label[pure], raw[pure]), M.confusion(label[pure], online[pure])
+    online_name = sequences[0].online_filter if sequences else ""
+    plot_confusion(m_raw, "walks, pure frames, raw CNN", out / "confusion_walks_raw.png")
+    plot_confusion(m_online, f"walks, pure frames, filtered ({online_name})", out / "confusion_walks_filtered.png")
+    timelines = []
+    picked = sorted(range(len(sequences)), key=lambda i: (sequences[i].environment, i))
+    for i in picked[: options.timelines]:
+        seq = sequences[i]
+        leads = M.lead_times(seq, seq.online)
+        name = f"timeline_{i:02d}_{seq.environment or 'input'}.png"
+        plot_timeline(seq, seq.online, online_name, leads, out / name)
+        timelines.append(name)
+    return {
+        "sequences": [{"name": s.name, "environment": s.environment, "fps": s.fps, "frames": s.frames,
+                       "valid_frames": len(s.t_s), "pure_frames": int(s.pure.sum()),
+                       "transitions": len(s.transitions),
+                       "features": M.feature_errors(s)} for s in sequences],
+        "online_filter": online_name,
+        "frames": int(sum(s.frames for s in sequences)), "valid_frames": len(label), "pure_frames": int(pure.sum()),
+        "accuracy_pure_raw": M.accuracy(label[pure], raw[pure]),
+        "accuracy_pure_filtered": M.accuracy(label[pure], online[pure]),
+        "accuracy_all_raw": M.accuracy(label, raw), "accuracy_all_filtered": M.accuracy(label, online),
+        "per_class_accuracy_raw": M.per_class_accuracy(m_raw),
+        "per_class_accuracy_filtered": M.per_class_accuracy(m_online),
+        "confusion_raw": m_raw.tolist(), "confusion_filtered": m_online.tolist(),
+        "filters": rows, "filter_details": details, "timelines": timelines,
+    }  # fmt: skip
+
+
+def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    out = []
+    paper = summary.get("paper_db")
+    if paper:
+        out.append({"target": "paper database validation accuracy = 100 %", "value": paper["accuracy"],
+                    "passed": paper["accuracy"] >= TARGET_PAPER})  # fmt: skip
+    walks = summary.get("walks")
+    if walks and walks["valid_frames"]:
+        online = next(r for r in walks["filters"] if r["filter"] == walks["online_filter"]) if any(
+            r["filter"] == walks["online_filter"] for r in walks["filters"]) else None  # fmt: skip
+        out.append({"target": "walks, pure frames, filtered >= 99 %", "value": walks["accuracy_pure_filtered"],
+                    "passed": (walks["accuracy_pure_filtered"] or 0) >= TARGET_WALK_FILTERED})
+        out.append({"target": "walks, pure frames, raw >= 97 %", "value": walks["accuracy_pure_raw"],
+                    "passed": (walks["accuracy_pure_raw"] or 0) >= TARGET_WALK_RAW})
+        if online is not None:
+            out.append({"target": "every transition detected, lead time >= 0.6 s",
+                        "value": f"{online['detected']}/{online['transitions']}, min {online['min_lead_s']}",
+                        "passed": online["detected"] == online["transitions"]
+                        and (online["min_lead_s"] is None or online["min_lead_s"] >= TARGET_LEAD_S)})
+            out.append({"target": "no spurious switch", "value": online["spurious_switches"],
+                        "passed": online["spurious_switches"] == 0})
+            centred = next(r for r in walks["filters"] if r["filter"] == "median_centred_7")
+            out.append({"target": "online filter at least as accurate as centred median 7, added delay <= 1 frame",
+                        "value": f"{online['accuracy_pure']:.4f} vs {centred['accuracy_pure']:.4f}, "
+                                 f"delay {online['added_delay_frames']}",
+                        "passed": online["accuracy_pure"] >= centred["accuracy_pure"]
+                        and (online["added_delay_frames"] or 0) <= 1.0})  # fmt: skip
+    return out
+
+
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{100 * v:.2f} %"
+
+
+def _num(v: float | None, fmt: str = ".2f") -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
+def _confusion_md(m: list[list[int]]) -> list[str]:
+    lines = ["| true \\ predicted | " + " | ".join(CLASS_NAMES) + " |", "|---" * (len(CLASS_NAMES) + 1) + "|"]
+    for name, row in zip(CLASS_NAMES, m, strict=True):
+        lines.append(f"| {name} | " + " | ".join(str(v) for v in row) + " |")
+    return lines
+
+
+def write_markdown(summary: dict[str, Any], path: Path) -> Path:
+    L = ["# EFRS CNN evaluation", "", f"Model: `{summary['model']}` (sha256 `{summary['model_sha256'][:16]}...`)", ""]
+    L += ["## Targets", "", "| target | value | passed |", "|---|---|---|"]
+    for t in summary["targets"]:
+        value = t["value"]
+        value = _pct(value) if isinstance(value, float) else value
+        L.append(f"| {t['target']} | {value} | {'yes' if t['passed'] else '**no**'} |")
+    paper = summary.get("paper_db")
+    if paper:
+        L += ["", f"## Paper database, validation split ({paper['images']} images, t split 60/40)", "",
+              f"Accuracy: **{_pct(paper['accuracy'])}** (paper: 100 %).", "", *_confusion_md(paper["confusion"]), "",
+              "![confusion](confusion_paper_db.png)", "", "Feature errors, true class given (paper section V.B: max "
+              "slope 0.57 / 0.71 %, width 0 %, height 1.45 %):", "", "| feature | max % | median % | p90 % | n | failures |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+        for key, row in paper["features"].items():
+            L.append(f"| {key} | {row['max_pct']:.3f} | {row['median_pct']:.3f} | {row['p90_pct']:.3f} | "
+                     f"{row['count']} | {row['failures']} |")  # fmt: skip
+    walks = summary.get("walks")
+    if walks:
+        n = len(walks["sequences"])
+        L += ["", f"## Walks ({n} sequences, {walks['valid_frames']} valid frames, {walks['pure_frames']} pure)", "",
+              "| | raw CNN | filtered (" + walks["online_filter"] + ") |", "|---|---|---|",
+              f"| accuracy, pure frames | {_pct(walks['accuracy_pure_raw'])} | {_pct(walks['accuracy_pure_filtered'])} |",
+              f"| accuracy, all frames | {_pct(walks['accuracy_all_raw'])} | {_pct(walks['accuracy_all_filtered'])} |"]
+        for name in CLASS_NAMES:
+            L.append(f"| {name} (pure) | {_pct(walks['per_class_accuracy_raw'][name])} | "
+                     f"{_pct(walks['per_class_accuracy_filtered'][name])} |")
+        L += ["", "Confusion, pure frames, filtered:", "", *_confusion_md(walks["confusion_filtered"]), "",
+              "![raw](confusion_walks_raw.png) ![filtered](confusion_walks_filtered.png)", "",
+              "### Decision filters", "",
+              "Switch delay: frames from the true class change to the first of 5 consecutive frames of the new "
+              "class; added delay: the same minus the raw argmax's. Lead time: from the first stable correct "
+              "filtered output (the new class without a break up to the transition) to the moment the foot "
+              "reaches the transition (paper Fig. 13).", "",
+              "| filter | online | acc. pure | acc. all | switch delay (fr) | added delay (fr) | detected | "
+              "min lead (s) | mean lead (s) | spurious |", "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in walks["filters"]:
+            L.append(f"| {r['filter']} | {'yes' if r['online'] else 'no'} | {_pct(r['accuracy_pure'])} | "
+                     f"{_pct(r['accuracy_all'])} | {_num(r['switch_delay_frames'])} | {_num(r['added_delay_frames'])} | "
+                     f"{r['detected']}/{r['transitions']} | {_num(r['min_lead_s'])} | {_num(r['mean_lead_s'])} | "
+                     f"{r['spurious_switches']} |")  # fmt: skip
+        L += ["", "![filters](filter_comparison.png)", "", "### Feature errors (layout of the paper's Tables III / IV)", "",
+              "Mean percent error over pure frames of the class that the online filter classified right; "
+              "the true value (mean over those frames) in brackets.", ""]  # fmt: skip
+        header = "| feature | " + " | ".join(f"W{i}" for i in range(n)) + " |"
+        L += [header, "|---" * (n + 1) + "|"]
+        for key, *_ in M.FEATURES:
+            cells = []
+            for s in walks["sequences"]:
+                row = s["features"][key]
+                cells.append("" if row["mean_pct"] is None else f"{row['mean_pct']:.1f} % ({row['truth']:.3g})")
+            L.append(f"| {key} | " + " | ".join(cells) + " |")
+        L += ["", "Sequences: " + "; ".join(f"W{i} = {s['name']} ({s['environment']}, {s['fps']:g} fps)"
+                                          for i, s in enumerate(walks["sequences"])), ""]  # fmt: skip
+        L += ["### Timelines (cf. Fig. 13)", ""] + [f"![{t}]({t})" for t in walks["timelines"]]
+        lead_rows = walks["filter_details"][walks["online_filter"]]["lead_times"] if walks["online_filter"] in \
+            walks["filter_details"] else []  # fmt: skip
+        L += ["", f"### Lead time per transition ({walks['online_filter']})", "",
+              "| sequence | t (s) | from | to | lead (s) |", "|---|---|---|---|---|"]
+        for lead in lead_rows:
+            L.append(f"| {lead['sequence']} | {lead['time_s']:.2f} | {lead['from_class']} | {lead['to_class']} | "
+                     f"{_num(lead['lead_s'])} |")  # fmt: skip
+    path.write_text("\n".join(L) + "\n")
+    return path
+
+
+def evaluate(config: PipelineConfig, out: Path, options: EvaluationOptions) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    classifier = load_classifier(config)
+    summary: dict[str, Any] = {"model": str(classifier.model_path.name), "model_sha256": classifier.metadata["sha256"],
+                               "filter_config": config.filter.model_dump()}  # fmt: skip
+    if options.paper:
+        summary["paper_db"] = _paper_db(classifier, config, out)
+    sequences = _sequences(config, options)
+    if sequences:
+        summary["walks"] = _walk_section(sequences, config, out, options)
+        save_sequences(sequences, out / "sequences.npz")
+    summary["targets"] = _targets(summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
+    write_markdown(summary, out / "report.md")
+    return summary
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.integer | np.floating):
+        return value.item()
+    if isinstance(value, Terrain):
+        return value.label
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

@@ -1,0 +1,177 @@
+"""Labelled frame sequences: a walk or recording run through the pipeline, with its truth."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.types import DepthFrame
+from efrs_service.classes import NUM_CLASSES, Terrain
+from efrs_service.config import PipelineConfig
+from efrs_service.inputs import SensorStream, merge_by_host_time
+from efrs_service.pipeline import Pipeline
+from efrs_service.sync import Synchroniser
+
+
+@dataclass(frozen=True)
+class TransitionTruth:
+    time_s: float
+    from_class: int
+    to_class: int
+
+
+@dataclass
+class LabelledSequence:
+    """Per valid frame (the pipeline gave a class): time, CNN output, online decision, truth."""
+
+    name: str
+    environment: str
+    fps: float
+    t_s: np.ndarray  # (N,) seconds from the first frame
+    probabilities: np.ndarray  # (N, 5)
+    online: np.ndarray  # (N,) the pipeline's filtered class (config's filter)
+    label: np.ndarray  # (N,) true class
+    pure: np.ndarray  # (N,) bool
+    true_slope: np.ndarray  # (N,) NaN where not a road
+    true_width: np.ndarray
+    true_height: np.ndarray
+    est_slope: np.ndarray  # (N,) NaN where the pipeline gave none
+    est_width: np.ndarray
+    est_height: np.ndarray
+    transitions: list[TransitionTruth] = field(default_factory=list)
+    frames: int = 0  # all frames, valid or not
+    online_filter: str = ""
+    fractions: np.ndarray | None = None  # (N, 5) share of each class in the true window; NaN where unknown
+
+    @property
+    def raw(self) -> np.ndarray:
+        return self.probabilities.argmax(axis=1) if len(self.t_s) else np.zeros(0, np.int64)
+
+
+
+def save_sequences(sequences: list[LabelledSequence], path: Path) -> Path:
+    """All sequences in one npz (arrays per sequence, prefixed by its index), for re-analysis."""
+    arrays: dict[str, np.ndarray] = {"count": np.array(len(sequences))}
+    for i, seq in enumerate(sequences):
+        for f in dataclasses.fields(seq):
+            value = getattr(seq, f.name)
+            if value is None:
+                value = np.zeros(0)
+            if f.name == "transitions":
+                value = np.array([[t.time_s, t.from_class, t.to_class] for t in value], float).reshape(-1, 3)
+            arrays[f"{i}/{f.name}"] = np.asarray(value)
+    np.savez_compressed(path, **arrays)
+    return path
+
+
+def load_sequences(path: Path) -> list[LabelledSequence]:
+    with np.load(path) as data:
+        out = []
+        for i in range(int(data["count"])):
+            values = {f.name: data[f"{i}/{f.name}"] for f in dataclasses.fields(LabelledSequence)}
+            values["transitions"] = [TransitionTruth(float(t), int(a), int(b)) for t, a, b in values["transitions"]]
+            if values["fractions"].ndim != 2:
+                values["fractions"] = None
+            for key in ("name", "environment", "online_filter"):
+                values[key] = str(values[key])
+            values["fps"], values["frames"] = float(values["fps"]), int(values["frames"])
+            out.append(LabelledSequence(**values))
+    return out
+
+
+def _get(truth: Any, key: str, default: Any = None) -> Any:
+    return truth.get(key, default) if isinstance(truth, dict) else getattr(truth, key, default)
+
+
+def _terrain(value: Any) -> int:
+    if isinstance(value, str):
+        return int(Terrain[value.upper()])
+    return int(Terrain(int(value)))
+
+
+def _nan(value: Any) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def _fractions(value: Any) -> tuple[float, ...]:
+    if value is None or len(value) != NUM_CLASSES:
+        return (float("nan"),) * NUM_CLASSES
+    return tuple(float(v) for v in value)
+
+
+def _transitions(items: Iterable[Any]) -> list[TransitionTruth]:
+    return [TransitionTruth(float(_get(t, "time_s")), _terrain(_get(t, "from_class")), _terrain(_get(t, "to_class")))
+            for t in items]  # fmt: skip
+
+
+def run_labelled(
+    name: str,
+    frames_and_imu: Iterable[Any],
+    truths: list[Any],
+    transitions: Iterable[Any],
+    config: PipelineConfig,
+    pipeline: Pipeline,
+    environment: str = "",
+    fps: float = 0.0,
+) -> LabelledSequence:
+    """Runs the pipeline (with Synchroniser pairing, as online) over one stream with per-frame truth."""
+    synchroniser = Synchroniser(config.sync)
+    pipeline.filter.reset()
+    rows: list[tuple] = []
+    k = 0
+    t0_ns: int | None = None
+    for item in frames_and_imu:
+        if not isinstance(item, DepthFrame):
+            synchroniser.add_imu(item)
+            continue
+        estimate = pipeline.process(item, synchroniser.pair(item))
+        truth = truths[k] if k < len(truths) else None
+        k += 1
+        if t0_ns is None:
+            t0_ns = item.device_time_ns
+        if not estimate.valid or truth is None:
+            continue
+        t_s = _get(truth, "t_s")
+        t_s = float(t_s) if t_s is not None else (item.device_time_ns - t0_ns) / 1e9
+        rows.append((
+            t_s, estimate.probabilities, Terrain[estimate.filtered_class.upper()].value, _terrain(_get(truth, "label")),
+            bool(_get(truth, "pure", True)), _nan(_get(truth, "slope_deg")), _nan(_get(truth, "stair_width_m")),
+            _nan(_get(truth, "stair_height_m")), _nan(estimate.slope_deg), _nan(estimate.stair_width_m),
+            _nan(estimate.stair_height_m), _fractions(_get(truth, "class_fractions")),
+        ))  # fmt: skip
+    if rows:
+        cols = list(zip(*rows, strict=True))
+        arrays = [np.asarray(cols[0]), np.asarray(cols[1], dtype=np.float32), np.asarray(cols[2], np.int64),
+                  np.asarray(cols[3], np.int64), np.asarray(cols[4], bool)] + [np.asarray(c, float) for c in cols[5:11]]
+        fractions = np.asarray(cols[11], float).reshape(-1, NUM_CLASSES)
+    else:
+        arrays = [np.zeros(0), np.zeros((0, NUM_CLASSES), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64),
+                  np.zeros(0, bool)] + [np.zeros(0) for _ in range(6)]
+        fractions = np.zeros((0, NUM_CLASSES))
+    return LabelledSequence(name, environment, fps, *arrays, transitions=_transitions(transitions), frames=k,
+                            online_filter=getattr(pipeline.filter, "name", ""), fractions=fractions)  # fmt: skip
+
+
+def from_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline) -> LabelledSequence:
+    if not stream.truths:
+        raise ValueError(f"{stream.path}: carries no per-frame truth; `efrs evaluate` needs a labelled input")
+    meta = stream.meta if isinstance(stream.meta, dict) else {}
+    walk_meta = meta.get("efrs.walk", meta)
+    return run_labelled(stream.path.name, stream.items, stream.truths, stream.transitions, config, pipeline,
+                        str(walk_meta.get("environment", "")), float(walk_meta.get("fps", 0.0) or 0.0))  # fmt: skip
+
+
+def simulated_sequence(args: tuple[str, int, float | None, PipelineConfig]) -> LabelledSequence:
+    """A fresh simulated walk through the pipeline with the configured CNN (picklable for a process pool)."""
+    from efrs_service.simulation.walk import scenario, simulate_walk
+
+    name, seed, duration_s, config = args
+    walk = simulate_walk(scenario(name, np.random.default_rng(seed)), seed, duration_s=duration_s)
+    pipeline = Pipeline(config)
+    return run_labelled(f"{name}#{seed}", merge_by_host_time(walk.frames, walk.imu), walk.truths, walk.transitions,
+                        config, pipeline, walk.scenario.environment, walk.scenario.fps)  # fmt: skip

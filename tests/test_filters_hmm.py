@@ -1,0 +1,117 @@
+"""The causal HMM decision filter: what it suppresses, how fast it follows, and its bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from efrs_service.classes import NUM_CLASSES, Terrain
+from efrs_service.config import FilterConfig, parse_config
+from efrs_service.filters import CausalMedianFilter, HmmForwardFilter, RawArgmax, centred_median, run_filter
+from efrs_service.pipeline import build_filter
+
+
+def onehot(labels: list[int], confidence: float = 0.99) -> np.ndarray:
+    p = np.full((len(labels), NUM_CLASSES), (1.0 - confidence) / (NUM_CLASSES - 1))
+    p[np.arange(len(labels)), labels] = confidence
+    return p
+
+
+def test_isolated_confident_error_is_suppressed() -> None:
+    labels = [0] * 30 + [3] + [0] * 30
+    out = run_filter(HmmForwardFilter(), onehot(labels, 0.999))
+    assert np.all(out == 0)
+    # The paper's causal median also removes it, the raw argmax does not.
+    assert np.all(run_filter(CausalMedianFilter(7), onehot(labels)) == 0)
+    assert run_filter(RawArgmax(), onehot(labels))[30] == 3
+
+
+def test_consistent_change_is_followed_within_one_frame() -> None:
+    labels = [0] * 40 + [1] * 20
+    out = run_filter(HmmForwardFilter(), onehot(labels))
+    first = int(np.flatnonzero(out == 1)[0])
+    assert first - 40 <= 1
+    assert np.all(out[first:] == 1)
+    # The causal median 7 needs 3 more frames; that is the delay the HMM removes.
+    median_first = int(np.flatnonzero(run_filter(CausalMedianFilter(7), onehot(labels)) == 1)[0])
+    assert median_first - 40 == 3
+
+
+def test_uncertain_frames_do_not_flip_a_confident_history() -> None:
+    p = onehot([2] * 30)
+    wobble = np.full(NUM_CLASSES, 0.1)
+    wobble[4] = 0.6  # a weak vote for another class, three times in a row
+    seq = np.vstack([p, wobble, wobble, wobble, onehot([2] * 5)])
+    assert np.all(run_filter(HmmForwardFilter(), seq) == 2)
+    assert run_filter(RawArgmax(), seq)[30] == 4
+
+
+def test_delay_frames_is_measured_from_the_parameters() -> None:
+    assert HmmForwardFilter(0.02, 0.02).delay_frames == 1.0
+    assert HmmForwardFilter(0.005, 0.1).delay_frames == 2.0
+    assert HmmForwardFilter(0.05, 0.005).delay_frames == 0.0
+
+
+def test_reset_forgets_the_history() -> None:
+    f = HmmForwardFilter()
+    for p in onehot([1] * 50):
+        f.update(p)
+    f.reset()
+    assert f.belief is None
+    assert f.update(onehot([3])[0]) == 3
+
+
+def test_belief_is_a_distribution() -> None:
+    f = HmmForwardFilter()
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        f.update(rng.dirichlet(np.ones(NUM_CLASSES)))
+        b = f.belief
+        assert b is not None and b.shape == (NUM_CLASSES,)
+        assert np.all(b >= 0) and b.sum() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("bad", [np.zeros(4), np.array([np.nan, 0, 0, 0, 1.0]), np.ones((5, 1))])
+def test_bad_probabilities_are_rejected(bad) -> None:
+    with pytest.raises(ValueError, match="expected 5 finite class probabilities"):
+        HmmForwardFilter().update(bad)
+
+
+@pytest.mark.parametrize(("switch", "floor"), [(0.0, 0.02), (0.5, 0.02), (0.02, 0.0), (0.02, 1.5)])
+def test_bad_parameters_are_rejected(switch, floor) -> None:
+    with pytest.raises(ValueError, match="must lie in"):
+        HmmForwardFilter(switch, floor)
+
+
+def test_config_builds_the_hmm_by_default_and_checks_ranges() -> None:
+    assert FilterConfig().kind == "hmm"
+    f = build_filter(FilterConfig())
+    assert isinstance(f, HmmForwardFilter) and f.switch_probability == 0.02
+    custom = parse_config({"pipeline": {"filter": {"hmm_switch_probability": 0.05, "hmm_min_likelihood": 0.1}}})
+    built = build_filter(custom.pipeline.filter)
+    assert (built.switch_probability, built.min_likelihood) == (0.05, 0.1)
+    from efrs_service.config import ConfigError
+
+    with pytest.raises(ConfigError, match="hmm_switch_probability"):
+        parse_config({"pipeline": {"filter": {"hmm_switch_probability": 0.7}}})
+    with pytest.raises(ValueError, match="cannot run online"):
+        build_filter(FilterConfig(kind="median_centred"))
+
+
+def test_noisy_sequence_hmm_beats_raw_and_the_causal_median() -> None:
+    rng = np.random.default_rng(3)
+    truth = np.repeat([0, 1, 0, 3, 0, 2, 0, 4], 60)
+    noisy = truth.copy()
+    flips = rng.random(truth.size) < 0.08
+    noisy[flips] = rng.integers(0, NUM_CLASSES, flips.sum())
+    probs = onehot(noisy.tolist(), 0.9)
+    hmm = run_filter(HmmForwardFilter(), probs)
+    raw_acc = np.mean(noisy == truth)
+    assert np.mean(hmm == truth) > raw_acc + 0.04
+    causal = run_filter(CausalMedianFilter(7), probs)
+    assert np.mean(hmm == truth) > np.mean(causal == truth)
+    # Offline, the centred median has no delay at all; online the HMM pays about one frame per change.
+    centred = centred_median(noisy.tolist(), 7)
+    changes = np.count_nonzero(np.diff(truth))
+    assert np.sum(hmm != truth) <= np.sum(centred != truth) + 2 * changes
+    assert set(np.unique(hmm)) <= {int(t) for t in Terrain}
