@@ -59,7 +59,7 @@ pipeline:
     median_window_indoor: 7
     median_window_outdoor: 11
     hmm_switch_probability: 0.02   # prior chance per frame that the class ahead changes
-    hmm_min_likelihood: 0.02       # floor on each class probability: caps one frame's evidence
+    hmm_min_likelihood: 0.005      # floor on each class probability: caps one frame's evidence
   sync:
     method: slerp            # slerp: orientation at the frame's time (default) | latest: the paper's
     imu_max_age_ms: 50.0

@@ -73,7 +73,7 @@ class FilterConfig(_Strict):
         0.02, gt=0.0, lt=0.5, description="hmm: prior chance per frame that the terrain class ahead changes"
     )
     hmm_min_likelihood: float = Field(
-        0.02, gt=0.0, le=1.0, description="hmm: floor added to each class probability (caps one frame's evidence)"
+        0.005, gt=0.0, le=1.0, description="hmm: floor added to each class probability (caps one frame's evidence)"
     )
 
     @field_validator("median_window_indoor", "median_window_outdoor")

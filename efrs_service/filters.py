@@ -104,7 +104,7 @@ class HmmForwardFilter:
     frame or two.
     """
 
-    def __init__(self, switch_probability: float = 0.02, min_likelihood: float = 0.02) -> None:
+    def __init__(self, switch_probability: float = 0.02, min_likelihood: float = 0.005) -> None:
         if not 0.0 < switch_probability < 0.5:
             raise ValueError(f"switch_probability must lie in (0, 0.5), got {switch_probability}")
         if not 0.0 < min_likelihood <= 1.0:

@@ -78,12 +78,12 @@ def test_filter_comparison_rows() -> None:
     rows, details = compare_filters([seq], HmmForwardFilter())
     by = {r["filter"]: r for r in rows}
     assert set(by) >= {"raw", "median_causal_7", "median_causal_11", "median_centred_7", "median_centred_11",
-                       "hmm_0.02_0.02", M.TRUTH}  # fmt: skip
+                       "hmm_0.02_0.005", M.TRUTH}  # fmt: skip
     assert by[M.TRUTH]["accuracy_pure"] == 1.0 and by[M.TRUTH]["spurious_switches"] == 0
     assert by["raw"]["accuracy_pure"] == pytest.approx(1 - noise.mean())
-    assert by["hmm_0.02_0.02"]["accuracy_pure"] > by["raw"]["accuracy_pure"]
+    assert by["hmm_0.02_0.005"]["accuracy_pure"] > by["raw"]["accuracy_pure"]
     assert by["median_causal_7"]["added_delay_frames"] >= 2.5  # the causal median's (7 - 1) / 2 frames
-    assert by["hmm_0.02_0.02"]["added_delay_frames"] <= 1.0
+    assert by["hmm_0.02_0.005"]["added_delay_frames"] <= 1.0
     assert by["raw"]["transitions"] == 2 and len(details["raw"]["lead_times"]) == 2
 
 

@@ -162,8 +162,12 @@ def from_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline
         raise ValueError(f"{stream.path}: carries no per-frame truth; `efrs evaluate` needs a labelled input")
     meta = stream.meta if isinstance(stream.meta, dict) else {}
     walk_meta = meta.get("efrs.walk", meta)
+    # Recordings keep the walk's scenario under efrs.walk; simulated .npz walks at the top level.
+    scenario = walk_meta.get("scenario") if isinstance(walk_meta.get("scenario"), dict) else walk_meta
+    environment = str(scenario.get("environment", walk_meta.get("environment", "")) or "")
+    fps = float(scenario.get("fps", walk_meta.get("fps", 0.0)) or 0.0)
     return run_labelled(stream.path.name, stream.items, stream.truths, stream.transitions, config, pipeline,
-                        str(walk_meta.get("environment", "")), float(walk_meta.get("fps", 0.0) or 0.0))  # fmt: skip
+                        environment, fps)  # fmt: skip
 
 
 def simulated_sequence(args: tuple[str, int, float | None, PipelineConfig]) -> LabelledSequence:
