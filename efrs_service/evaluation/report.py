@@ -142,7 +142,11 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
     plot_confusion(m_raw, "walks, pure frames, raw CNN", out / "confusion_walks_raw.png")
     plot_confusion(m_online, f"walks, pure frames, filtered ({online_name})", out / "confusion_walks_filtered.png")
     timelines = []
-    picked = sorted(range(len(sequences)), key=lambda i: (sequences[i].environment, i))
+    # Round-robin over environments, so indoor and outdoor both get a Fig. 13.
+    by_env: dict[str, list[int]] = {}
+    for i, seq in enumerate(sequences):
+        by_env.setdefault(seq.environment, []).append(i)
+    picked = [i for group in zip(*by_env.values(), strict=False) for i in group] if by_env else []
     for i in picked[: options.timelines]:
         seq = sequences[i]
         leads = M.lead_times(seq, seq.online)
