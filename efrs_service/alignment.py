@@ -65,25 +65,28 @@ def to_ground(points_cam: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     return (points_cam @ rotation.T.astype(np.float32)).astype(np.float32, copy=False)
 
 
-def flying_pixels(depth: np.ndarray, confidence: np.ndarray, index: np.ndarray, width: int, jump: float) -> np.ndarray:
+def flying_pixels(depth: np.ndarray, index: np.ndarray, width: int, jump: float) -> np.ndarray:
     """Which of the pixels `index` (into the flattened H x W image) are mixed depth at an edge.
 
     A ToF pixel that straddles a depth edge reports a depth between the two surfaces, so it
     differs from both neighbours along one image axis; a pixel on a real surface differs from
     at most one (at an edge) or from neither. `jump` is the difference that counts, as a
-    fraction of the pixel's depth; invalid neighbours count as no evidence.
+    fraction of the pixel's depth; invalid neighbours (depth 0) count as no evidence.
     """
     n = depth.size
     centre = depth[index]
     limit = jump * np.abs(centre)
     column = index % width
 
-    def differs(offset: int, inside: np.ndarray) -> np.ndarray:
-        neighbour = np.where(inside, index + offset, index)
-        return inside & (confidence[neighbour] > 0) & (np.abs(depth[neighbour] - centre) > limit)
+    def differs(neighbour_index: np.ndarray) -> np.ndarray:
+        # Invalid pixels carry xyz = 0 (the DepthFrame contract): depth 0 is no evidence.
+        neighbour = depth[neighbour_index]
+        return (np.abs(neighbour - centre) > limit) & (neighbour != 0)
 
-    horizontal = differs(-1, column > 0) & differs(1, column < width - 1)
-    vertical = differs(-width, index >= width) & differs(width, index < n - width)
+    horizontal = differs(np.maximum(index - 1, 0)) & differs(np.minimum(index + 1, n - 1))
+    horizontal &= (column > 0) & (column < width - 1)
+    vertical = differs(np.maximum(index - width, 0)) & differs(np.minimum(index + width, n - 1))
+    vertical &= (index >= width) & (index < n - width)
     return horizontal | vertical
 
 
@@ -107,7 +110,7 @@ def ground_slab(
     measured = (flat_confidence > 0) & np.isfinite(y)
     index = np.flatnonzero(measured & (np.abs(y) < half_width_m))
     if flying_pixel_jump > 0.0 and index.size:
-        index = index[~flying_pixels(flat[:, 2], flat_confidence, index, confidence.shape[1], flying_pixel_jump)]
+        index = index[~flying_pixels(flat[:, 2], index, confidence.shape[1], flying_pixel_jump)]
     selected = flat[index]
     range_sq = np.einsum("ij,ij->i", selected, selected)
     selected = selected[(range_sq <= max_range_m * max_range_m) & (range_sq > 0.0)]

@@ -182,13 +182,17 @@ def test_flying_pixels_between_two_surfaces_are_found() -> None:
     from efrs_service.alignment import flying_pixels
 
     depth = np.array([[1.0, 1.0, 1.0, 1.5, 2.0, 2.0, 2.0]])
-    confidence = np.full(depth.shape, 100, np.uint8)
-    flags = flying_pixels(depth.ravel(), confidence.ravel(), np.arange(7), 7, 0.05)
+    flags = flying_pixels(depth.ravel(), np.arange(7), 7, 0.05)
     # Only the pixel between the near and the far surface; the two edge pixels are real.
     assert flags.tolist() == [False, False, False, True, False, False, False]
-    # An invalid neighbour is no evidence of mixing.
-    confidence[0, 4] = 0
-    assert not flying_pixels(depth.ravel(), confidence.ravel(), np.array([3]), 7, 0.05)[0]
+    # An invalid neighbour (xyz = 0) is no evidence of mixing.
+    depth[0, 4] = 0.0
+    assert not flying_pixels(depth.ravel(), np.array([3]), 7, 0.05)[0]
+    # Neither are pixels beyond the image's edge, across rows or columns.
+    # Pixel (0, 2) differs from its left neighbour and from (1, 0), which follows it in memory
+    # but is no neighbour; above it there is nothing.
+    image = np.array([[1.0, 1.0, 5.0], [9.0, 1.0, 1.0]])
+    assert not flying_pixels(image.ravel(), np.array([2]), 3, 0.05)[0]
 
 
 def test_tread_lines_count_columns_not_points() -> None:
