@@ -111,8 +111,9 @@ def ground_slab(
     index = np.flatnonzero(measured & (np.abs(y) < half_width_m))
     if flying_pixel_jump > 0.0 and index.size:
         index = index[~flying_pixels(flat[:, 2], index, confidence.shape[1], flying_pixel_jump)]
-    selected = flat[index]
+    # np.take / np.compress: row selection on (N, 3) arrays is several times faster than [] here.
+    selected = np.take(flat, index, axis=0)
     range_sq = np.einsum("ij,ij->i", selected, selected)
-    selected = selected[(range_sq <= max_range_m * max_range_m) & (range_sq > 0.0)]
+    selected = np.compress((range_sq <= max_range_m * max_range_m) & (range_sq > 0.0), selected, axis=0)
     xz = selected @ rotation[(0, 2), :].T.astype(np.float32)
     return np.ascontiguousarray(xz), int(np.count_nonzero(measured))

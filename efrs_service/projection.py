@@ -32,9 +32,10 @@ def crop_window(slab_xz: np.ndarray, window_m: float) -> Window:
         return Window(slab_xz, 0.0, 0.0)
     x = slab_xz[:, 0]
     x_min = float(x.min())
-    near = slab_xz[x < x_min + window_m]
+    # np.compress: boolean row selection of an (N, 2) array is several times faster than [].
+    near = np.compress(x < x_min + window_m, slab_xz, axis=0)
     z_min = float(near[:, 1].min())
-    inside = near[near[:, 1] < z_min + window_m]
+    inside = np.compress(near[:, 1] < z_min + window_m, near, axis=0)
     return Window(inside, x_min, z_min)
 
 

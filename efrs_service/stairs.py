@@ -69,8 +69,9 @@ class _Grid:
     """
 
     def __init__(self, points_xz: np.ndarray, d: float, column_m: float, rows_per_band: int) -> None:
-        self.x = points_xz[:, 0]
-        self.z = points_xz[:, 1]
+        # Contiguous copies: every later pass over x or z runs several times faster.
+        self.x = np.ascontiguousarray(points_xz[:, 0])
+        self.z = np.ascontiguousarray(points_xz[:, 1])
         self.d = d
         self.rows_per_band = rows_per_band
         self.step = 2.0 * d / rows_per_band
@@ -177,11 +178,12 @@ def estimate_stairs(
     points_xz: np.ndarray,
     d: float,
     min_line_points: int,
-    max_lines: int = 4,
+    max_lines: int = 3,
     min_riser_m: float = 0.05,
     min_tread_m: float = 0.08,
     edge_margin_m: float = 0.03,
     column_m: float = 0.01,
+    max_points: int = 4000,
 ) -> StairEstimate | None:
     """Tread width and riser height from horizontal lines found as eq. 5 finds them.
 
@@ -194,6 +196,10 @@ def estimate_stairs(
     """
     if points_xz.shape[0] == 0:
         return None
+    if points_xz.shape[0] > max_points:
+        # Near the camera a ToF slab holds far more points than centimetre lines need; an
+        # even stride over the raster order thins them uniformly and keeps the stage fast.
+        points_xz = points_xz[:: -(-points_xz.shape[0] // max_points)]
     grid = _Grid(points_xz, d, column_m, rows_per_band=8)
     lines = [
         line
