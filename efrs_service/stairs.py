@@ -113,9 +113,11 @@ def tread_lines(
 
 
 def _count_in_windows(cumulative: np.ndarray, height: int) -> np.ndarray:
-    """Occupied columns of every run of `height` rows, indexed by the run's first row."""
-    per_column = np.vstack((cumulative[height - 1 : height], cumulative[height:] - cumulative[:-height]))
-    return np.count_nonzero(per_column, axis=1)
+    """Occupied columns of every run of `height` rows, indexed by the run's first row.
+
+    `cumulative` is the column-wise running sum with a leading row of zeros.
+    """
+    return np.count_nonzero(cumulative[height:] - cumulative[:-height], axis=1)
 
 
 def _weighted_median_z(z: np.ndarray, cols: np.ndarray, lo: float, resolution: float) -> float:
@@ -128,7 +130,8 @@ def _weighted_median_z(z: np.ndarray, cols: np.ndarray, lo: float, resolution: f
 
 def _tread_lines(grid: _Grid, count: int) -> list[TreadLine]:
     k, d = grid.rows_per_band, grid.d
-    cumulative = np.cumsum(grid.occupied, axis=0)
+    cumulative = np.zeros((grid.occupied.shape[0] + 1, grid.occupied.shape[1]), dtype=np.int32)
+    np.cumsum(grid.occupied, axis=0, out=cumulative[1:])
     scores = _count_in_windows(cumulative, k)
     half = k // 2
     half_scores = _count_in_windows(cumulative, half)
