@@ -1,4 +1,7 @@
-"""Hand-made geometry for tests: surface points posed in front of a camera with a known IMU quaternion."""
+"""Hand-made geometry for tests: surface points posed in front of a camera with a known IMU quaternion.
+
+The poses are built independently of the simulator's camera model; only its rotation helpers are shared.
+"""
 
 from __future__ import annotations
 
@@ -6,30 +9,21 @@ import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import DEFAULT_CAMERA_TO_IMU
+from efrs_service.simulation import gait
 
 MOUNT = np.array(DEFAULT_CAMERA_TO_IMU)
 
 
 def rot_x(deg: float) -> np.ndarray:
-    a = np.radians(deg)
-    return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
-
-
-def rot_y(deg: float) -> np.ndarray:
-    a = np.radians(deg)
-    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return gait.rot_x(np.radians(deg))
 
 
 def rot_z(deg: float) -> np.ndarray:
-    a = np.radians(deg)
-    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    return gait.rot_z(np.radians(deg))
 
 
 def matrix_to_quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
-    w = np.sqrt(max(0.0, 1 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
-    x = np.copysign(np.sqrt(max(0.0, 1 + r[0, 0] - r[1, 1] - r[2, 2])) / 2, r[2, 1] - r[1, 2])
-    y = np.copysign(np.sqrt(max(0.0, 1 - r[0, 0] + r[1, 1] - r[2, 2])) / 2, r[0, 2] - r[2, 0])
-    z = np.copysign(np.sqrt(max(0.0, 1 - r[0, 0] - r[1, 1] + r[2, 2])) / 2, r[1, 0] - r[0, 1])
+    w, x, y, z = gait.matrix_to_quaternion(r)
     return (float(w), float(x), float(y), float(z))
 
 
