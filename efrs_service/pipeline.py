@@ -10,7 +10,7 @@ from drivers.types import DepthFrame, ImuSample
 from efrs_service.alignment import OrientationError, ground_rotation, ground_slab
 from efrs_service.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.classifier import Classifier, load_classifier
-from efrs_service.config import FilterConfig, PipelineConfig
+from efrs_service.config import ConfigError, FilterConfig, PipelineConfig
 from efrs_service.estimate import Estimate, InvalidReason
 from efrs_service.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
 from efrs_service.projection import binary_image, crop_window
@@ -43,8 +43,8 @@ def build_filter(config: FilterConfig) -> DecisionFilter:
         return CausalMedianFilter(config.median_window)
     if config.kind == "hmm":
         return HmmForwardFilter(config.hmm_switch_probability, config.hmm_min_likelihood)
-    raise ValueError(
-        f"filter kind {config.kind!r} needs the whole sequence and cannot run online; "
+    raise ConfigError(
+        f"pipeline.filter.kind: {config.kind!r} needs the whole sequence and cannot run online; "
         "use it in `efrs evaluate`, and raw, median_causal or hmm in the pipeline"
     )
 

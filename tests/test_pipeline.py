@@ -141,3 +141,11 @@ def test_classifier_garbage_is_reported_not_used() -> None:
     frame, imu = scene("level")
     with pytest.raises(RuntimeError, match="classifier returned"):
         pipeline.process(frame, imu)
+
+
+def test_offline_only_filter_is_refused_at_start_up() -> None:
+    from efrs_service.config import ConfigError
+
+    config = parse_config({"pipeline": {"filter": {"kind": "median_centred"}}}).pipeline
+    with pytest.raises(ConfigError, match=r"pipeline\.filter\.kind.*cannot run online"):
+        Pipeline(config)
