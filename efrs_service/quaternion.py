@@ -11,7 +11,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-Quat = tuple[float, float, float, float]
+from drivers.quaternion import Quat, multiply
+from drivers.quaternion import conjugate as conjugate  # re-exported: part of this module's API
 
 _EPS = 1e-12
 
@@ -35,22 +36,6 @@ def same_hemisphere(q: Sequence[float], reference: Sequence[float]) -> Quat:
     if dot(q, reference) < 0.0:
         return (-q[0], -q[1], -q[2], -q[3])
     return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
-
-
-def multiply(a: Sequence[float], b: Sequence[float]) -> Quat:
-    """Hamilton product a ⊗ b (apply b first, then a)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def conjugate(q: Sequence[float]) -> Quat:
-    return (float(q[0]), -float(q[1]), -float(q[2]), -float(q[3]))
 
 
 def slerp(a: Sequence[float], b: Sequence[float], t: float) -> Quat:

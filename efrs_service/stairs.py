@@ -154,15 +154,6 @@ def _tread_lines(grid: _Grid, count: int) -> list[TreadLine]:
     return lines
 
 
-def paper_stairs(points_xz: np.ndarray, d: float) -> StairEstimate | None:
-    """Eq. 5 exactly: the two strongest lines, whatever they are; kept as the reference."""
-    lines = horizontal_lines(points_xz, d, 2)
-    if len(lines) < 2:
-        return None
-    first, second = lines
-    return StairEstimate(abs(second.x_max - first.x_max), abs(second.z_median - first.z_median), (first, second))
-
-
 def tread_end_in_view(line: TreadLine, grid: _Grid, margin_m: float) -> bool:
     """True when the line visibly ends at a riser going up or a drop to a lower tread.
 

@@ -9,25 +9,11 @@ from __future__ import annotations
 
 import math
 
-Quat = tuple[float, float, float, float]
+from drivers.quaternion import Quat, conjugate, multiply
+
 _H = math.sqrt(0.5)
 # q_(L<-ENU) for each local frame the device can report in.
 LOCAL_FROM_ENU: dict[str, Quat] = {"ENU": (1.0, 0.0, 0.0, 0.0), "NED": (0.0, _H, _H, 0.0), "NWU": (_H, 0.0, 0.0, -_H)}
-
-
-def multiply(a: Quat, b: Quat) -> Quat:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def conjugate(q: Quat) -> Quat:
-    return (q[0], -q[1], -q[2], -q[3])
 
 
 def normalize(q: tuple[float, ...]) -> Quat:
