@@ -10,7 +10,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config.yaml"
 
@@ -75,6 +75,12 @@ class FilterConfig(_Strict):
     hmm_min_likelihood: float = Field(
         0.005, gt=0.0, le=1.0, description="hmm: floor added to each class probability (caps one frame's evidence)"
     )
+    hmm_blind_reach_m: float = Field(
+        0.0, ge=0.0, le=5.0, description="hmm: a window ending this close ahead of the camera carries no evidence"
+    )
+    hmm_full_reach_m: float = Field(
+        0.0, ge=0.0, le=5.0, description="hmm: a window reaching this far counts fully (0 = every frame counts fully)"
+    )
 
     @field_validator("median_window_indoor", "median_window_outdoor")
     @classmethod
@@ -82,6 +88,12 @@ class FilterConfig(_Strict):
         if value % 2 == 0:
             raise ValueError("must be an odd number of frames")
         return value
+
+    @model_validator(mode="after")
+    def _reach_order(self) -> FilterConfig:
+        if self.hmm_full_reach_m > 0 and self.hmm_blind_reach_m > self.hmm_full_reach_m:
+            raise ValueError("hmm_blind_reach_m must not exceed hmm_full_reach_m")
+        return self
 
     @property
     def median_window(self) -> int:

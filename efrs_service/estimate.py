@@ -28,6 +28,10 @@ class Estimate:
     stair_height_m: float | None = None
     slab_points: int = 0
     window_points: int = 0
+    # How far ahead of the camera (horizontally) the window's points start and end: a window
+    # that ends near the feet says little about the terrain coming, which the filter weighs.
+    window_near_m: float | None = None
+    window_far_m: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:

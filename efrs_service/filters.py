@@ -17,14 +17,15 @@ from efrs_service.classes import NUM_CLASSES
 
 
 class DecisionFilter(Protocol):
-    """Online filter: `update` takes the classifier's probabilities for one frame."""
+    """Online filter: `update` takes the classifier's probabilities for one frame and how far
+    ahead of the camera that frame's window reaches (metres; None when unknown)."""
 
     name: str
 
     @property
     def delay_frames(self) -> float: ...
 
-    def update(self, probabilities: np.ndarray) -> int: ...
+    def update(self, probabilities: np.ndarray, window_far_m: float | None = None) -> int: ...
 
     def reset(self) -> None: ...
 
@@ -47,7 +48,7 @@ class RawArgmax:
     name = "raw"
     delay_frames = 0.0
 
-    def update(self, probabilities: np.ndarray) -> int:
+    def update(self, probabilities: np.ndarray, window_far_m: float | None = None) -> int:
         return int(np.argmax(_check(probabilities)))
 
     def reset(self) -> None:
@@ -68,7 +69,7 @@ class CausalMedianFilter:
     def delay_frames(self) -> float:
         return (self.window - 1) / 2
 
-    def update(self, probabilities: np.ndarray) -> int:
+    def update(self, probabilities: np.ndarray, window_far_m: float | None = None) -> int:
         self._labels.append(int(np.argmax(_check(probabilities))))
         return _median_label(self._labels)
 
@@ -104,14 +105,26 @@ class HmmForwardFilter:
     frame or two.
     """
 
-    def __init__(self, switch_probability: float = 0.02, min_likelihood: float = 0.005) -> None:
+    def __init__(
+        self,
+        switch_probability: float = 0.02,
+        min_likelihood: float = 0.005,
+        blind_reach_m: float = 0.0,
+        full_reach_m: float = 0.0,
+    ) -> None:
         if not 0.0 < switch_probability < 0.5:
             raise ValueError(f"switch_probability must lie in (0, 0.5), got {switch_probability}")
         if not 0.0 < min_likelihood <= 1.0:
             raise ValueError(f"min_likelihood must lie in (0, 1], got {min_likelihood}")
+        if blind_reach_m < 0.0 or full_reach_m < 0.0 or (full_reach_m > 0.0 and blind_reach_m > full_reach_m):
+            raise ValueError(f"need 0 <= blind_reach_m <= full_reach_m, got {blind_reach_m}, {full_reach_m}")
+        self.blind_reach_m = blind_reach_m
+        self.full_reach_m = full_reach_m
         self.switch_probability = switch_probability
         self.min_likelihood = min_likelihood
-        self.name = f"hmm_{switch_probability:g}_{min_likelihood:g}"
+        self.name = f"hmm_{switch_probability:g}_{min_likelihood:g}" + (
+            f"_reach_{blind_reach_m:g}_{full_reach_m:g}" if full_reach_m > 0 else ""
+        )
         off = switch_probability / (NUM_CLASSES - 1)
         self._transition = np.full((NUM_CLASSES, NUM_CLASSES), off)
         np.fill_diagonal(self._transition, 1.0 - switch_probability)
@@ -141,9 +154,22 @@ class HmmForwardFilter:
     def belief(self) -> np.ndarray | None:
         return None if self._belief is None else self._belief.copy()
 
-    def update(self, probabilities: np.ndarray) -> int:
+    def evidence_weight(self, window_far_m: float | None) -> float:
+        """1 for a window reaching `full_reach_m` ahead or more, falling linearly to 0 at
+        `blind_reach_m`: a window that ends at the feet shows the terrain underfoot, not ahead."""
+        if window_far_m is None or self.full_reach_m <= 0.0:
+            return 1.0
+        if self.full_reach_m == self.blind_reach_m:
+            return 1.0 if window_far_m >= self.full_reach_m else 0.0
+        return float(np.clip((window_far_m - self.blind_reach_m) / (self.full_reach_m - self.blind_reach_m), 0.0, 1.0))
+
+    def update(self, probabilities: np.ndarray, window_far_m: float | None = None) -> int:
         p = _check(probabilities)
         likelihood = np.clip(p, 0.0, None) + self.min_likelihood
+        weight = self.evidence_weight(window_far_m)
+        if weight < 1.0:
+            # Tempered evidence: a weight of 0 leaves the prior as it is.
+            likelihood = likelihood**weight
         prior = np.full(NUM_CLASSES, 1.0 / NUM_CLASSES) if self._belief is None else self._belief @ self._transition
         posterior = prior * likelihood
         self._belief = posterior / posterior.sum()
@@ -153,7 +179,13 @@ class HmmForwardFilter:
         self._belief = None
 
 
-def run_filter(filter_: DecisionFilter, probabilities: np.ndarray) -> np.ndarray:
-    """The online filter over a whole (N, 5) sequence, from a fresh state."""
+def run_filter(
+    filter_: DecisionFilter, probabilities: np.ndarray, window_far_m: np.ndarray | None = None
+) -> np.ndarray:
+    """The online filter over a whole (N, 5) sequence (and its (N,) window reach), from a fresh state."""
     filter_.reset()
-    return np.array([filter_.update(p) for p in probabilities], dtype=np.int64)
+    if window_far_m is None or len(window_far_m) != len(probabilities):
+        reach: list[float | None] = [None] * len(probabilities)
+    else:
+        reach = [None if not np.isfinite(r) else float(r) for r in window_far_m]
+    return np.array([filter_.update(p, r) for p, r in zip(probabilities, reach, strict=True)], dtype=np.int64)

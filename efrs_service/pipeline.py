@@ -42,7 +42,8 @@ def build_filter(config: FilterConfig) -> DecisionFilter:
     if config.kind == "median_causal":
         return CausalMedianFilter(config.median_window)
     if config.kind == "hmm":
-        return HmmForwardFilter(config.hmm_switch_probability, config.hmm_min_likelihood)
+        return HmmForwardFilter(config.hmm_switch_probability, config.hmm_min_likelihood, config.hmm_blind_reach_m,
+                                config.hmm_full_reach_m)
     raise ConfigError(
         f"pipeline.filter.kind: {config.kind!r} needs the whole sequence and cannot run online; "
         "use it in `efrs evaluate`, and raw, median_causal or hmm in the pipeline"
@@ -116,7 +117,8 @@ class Pipeline:
         raw = int(np.argmax(probabilities))
         t3 = clock()
         timings["classify"] = (t3 - t2) / 1e6
-        filtered = self.filter.update(probabilities)
+        window_far_m = float(window.points[:, 0].max())
+        filtered = self.filter.update(probabilities, window_far_m)
         t4 = clock()
         timings["filter"] = (t4 - t3) / 1e6
 
@@ -145,5 +147,7 @@ class Pipeline:
             stair_height_m=height,
             slab_points=int(slab.shape[0]),
             window_points=int(window.points.shape[0]),
+            window_near_m=window.x_min,
+            window_far_m=window_far_m,
             timings_ms=timings,
         )

@@ -118,3 +118,50 @@ def test_noisy_sequence_hmm_beats_raw_and_the_causal_median() -> None:
     changes = np.count_nonzero(np.diff(truth))
     assert np.sum(hmm != truth) <= np.sum(centred != truth) + 2 * changes
     assert set(np.unique(hmm)) <= {int(t) for t in Terrain}
+
+
+def test_windows_ending_at_the_feet_do_not_undo_a_change_seen_ahead() -> None:
+    # The gait swings the camera down every cycle: its window then ends ~0.5 m ahead and shows
+    # the terrain underfoot, while the change seen further ahead is still coming.
+    far_look, near_look = 1.6, 0.5
+    labels = [0] * 30 + [3] * 6 + [0] * 8 + [3] * 6
+    reach = [far_look] * 36 + [near_look] * 8 + [far_look] * 6
+    probs = onehot(labels, 0.999)
+    plain = run_filter(HmmForwardFilter(0.02, 0.005), probs, np.array(reach))
+    weighted = run_filter(HmmForwardFilter(0.02, 0.005, 0.8, 1.2), probs, np.array(reach))
+    assert np.all(plain[37:44] == 0)  # every frame counts: the dip flips it back (after one frame)
+    assert weighted[31] == 3 and np.all(weighted[31:] == 3)  # held through the dip
+
+
+def test_evidence_weight_ramps_between_blind_and_full_reach() -> None:
+    f = HmmForwardFilter(0.02, 0.005, 0.8, 1.2)
+    assert f.evidence_weight(0.5) == 0.0
+    assert f.evidence_weight(1.0) == pytest.approx(0.5)
+    assert f.evidence_weight(2.0) == 1.0
+    assert f.evidence_weight(None) == 1.0  # unknown reach: the frame counts fully
+    assert HmmForwardFilter().evidence_weight(0.1) == 1.0  # weighting off by parameters
+    # A frame with no weight leaves the belief where the prior puts it.
+    f.update(onehot([2])[0], 2.0)
+    before = f.belief
+    f.update(onehot([4], 0.999)[0], 0.3)
+    after = f.belief
+    assert before is not None and after is not None
+    assert int(np.argmax(after)) == 2 and after[4] < 0.05
+
+
+def test_unknown_reach_in_a_sequence_counts_fully() -> None:
+    labels = [0] * 20 + [1] * 10
+    reach = np.full(30, np.nan)
+    out = run_filter(HmmForwardFilter(0.02, 0.005, 0.8, 1.2), onehot(labels), reach)
+    assert out[-1] == 1
+
+
+@pytest.mark.parametrize(("blind", "full"), [(-0.1, 1.0), (1.5, 1.0)])
+def test_bad_reach_parameters_are_rejected(blind, full) -> None:
+    with pytest.raises(ValueError, match="blind_reach_m"):
+        HmmForwardFilter(0.02, 0.005, blind, full)
+    from efrs_service.config import ConfigError
+
+    if blind >= 0:
+        with pytest.raises(ConfigError, match="hmm_blind_reach_m"):
+            parse_config({"pipeline": {"filter": {"hmm_blind_reach_m": blind, "hmm_full_reach_m": full}}})

@@ -149,3 +149,17 @@ def test_offline_only_filter_is_refused_at_start_up() -> None:
     config = parse_config({"pipeline": {"filter": {"kind": "median_centred"}}}).pipeline
     with pytest.raises(ConfigError, match=r"pipeline\.filter\.kind.*cannot run online"):
         Pipeline(config)
+
+
+def test_window_reach_follows_where_the_camera_looks() -> None:
+    # Camera 0.5 m up; the pico flexx sees 22.5 deg either side of its axis vertically.
+    pipeline = make_pipeline()
+    ahead = pipeline.process(*scene("level", 30.0))
+    down = pipeline.process(*scene("level", 60.0))
+    assert ahead.window_near_m == pytest.approx(0.5 / np.tan(np.radians(52.5)), abs=0.05)
+    assert ahead.window_far_m == pytest.approx(ahead.window_near_m + 1.0, abs=0.02)
+    # Looking down, the window ends where the view ends, ~0.65 m ahead: about the feet, not what comes.
+    assert down.window_far_m == pytest.approx(0.5 / np.tan(np.radians(37.5)), abs=0.05)
+    assert down.window_far_m < ahead.window_far_m - 0.5
+    back = Estimate.from_dict(ahead.to_dict())
+    assert (back.window_near_m, back.window_far_m) == (ahead.window_near_m, ahead.window_far_m)

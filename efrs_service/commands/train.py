@@ -34,6 +34,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="label of a walk frame whose window holds two classes: the class ahead once it covers "
                         "--anticipate of the window (default), or the window's majority")
     p.add_argument("--anticipate", type=float, default=0.2, help="share of the window the class ahead must cover")
+    p.add_argument("--transition-weight", type=float, default=1.0,
+                   help="how much more often walk frames in transition (window of two classes) are drawn")
     p.add_argument("--workers", type=int, default=2, help="processes simulating walks")
     p.add_argument("--cache-dir", type=Path, default=PROJECT_ROOT / ".cache" / "training",
                    help="dataset cache (npz), reused when the recipe matches")
@@ -51,7 +53,8 @@ def _positive(name: str, value: float | int | None, allow_zero: bool = False) ->
 def run(args: argparse.Namespace) -> int:
     from efrs_service.cli import UsageError
 
-    for name in ("epochs", "lr", "batch_size", "threads", "max_batches", "workers", "walk_duration"):
+    for name in ("epochs", "lr", "batch_size", "threads", "max_batches", "workers", "walk_duration",
+                 "transition_weight"):
         _positive(f"--{name.replace('_', '-')}", getattr(args, name))
     for name in ("paper_per_class", "paper_augmented", "train_walks", "clean_walks", "val_walks", "walk_augmented"):
         _positive(f"--{name.replace('_', '-')}", getattr(args, name), allow_zero=True)
@@ -74,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     options = TrainOptions(epochs=args.epochs, learning_rate=args.lr, momentum=args.momentum,
                            batch_size=args.batch_size, seed=args.seed, threads=args.threads,
-                           max_batches=args.max_batches)  # fmt: skip
+                           max_batches=args.max_batches, transition_weight=args.transition_weight)  # fmt: skip
     dataset = build_dataset(recipe, config, None if args.no_cache else args.cache_dir, workers=args.workers)
     try:
         metadata = train_and_export(dataset, options, config, args.out)

@@ -66,7 +66,7 @@ def filter_outputs(seq: LabelledSequence, hmm: HmmForwardFilter) -> dict[str, np
     for w in (7, 11):
         out[f"median_causal_{w}"] = run_filter(CausalMedianFilter(w), seq.probabilities)
         out[f"median_centred_{w}"] = centred_median(raw.tolist(), w) if len(raw) else raw
-    out[hmm.name] = run_filter(hmm, seq.probabilities)
+    out[hmm.name] = run_filter(hmm, seq.probabilities, seq.window_far_m)
     out[TRUTH] = seq.label
     return out
 

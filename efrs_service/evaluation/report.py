@@ -130,7 +130,7 @@ def compare_filters(sequences: list[LabelledSequence], hmm: HmmForwardFilter) ->
 def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out: Path,
                   options: EvaluationOptions) -> dict[str, Any]:
     f = config.filter
-    hmm = HmmForwardFilter(f.hmm_switch_probability, f.hmm_min_likelihood)
+    hmm = HmmForwardFilter(f.hmm_switch_probability, f.hmm_min_likelihood, f.hmm_blind_reach_m, f.hmm_full_reach_m)
     rows, details = compare_filters(sequences, hmm)
     plot_filter_comparison(rows, out / "filter_comparison.png")
     label = np.concatenate([s.label for s in sequences]) if sequences else np.zeros(0, np.int64)

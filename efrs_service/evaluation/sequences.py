@@ -47,6 +47,8 @@ class LabelledSequence:
     frames: int = 0  # all frames, valid or not
     online_filter: str = ""
     fractions: np.ndarray | None = None  # (N, 5) share of each class in the true window; NaN where unknown
+    window_near_m: np.ndarray | None = None  # (N,) how far ahead the window starts and ends (m); NaN where unknown
+    window_far_m: np.ndarray | None = None
 
     @property
     def raw(self) -> np.ndarray:
@@ -73,10 +75,15 @@ def load_sequences(path: Path) -> list[LabelledSequence]:
     with np.load(path) as data:
         out = []
         for i in range(int(data["count"])):
-            values = {f.name: data[f"{i}/{f.name}"] for f in dataclasses.fields(LabelledSequence)}
+            # Files written before a field existed lack it: an empty array stands for None.
+            values = {f.name: data[f"{i}/{f.name}"] if f"{i}/{f.name}" in data else np.zeros(0)
+                      for f in dataclasses.fields(LabelledSequence)}  # fmt: skip
             values["transitions"] = [TransitionTruth(float(t), int(a), int(b)) for t, a, b in values["transitions"]]
             if values["fractions"].ndim != 2:
                 values["fractions"] = None
+            for key in ("window_near_m", "window_far_m"):
+                if values[key].shape != values["t_s"].shape:
+                    values[key] = None
             for key in ("name", "environment", "online_filter"):
                 values[key] = str(values[key])
             values["fps"], values["frames"] = float(values["fps"]), int(values["frames"])
@@ -142,19 +149,23 @@ def run_labelled(
             t_s, estimate.probabilities, Terrain[estimate.filtered_class.upper()].value, _terrain(_get(truth, "label")),
             bool(_get(truth, "pure", True)), _nan(_get(truth, "slope_deg")), _nan(_get(truth, "stair_width_m")),
             _nan(_get(truth, "stair_height_m")), _nan(estimate.slope_deg), _nan(estimate.stair_width_m),
-            _nan(estimate.stair_height_m), _fractions(_get(truth, "class_fractions")),
+            _nan(estimate.stair_height_m), _fractions(_get(truth, "class_fractions")), _nan(estimate.window_near_m),
+            _nan(estimate.window_far_m),
         ))  # fmt: skip
     if rows:
         cols = list(zip(*rows, strict=True))
         arrays = [np.asarray(cols[0]), np.asarray(cols[1], dtype=np.float32), np.asarray(cols[2], np.int64),
                   np.asarray(cols[3], np.int64), np.asarray(cols[4], bool)] + [np.asarray(c, float) for c in cols[5:11]]
         fractions = np.asarray(cols[11], float).reshape(-1, NUM_CLASSES)
+        window_near_m, window_far_m = np.asarray(cols[12], float), np.asarray(cols[13], float)
     else:
         arrays = [np.zeros(0), np.zeros((0, NUM_CLASSES), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64),
                   np.zeros(0, bool)] + [np.zeros(0) for _ in range(6)]
         fractions = np.zeros((0, NUM_CLASSES))
+        window_near_m, window_far_m = np.zeros(0), np.zeros(0)
     return LabelledSequence(name, environment, fps, *arrays, transitions=_transitions(transitions), frames=k,
-                            online_filter=getattr(pipeline.filter, "name", ""), fractions=fractions)  # fmt: skip
+                            online_filter=getattr(pipeline.filter, "name", ""), fractions=fractions,
+                            window_near_m=window_near_m, window_far_m=window_far_m)  # fmt: skip
 
 
 def from_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline) -> LabelledSequence:

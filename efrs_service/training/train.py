@@ -37,6 +37,9 @@ class TrainOptions:
     threads: int = 2
     max_batches: int | None = None  # stop each epoch early (smoke tests)
     balance_classes: bool = True
+    # Walk frames whose window holds two classes are few (a second or so per transition) yet they
+    # decide the lead time; this multiplies how often they are drawn.
+    transition_weight: float = 1.0
 
 
 @dataclass
@@ -132,6 +135,7 @@ def train_model(dataset: Dataset, options: TrainOptions, image_size: int) -> tup
     counts = train.class_counts().astype(np.float64)
     # Walks are mostly level ground; drawing each class equally often keeps the rare ones learnt.
     weights = 1.0 / counts[train.labels] if options.balance_classes else np.ones(len(train))
+    weights = np.where(train.pure, weights, weights * options.transition_weight)
     weights /= weights.sum()
     batches_per_epoch = int(np.ceil(len(train) / options.batch_size))
     if options.max_batches is not None:
@@ -242,7 +246,8 @@ def train_and_export(
         "training": {
             "seed": options.seed, "epochs": options.epochs, "learning_rate": options.learning_rate,
             "momentum": options.momentum, "batch_size": options.batch_size, "optimiser": "SGD with momentum",
-            "class_balanced_sampling": options.balance_classes, "max_batches": options.max_batches,
+            "class_balanced_sampling": options.balance_classes, "transition_weight": options.transition_weight,
+            "max_batches": options.max_batches,
             "steps": history.step[-1] if history.step else 0, "seconds": round(elapsed, 1),
             "torch": torch.__version__, "python": platform.python_version(),
         },
