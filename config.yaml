@@ -60,6 +60,10 @@ pipeline:
     median_window_outdoor: 11
     hmm_switch_probability: 0.02   # prior chance per frame that the class ahead changes
     hmm_min_likelihood: 0.005      # floor on each class probability: caps one frame's evidence
+    # A window ending this close ahead (the gait swings the camera down at the feet) says nothing
+    # about the terrain coming; from blind to full reach a frame's evidence counts 0 -> 1.
+    hmm_blind_reach_m: 0.8
+    hmm_full_reach_m: 1.2
   sync:
     method: slerp            # slerp: orientation at the frame's time (default) | latest: the paper's
     imu_max_age_ms: 50.0

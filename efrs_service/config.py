@@ -76,10 +76,10 @@ class FilterConfig(_Strict):
         0.005, gt=0.0, le=1.0, description="hmm: floor added to each class probability (caps one frame's evidence)"
     )
     hmm_blind_reach_m: float = Field(
-        0.0, ge=0.0, le=5.0, description="hmm: a window ending this close ahead of the camera carries no evidence"
+        0.8, ge=0.0, le=5.0, description="hmm: a window ending this close ahead of the camera carries no evidence"
     )
     hmm_full_reach_m: float = Field(
-        0.0, ge=0.0, le=5.0, description="hmm: a window reaching this far counts fully (0 = every frame counts fully)"
+        1.2, ge=0.0, le=5.0, description="hmm: a window reaching this far counts fully (0 = every frame counts fully)"
     )
 
     @field_validator("median_window_indoor", "median_window_outdoor")

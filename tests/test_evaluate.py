@@ -150,3 +150,16 @@ def test_switching_to_terrain_coming_into_view_is_not_spurious() -> None:
     other = make_sequence(labels, [L] * 30 + [DS] * 5 + [L] * 15 + [UR] * 50)
     other.fractions = fractions
     assert M.spurious_switches(other, other.online) == [pytest.approx(30 / FPS)]
+
+
+def test_first_sight_is_when_the_new_class_first_comes_into_view() -> None:
+    labels = [L] * 50 + [US] * 50
+    seq = make_sequence(labels, transitions=[(75 / FPS, L, US)])
+    visible = np.zeros((100, NUM_CLASSES))
+    visible[:, L] = 1.0
+    visible[30:33, US] = 0.15  # a glimpse at frame 30, then out of view again
+    visible[40:, US] = 0.6
+    seq.visible_fractions = visible
+    assert M.first_sight_leads(seq) == [pytest.approx((75 - 30) / FPS)]
+    seq.visible_fractions = None
+    assert M.first_sight_leads(seq) == [None]

@@ -11,6 +11,7 @@ import pytest
 from efrs_service.classes import Terrain
 from efrs_service.simulation.walk import (
     DEFAULT_MOUNT,
+    FrameTruth,
     TerrainSegment,
     WalkPlan,
     WalkScenario,
@@ -209,6 +210,17 @@ def test_truth_follows_the_scenario_and_transitions_are_in_order():
     # The camera sees the stairs before the foot gets there.
     first_stairs = next(t.t_s for t in truths if t.label is Terrain.UP_STAIRS and t.pure)
     assert first_stairs < transitions[0].time_s - 0.2
+    # What is in view of the window: shares of its points, and only of classes the window covers.
+    for t in truths:
+        if t.window_visible:
+            assert sum(t.visible_fractions) == pytest.approx(1.0)
+            assert all(v == 0 or c > 0 for v, c in zip(t.visible_fractions, t.class_fractions, strict=True))
+    # Climbing, the landing above covers the window before it is in view.
+    top = transitions[1]
+    hidden = [t for t in truths if t.t_s < top.time_s and t.class_fractions[Terrain.LEVEL_GROUND] > 0.3]
+    assert hidden and min(t.visible_fractions[Terrain.LEVEL_GROUND] - t.class_fractions[Terrain.LEVEL_GROUND]
+                          for t in hidden) < -0.2
+    assert FrameTruth.from_dict(truths[0].to_dict()) == truths[0]
 
 
 def test_heading_changes_only_the_imu_yaw():

@@ -30,9 +30,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--val-walks", type=int, default=12, help="simulated validation walks (other seeds)")
     p.add_argument("--walk-duration", type=float, default=30.0, help="seconds per walk")
     p.add_argument("--walk-augmented", type=int, default=1, help="augmented passes over each training walk")
-    p.add_argument("--walk-label", choices=("anticipate", "majority"), default="anticipate",
+    p.add_argument("--walk-label", choices=("anticipate", "anticipate_visible", "majority"), default="anticipate",
                    help="label of a walk frame whose window holds two classes: the class ahead once it covers "
-                        "--anticipate of the window (default), or the window's majority")
+                        "--anticipate of the window (default) or of its points in view (else the class most "
+                        "in view), or the window's majority")
     p.add_argument("--anticipate", type=float, default=0.2, help="share of the window the class ahead must cover")
     p.add_argument("--transition-weight", type=float, default=1.0,
                    help="how much more often walk frames in transition (window of two classes) are drawn")

@@ -11,6 +11,10 @@ Definitions (the paper leaves some implicit; these are ours, used everywhere in 
   correct output is the first frame after the previous transition from which the filtered class
   is the new class without a break up to the transition moment; lead time = transition time
   minus that frame's time. Not the new class at the transition moment: missed (no lead time).
+- First sight (a ceiling on lead time): for each transition, the time from the first frame after
+  the previous transition in which the new class covers >= 10 % of the window's points in view
+  (simulator truth) to the transition. No causal system fed these windows can hold the new class
+  longer than that; below 0.6 s the view, not the classifier, limits the lead time.
 - Spurious switch: a change of the output to a class that, within +-0.5 s, neither is the true
   class of any frame nor covers at least 10 % of any frame's window (when the truth gives the
   window's class shares). Switching early to the terrain coming into the window is the point of
@@ -126,6 +130,22 @@ def lead_times(seq: LabelledSequence, output: np.ndarray) -> list[LeadTime]:
                 k -= 1
             lead = float(tr.time_s - seq.t_s[inside[k]])
         out.append(LeadTime(seq.name, tr.time_s, CLASS_NAMES[tr.from_class], CLASS_NAMES[tr.to_class], lead))
+        previous = tr.time_s
+    return out
+
+
+def first_sight_leads(seq: LabelledSequence) -> list[float | None]:
+    """Per transition, its time minus the first frame since the previous one that shows the new
+    class in view (see the module's definition); None where the truth has no visible shares."""
+    visible = seq.visible_fractions
+    if visible is None or len(visible) != len(seq.t_s) or not np.isfinite(visible).any():
+        return [None] * len(seq.transitions)
+    out: list[float | None] = []
+    previous = -np.inf
+    for tr in seq.transitions:
+        inside = np.flatnonzero((seq.t_s > previous) & (seq.t_s <= tr.time_s))
+        seen = inside[np.nan_to_num(visible[inside, tr.to_class]) >= IN_VIEW_FRACTION]
+        out.append(float(tr.time_s - seq.t_s[seen[0]]) if seen.size else 0.0)
         previous = tr.time_s
     return out
 

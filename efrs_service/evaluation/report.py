@@ -119,6 +119,7 @@ def compare_filters(sequences: list[LabelledSequence], hmm: HmmForwardFilter) ->
             "switches_not_settled": missed_switch,
             "transitions": len(leads), "detected": len(detected),
             "min_lead_s": min(detected) if detected else None, "mean_lead_s": _mean(detected),
+            "lead_at_target": sum(1 for x in detected if x >= TARGET_LEAD_S),
             "spurious_switches": len(spurious),
         }  # fmt: skip
         rows.append(row)
@@ -132,6 +133,14 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
     f = config.filter
     hmm = HmmForwardFilter(f.hmm_switch_probability, f.hmm_min_likelihood, f.hmm_blind_reach_m, f.hmm_full_reach_m)
     rows, details = compare_filters(sequences, hmm)
+    sight = [lead for seq in sequences for lead in M.first_sight_leads(seq)]
+    for name in details:
+        for lead, first in zip(details[name]["lead_times"], sight, strict=True):
+            lead["first_sight_s"] = first
+    known = [x for x in sight if x is not None]
+    first_sight = {"transitions": len(sight), "known": len(known),
+                   "below_target": sum(1 for x in known if x < TARGET_LEAD_S),
+                   "min_s": min(known) if known else None}  # fmt: skip
     plot_filter_comparison(rows, out / "filter_comparison.png")
     label = np.concatenate([s.label for s in sequences]) if sequences else np.zeros(0, np.int64)
     pure = np.concatenate([s.pure for s in sequences]) if sequences else np.zeros(0, bool)
@@ -166,7 +175,7 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
         "per_class_accuracy_raw": M.per_class_accuracy(m_raw),
         "per_class_accuracy_filtered": M.per_class_accuracy(m_online),
         "confusion_raw": m_raw.tolist(), "confusion_filtered": m_online.tolist(),
-        "filters": rows, "filter_details": details, "timelines": timelines,
+        "filters": rows, "filter_details": details, "timelines": timelines, "first_sight": first_sight,
     }  # fmt: skip
 
 
@@ -185,8 +194,12 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
         out.append({"target": "walks, pure frames, raw >= 97 %", "value": walks["accuracy_pure_raw"],
                     "passed": (walks["accuracy_pure_raw"] or 0) >= TARGET_WALK_RAW})
         if online is not None:
+            sight = walks.get("first_sight") or {}
+            ceiling = (f"; new class first in view < 0.6 s before the transition on {sight['below_target']}/"
+                       f"{sight['known']}" if sight.get("known") else "")
             out.append({"target": "every transition detected, lead time >= 0.6 s",
-                        "value": f"{online['detected']}/{online['transitions']}, min {online['min_lead_s']}",
+                        "value": f"{online['detected']}/{online['transitions']}, "
+                                 f"{online['lead_at_target']} with lead >= 0.6 s, min {online['min_lead_s']}{ceiling}",
                         "passed": online["detected"] == online["transitions"]
                         and (online["min_lead_s"] is None or online["min_lead_s"] >= TARGET_LEAD_S)})
             out.append({"target": "no spurious switch", "value": online["spurious_switches"],
@@ -250,11 +263,13 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
               "filtered output (the new class without a break up to the transition) to the moment the foot "
               "reaches the transition (paper Fig. 13).", "",
               "| filter | online | acc. pure | acc. all | switch delay (fr) | added delay (fr) | detected | "
-              "min lead (s) | mean lead (s) | spurious |", "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+              "lead >= 0.6 s | min lead (s) | mean lead (s) | spurious |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for r in walks["filters"]:
             L.append(f"| {r['filter']} | {'yes' if r['online'] else 'no'} | {_pct(r['accuracy_pure'])} | "
                      f"{_pct(r['accuracy_all'])} | {_num(r['switch_delay_frames'])} | {_num(r['added_delay_frames'])} | "
-                     f"{r['detected']}/{r['transitions']} | {_num(r['min_lead_s'])} | {_num(r['mean_lead_s'])} | "
+                     f"{r['detected']}/{r['transitions']} | {r.get('lead_at_target', '')} | {_num(r['min_lead_s'])} | "
+                     f"{_num(r['mean_lead_s'])} | "
                      f"{r['spurious_switches']} |")  # fmt: skip
         L += ["", "![filters](filter_comparison.png)", "", "### Feature errors (layout of the paper's Tables III / IV)", "",
               "Mean percent error over pure frames of the class that the online filter classified right; "
@@ -273,10 +288,12 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
         lead_rows = walks["filter_details"][walks["online_filter"]]["lead_times"] if walks["online_filter"] in \
             walks["filter_details"] else []  # fmt: skip
         L += ["", f"### Lead time per transition ({walks['online_filter']})", "",
-              "| sequence | t (s) | from | to | lead (s) |", "|---|---|---|---|---|"]
+              "First sight: how long before the transition the new class first covered >= 10 % of the "
+              "window's points in view (simulator truth), the most any classifier of these windows could reach.",
+              "", "| sequence | t (s) | from | to | lead (s) | first sight (s) |", "|---|---|---|---|---|---|"]
         for lead in lead_rows:
             L.append(f"| {lead['sequence']} | {lead['time_s']:.2f} | {lead['from_class']} | {lead['to_class']} | "
-                     f"{_num(lead['lead_s'])} |")  # fmt: skip
+                     f"{_num(lead['lead_s'])} | {_num(lead.get('first_sight_s'))} |")  # fmt: skip
     path.write_text("\n".join(L) + "\n")
     return path
 

@@ -47,6 +47,7 @@ class LabelledSequence:
     frames: int = 0  # all frames, valid or not
     online_filter: str = ""
     fractions: np.ndarray | None = None  # (N, 5) share of each class in the true window; NaN where unknown
+    visible_fractions: np.ndarray | None = None  # (N, 5) share of the window's points in view per class
     window_near_m: np.ndarray | None = None  # (N,) how far ahead the window starts and ends (m); NaN where unknown
     window_far_m: np.ndarray | None = None
 
@@ -79,8 +80,9 @@ def load_sequences(path: Path) -> list[LabelledSequence]:
             values = {f.name: data[f"{i}/{f.name}"] if f"{i}/{f.name}" in data else np.zeros(0)
                       for f in dataclasses.fields(LabelledSequence)}  # fmt: skip
             values["transitions"] = [TransitionTruth(float(t), int(a), int(b)) for t, a, b in values["transitions"]]
-            if values["fractions"].ndim != 2:
-                values["fractions"] = None
+            for key in ("fractions", "visible_fractions"):
+                if values[key].ndim != 2:
+                    values[key] = None
             for key in ("window_near_m", "window_far_m"):
                 if values[key].shape != values["t_s"].shape:
                     values[key] = None
@@ -149,23 +151,26 @@ def run_labelled(
             t_s, estimate.probabilities, Terrain[estimate.filtered_class.upper()].value, _terrain(_get(truth, "label")),
             bool(_get(truth, "pure", True)), _nan(_get(truth, "slope_deg")), _nan(_get(truth, "stair_width_m")),
             _nan(_get(truth, "stair_height_m")), _nan(estimate.slope_deg), _nan(estimate.stair_width_m),
-            _nan(estimate.stair_height_m), _fractions(_get(truth, "class_fractions")), _nan(estimate.window_near_m),
-            _nan(estimate.window_far_m),
+            _nan(estimate.stair_height_m), _fractions(_get(truth, "class_fractions")),
+            _fractions(_get(truth, "visible_fractions")), _nan(estimate.window_near_m), _nan(estimate.window_far_m),
         ))  # fmt: skip
     if rows:
         cols = list(zip(*rows, strict=True))
         arrays = [np.asarray(cols[0]), np.asarray(cols[1], dtype=np.float32), np.asarray(cols[2], np.int64),
                   np.asarray(cols[3], np.int64), np.asarray(cols[4], bool)] + [np.asarray(c, float) for c in cols[5:11]]
         fractions = np.asarray(cols[11], float).reshape(-1, NUM_CLASSES)
-        window_near_m, window_far_m = np.asarray(cols[12], float), np.asarray(cols[13], float)
+        visible = np.asarray(cols[12], float).reshape(-1, NUM_CLASSES)
+        window_near_m, window_far_m = np.asarray(cols[13], float), np.asarray(cols[14], float)
     else:
         arrays = [np.zeros(0), np.zeros((0, NUM_CLASSES), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64),
                   np.zeros(0, bool)] + [np.zeros(0) for _ in range(6)]
         fractions = np.zeros((0, NUM_CLASSES))
         window_near_m, window_far_m = np.zeros(0), np.zeros(0)
+        visible = np.zeros((0, NUM_CLASSES))
     return LabelledSequence(name, environment, fps, *arrays, transitions=_transitions(transitions), frames=k,
                             online_filter=getattr(pipeline.filter, "name", ""), fractions=fractions,
-                            window_near_m=window_near_m, window_far_m=window_far_m)  # fmt: skip
+                            visible_fractions=visible, window_near_m=window_near_m,
+                            window_far_m=window_far_m)  # fmt: skip
 
 
 def from_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline) -> LabelledSequence:

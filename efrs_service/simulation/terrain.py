@@ -230,6 +230,12 @@ class TerrainProfile:
         i = int(np.clip(np.searchsorted(self._starts, s, side="right") - 1, 0, len(self.placed) - 1))
         return self.placed[i]
 
+    def kinds_at(self, s: np.ndarray) -> np.ndarray:
+        """Terrain class (int) of the segment under each walking distance in `s`."""
+        starts = np.array([p.start_s for p in self.placed])
+        kinds = np.array([int(p.kind) for p in self.placed])
+        return kinds[np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(kinds) - 1)]
+
     def coverage(self, start_s: float, end_s: float) -> tuple[np.ndarray, PlacedSegment | None]:
         """Fraction of [start_s, end_s] covered by each class, and the largest-covering segment of
         the dominant class."""

@@ -32,7 +32,7 @@ from typing import Literal
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.classes import Terrain
+from efrs_service.classes import NUM_CLASSES, Terrain
 from efrs_service.config import DEFAULT_CAMERA_TO_IMU
 from efrs_service.simulation.gait import (
     GaitParams,
@@ -193,6 +193,9 @@ class FrameTruth:
     stair_height_m: float | None
     next_transition: int | None  # index into the walk's transitions of the next one ahead
     class_fractions: tuple[float, ...] = ()  # share of the window per class, in Terrain order
+    # Share of the window's slab points (what the camera actually sees of it) on each class: the
+    # window's far part can be hidden, e.g. a landing above the camera or treads below an edge.
+    visible_fractions: tuple[float, ...] = ()
     window_visible: bool = True  # False: no slab point in view, window starts at the foot
     window_start_x_m: float = 0.0  # x_min: how far ahead of the camera (ground frame) the window starts
     camera_s_m: float = 0.0
@@ -205,6 +208,7 @@ class FrameTruth:
         d = dict(self.__dict__)
         d["label"] = self.label.label
         d["class_fractions"] = list(self.class_fractions)
+        d["visible_fractions"] = list(self.visible_fractions)
         return d
 
     @classmethod
@@ -212,6 +216,7 @@ class FrameTruth:
         d = dict(d)
         d["label"] = Terrain[d["label"].upper()]
         d["class_fractions"] = tuple(d.get("class_fractions", ()))
+        d["visible_fractions"] = tuple(d.get("visible_fractions", ()))
         return cls(**d)
 
 
@@ -267,6 +272,10 @@ def frame_truth(
     start = float(pts[nearest, 0]) if in_view else float(pose.position[0])
     x_min = float(x[nearest]) if in_view else 0.0
     fractions, seg = profile.coverage(start, start + WINDOW_M)
+    window_s = pts[slab, 0]
+    window_s = window_s[(window_s >= start) & (window_s < start + WINDOW_M)]
+    seen = np.bincount(profile.kinds_at(window_s), minlength=NUM_CLASSES).astype(float)
+    visible = seen / seen.sum() if seen.sum() else seen
     label = Terrain(int(np.argmax(fractions)))
     slope = width = height = None
     if seg is not None and seg.kind.is_stairs:
@@ -282,7 +291,8 @@ def frame_truth(
         window_start_s=start, window_end_s=start + WINDOW_M,
         slope_deg=slope, stair_width_m=width, stair_height_m=height,
         next_transition=nxt if nxt < len(transition_times) else None,
-        class_fractions=tuple(float(f) for f in fractions), window_visible=in_view, window_start_x_m=x_min,
+        class_fractions=tuple(float(f) for f in fractions), visible_fractions=tuple(float(f) for f in visible),
+        window_visible=in_view, window_start_x_m=x_min,
         camera_s_m=float(pose.position[0]), camera_height_m=float(pose.position[2]) - z_below,
         pitch_deg=pitch, roll_deg=roll, yaw_deg=math.degrees(yaw),
     )

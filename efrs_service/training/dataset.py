@@ -60,6 +60,9 @@ def walk_specs(count: int, seed_base: int, duration_s: float | None, noise: bool
     return out
 
 
+WALK_LABELS = ("majority", "anticipate", "anticipate_visible")
+
+
 @dataclass(frozen=True)
 class DataRecipe:
     paper_per_class: int = 1000
@@ -75,14 +78,16 @@ class DataRecipe:
     walk_duration_s: float | None = 30.0
     walk_augmented_passes: int = 1
     # Label of a walk frame whose window holds two classes: "majority", or "anticipate": the class
-    # of the terrain ahead (the next transition's) once it covers `anticipate_fraction` of the window.
+    # of the terrain ahead (the next transition's) once it covers `anticipate_fraction` of the window,
+    # or "anticipate_visible": the same on the window's points in view, else the class most in view
+    # (a landing hidden above the camera covers the window but is not in the image).
     walk_label: str = "anticipate"
     anticipate_fraction: float = 0.2
     augment: AugmentParams = field(default_factory=AugmentParams)
 
     def __post_init__(self) -> None:
-        if self.walk_label not in ("majority", "anticipate"):
-            raise ValueError(f"walk_label must be 'majority' or 'anticipate', got {self.walk_label!r}")
+        if self.walk_label not in WALK_LABELS:
+            raise ValueError(f"walk_label must be one of {', '.join(WALK_LABELS)}, got {self.walk_label!r}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -224,6 +229,10 @@ def walk_frame_images(walk, config: PipelineConfig, rng: np.random.Generator | N
 
 def frame_label(truth, transitions, policy: str, anticipate_fraction: float) -> int:
     label = int(truth.label)
+    visible = getattr(truth, "visible_fractions", ())
+    if policy == "anticipate_visible" and not truth.pure and len(visible) and sum(visible) > 0:
+        ahead = int(transitions[truth.next_transition].to_class) if truth.next_transition is not None else None
+        return ahead if ahead is not None and visible[ahead] >= anticipate_fraction else int(np.argmax(visible))
     if policy == "anticipate" and not truth.pure and truth.next_transition is not None and truth.class_fractions:
         ahead = int(transitions[truth.next_transition].to_class)
         if truth.class_fractions[ahead] >= anticipate_fraction:
