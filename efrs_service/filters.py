@@ -103,6 +103,12 @@ class HmmForwardFilter:
     isolated error is outvoted by the history while a run of a few consistent frames switches.
     Unlike a median it costs no fixed delay: a confident, consistent change switches within a
     frame or two.
+
+    Beyond the paper: a frame's evidence is tempered (likelihood ** w) by how far ahead its window
+    reaches. Every gait cycle swings a knee camera down to the feet; its window then ends ~0.5 m
+    ahead and shows the terrain being walked on, not the terrain coming. Counting those frames
+    fully flips a change seen further ahead back to the old class for a third of each cycle
+    (on validation walks this alone cost a third of the transitions their 0.6 s lead time).
     """
 
     def __init__(

@@ -155,16 +155,16 @@ def test_anticipate_label_is_the_class_ahead_once_it_covers_the_share() -> None:
     assert frame_label(truth(0.35), transitions, "anticipate", 0.3) == Terrain.UP_STAIRS
     assert frame_label(truth(0.35), transitions, "majority", 0.3) == Terrain.LEVEL_GROUND
     assert frame_label(truth(0.35, nxt=None), transitions, "anticipate", 0.3) == Terrain.LEVEL_GROUND
-    # On the points in view: the stairs cover 35 % of the window but only 10 % of what is seen.
+    # In view: the stairs cover 35 % of the window; they count once some of them is in the image.
     seen = truth(0.35)
-    seen.visible_fractions = (0.9, 0.1, 0, 0, 0)
+    seen.visible_fractions = (0.98, 0.02, 0, 0, 0)
     assert frame_label(seen, transitions, "anticipate_visible", 0.3) == Terrain.LEVEL_GROUND
-    seen.visible_fractions = (0.6, 0.4, 0, 0, 0)
+    seen.visible_fractions = (0.9, 0.1, 0, 0, 0)
     assert frame_label(seen, transitions, "anticipate_visible", 0.3) == Terrain.UP_STAIRS
     # A landing hidden above the camera: the window is mostly level, the image shows stairs.
     hidden = truth(0.4)
     hidden.class_fractions, hidden.label = (0.6, 0.4, 0, 0, 0), Terrain.LEVEL_GROUND
-    hidden.visible_fractions = (0.05, 0.95, 0, 0, 0)
+    hidden.visible_fractions = (0.03, 0.97, 0, 0, 0)
     assert frame_label(hidden, [SimpleNamespace(to_class=Terrain.LEVEL_GROUND)], "anticipate_visible", 0.3) \
         == Terrain.UP_STAIRS
     with pytest.raises(ValueError, match="walk_label"):

@@ -95,8 +95,14 @@ def test_every_intact_frame_is_found_in_any_chunking(sample, cuts):
     found = [_raw(f) for f in chunked]
     expected = [frame for _, frame in intact]
     # Intact frames appear in order; extras can only be frames the corruption happened to form.
-    it = iter(found)
-    missing = [(off, frame) for off, frame in intact if frame not in it]
+    # (A miss must not use up the rest of `found`: the next intact frame is looked for after the
+    # last one matched, not after the end.)
+    missing, pos = [], 0
+    for off, frame in intact:
+        try:
+            pos = found.index(frame, pos) + 1
+        except ValueError:
+            missing.append((off, frame))
     extras = [raw for raw in found if raw not in expected]
     if extras:
         event("8-bit checksum accepted a frame formed by corruption")

@@ -79,8 +79,8 @@ class DataRecipe:
     walk_augmented_passes: int = 1
     # Label of a walk frame whose window holds two classes: "majority", or "anticipate": the class
     # of the terrain ahead (the next transition's) once it covers `anticipate_fraction` of the window,
-    # or "anticipate_visible": the same on the window's points in view, else the class most in view
-    # (a landing hidden above the camera covers the window but is not in the image).
+    # or "anticipate_visible": the same once the class ahead is also in view, and a majority that is
+    # out of view (a landing hidden above the camera) gives way to the class the image shows.
     walk_label: str = "anticipate"
     anticipate_fraction: float = 0.2
     augment: AugmentParams = field(default_factory=AugmentParams)
@@ -227,16 +227,23 @@ def walk_frame_images(walk, config: PipelineConfig, rng: np.random.Generator | N
             synchroniser.add_imu(item)
 
 
+IN_VIEW_MIN = 0.05  # share of the window's points in view below which a class is not in the image
+
+
 def frame_label(truth, transitions, policy: str, anticipate_fraction: float) -> int:
     label = int(truth.label)
+    if truth.pure or truth.next_transition is None or not truth.class_fractions:
+        return label
+    ahead = int(transitions[truth.next_transition].to_class)
+    if policy == "anticipate":
+        return ahead if truth.class_fractions[ahead] >= anticipate_fraction else label
     visible = getattr(truth, "visible_fractions", ())
-    if policy == "anticipate_visible" and not truth.pure and len(visible) and sum(visible) > 0:
-        ahead = int(transitions[truth.next_transition].to_class) if truth.next_transition is not None else None
-        return ahead if ahead is not None and visible[ahead] >= anticipate_fraction else int(np.argmax(visible))
-    if policy == "anticipate" and not truth.pure and truth.next_transition is not None and truth.class_fractions:
-        ahead = int(transitions[truth.next_transition].to_class)
-        if truth.class_fractions[ahead] >= anticipate_fraction:
-            label = ahead
+    if policy == "anticipate_visible" and len(visible) and sum(visible) > 0:
+        # As "anticipate", but only with the class ahead in the image; and a window whose majority
+        # is out of view (a landing above the camera) gets the class the image shows.
+        if truth.class_fractions[ahead] >= anticipate_fraction and visible[ahead] >= IN_VIEW_MIN:
+            return ahead
+        return label if visible[label] >= IN_VIEW_MIN else int(np.argmax(visible))
     return label
 
 
