@@ -36,14 +36,19 @@ def check_frame(frame: DepthFrame) -> None:
         raise FrameError(f"confidence must be uint8, got {confidence.dtype}")
 
 
+def build_hmm(config: FilterConfig) -> HmmForwardFilter:
+    """The HMM filter with the config's parameters (whatever `kind` picks online)."""
+    return HmmForwardFilter(config.hmm_switch_probability, config.hmm_min_likelihood, config.hmm_blind_reach_m,
+                            config.hmm_full_reach_m)
+
+
 def build_filter(config: FilterConfig) -> DecisionFilter:
     if config.kind == "raw":
         return RawArgmax()
     if config.kind == "median_causal":
         return CausalMedianFilter(config.median_window)
     if config.kind == "hmm":
-        return HmmForwardFilter(config.hmm_switch_probability, config.hmm_min_likelihood, config.hmm_blind_reach_m,
-                                config.hmm_full_reach_m)
+        return build_hmm(config)
     raise ConfigError(
         f"pipeline.filter.kind: {config.kind!r} needs the whole sequence and cannot run online; "
         "use it in `efrs evaluate`, and raw, median_causal or hmm in the pipeline"

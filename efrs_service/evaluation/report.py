@@ -19,7 +19,7 @@ from efrs_service.evaluation import metrics as M
 from efrs_service.evaluation.plots import plot_confusion, plot_filter_comparison, plot_timeline
 from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
 from efrs_service.filters import HmmForwardFilter
-from efrs_service.pipeline import Pipeline
+from efrs_service.pipeline import Pipeline, build_hmm
 
 log = logging.getLogger(__name__)
 
@@ -130,8 +130,7 @@ def compare_filters(sequences: list[LabelledSequence], hmm: HmmForwardFilter) ->
 
 def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out: Path,
                   options: EvaluationOptions) -> dict[str, Any]:
-    f = config.filter
-    hmm = HmmForwardFilter(f.hmm_switch_probability, f.hmm_min_likelihood, f.hmm_blind_reach_m, f.hmm_full_reach_m)
+    hmm = build_hmm(config.filter)
     rows, details = compare_filters(sequences, hmm)
     sight = [lead for seq in sequences for lead in M.first_sight_leads(seq)]
     for name in details:
