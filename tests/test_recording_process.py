@@ -103,8 +103,8 @@ def test_bundled_recordings_stay_small() -> None:
 def test_efrs_process_cli_on_a_bundled_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     config = load_config()
     model = ROOT / config.pipeline.classifier.model
-    if not model.is_file():
-        pytest.skip(f"efrs process needs the trained classifier {model}, not built in this checkout")
+    # The model ships in models/; a checkout without it is broken, not a reason to skip.
+    assert model.is_file(), f"efrs process needs the shipped classifier {model}"
     from efrs_service.cli import main
 
     path = RECORDINGS_DIR / WALKS[0].file
