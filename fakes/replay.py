@@ -21,6 +21,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Generic, Literal, TypeVar
 
+from drivers.threads import join_bounded
 from drivers.types import DepthFrame, ImuSample, SensorState, SensorStatus
 from efrs_service.recording import RecordingError, RecordingReader
 
@@ -260,9 +261,7 @@ class _ReplaySource(Generic[T]):
         thread, self._thread = self._thread, None
         if thread is not None:
             self.clock.detach(self.kind)
-            thread.join(_JOIN_S)
-            if thread.is_alive():
-                log.warning("replay:%s: %s thread did not stop within %.1f s", self.path, self.kind, _JOIN_S)
+            join_bounded(thread, _JOIN_S, f"replay:{self.path}: {self.kind} thread")
         with self._cond:
             self._state = SensorState.CLOSED
             self._latest = None

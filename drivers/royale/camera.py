@@ -19,6 +19,7 @@ from drivers.royale.errors import RoyaleError
 from drivers.royale.loader import load_roypy
 from drivers.royale.session import Session, open_session
 from drivers.royale.usecase import Exposure, validate_exposure
+from drivers.threads import join_bounded
 from drivers.types import DepthFrame, SensorState, SensorStatus
 
 log = logging.getLogger(__name__)
@@ -111,9 +112,7 @@ class PicoFlexxCamera:
         self._wake.set()
         thread, self._watchdog = self._watchdog, None
         if thread is not None and thread is not threading.current_thread():
-            thread.join(_JOIN_S)
-            if thread.is_alive():
-                log.warning("%s: watchdog did not stop within %.1f s", self._label(), _JOIN_S)
+            join_bounded(thread, _JOIN_S, f"{self._label()}: watchdog")
         with self._dev_lock:
             self._teardown()
         with self._cond:

@@ -10,6 +10,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import replace
 
+from drivers.threads import join_bounded
 from drivers.types import ImuSample, SensorState, SensorStatus
 from drivers.xsens import messages as m
 from drivers.xsens.errors import MTData2Error, XsensConnectionError, XsensError
@@ -143,9 +144,7 @@ class XsensImu:
         self._stop.set()
         thread, self._thread = self._thread, None
         if thread is not None:
-            thread.join(timeout=2.0)
-            if thread.is_alive():
-                log.warning("%s: acquisition thread did not stop within 2 s", self.port_url)
+            join_bounded(thread, 2.0, f"{self.port_url}: acquisition thread")
         session, self._session = self._session, None
         if session is not None:
             session.close()
