@@ -136,7 +136,8 @@ def lead_times(seq: LabelledSequence, output: np.ndarray) -> list[LeadTime]:
 
 def first_sight_leads(seq: LabelledSequence) -> list[float | None]:
     """Per transition, its time minus the first frame since the previous one that shows the new
-    class in view (see the module's definition); None where the truth has no visible shares."""
+    class in view (see the module's definition); 0 where it never came into view before the
+    transition, None where the truth has no visible shares."""
     visible = seq.visible_fractions
     if visible is None or len(visible) != len(seq.t_s) or not np.isfinite(visible).any():
         return [None] * len(seq.transitions)
