@@ -163,3 +163,45 @@ def test_first_sight_is_when_the_new_class_first_comes_into_view() -> None:
     assert M.first_sight_leads(seq) == [pytest.approx((75 - 30) / FPS)]
     seq.visible_fractions = None
     assert M.first_sight_leads(seq) == [None]
+
+
+def test_anticipating_labels_follow_the_training_labels() -> None:
+    from efrs_service.training.dataset import DataRecipe
+
+    assert DataRecipe().anticipate_fraction == M.ANTICIPATE_SHARE
+    labels = [L] * 50 + [US] * 50
+    pure = [True] * 30 + [False] * 40 + [True] * 30  # frames 30-69 hold both classes
+    seq = make_sequence(labels, transitions=[(75 / FPS, L, US)], pure=pure)
+    assert (M.anticipating_labels(seq) == seq.label).all()  # no class shares: the window majority
+    fractions = np.zeros((100, NUM_CLASSES))
+    share = np.clip((np.arange(100) - 30) / 40, 0, 1)  # the stairs fill the window from frame 30 to 70
+    fractions[:, US], fractions[:, L] = share, 1 - share
+    seq.fractions = fractions
+    got = M.anticipating_labels(seq)
+    first_ahead = int(np.flatnonzero(got == US)[0])
+    assert first_ahead == 38  # share 8 / 40 = 0.2
+    assert (got[:38] == L).all() and (got[38:] == US).all()
+    # After the last transition there is no class ahead: the majority stays.
+    seq.transitions = [TransitionTruth(0.5, DR, L)]
+    assert (M.anticipating_labels(seq) == seq.label).all()
+
+
+def test_forced_pure_errors_count_pure_old_frames_in_the_last_lead() -> None:
+    labels = [L] * 50 + [US] * 50
+    pure = np.ones(100, bool)
+    pure[50:60] = False
+    seq = make_sequence(labels, transitions=[(60.5 / FPS, L, US)], pure=pure)
+    # Frames 46-60 lie in the last 0.6 s; 46-49 of them are pure level ground.
+    assert M.forced_pure_errors(seq, 0.6) == 4
+    seq.transitions = [TransitionTruth(75 / FPS, L, US)]
+    assert M.forced_pure_errors(seq, 0.6) == 0
+
+
+def test_filter_comparison_has_the_label_ceiling_row() -> None:
+    labels = [L] * 60 + [UR] * 60
+    seq = make_sequence(labels, [L] * 120, transitions=[(80 / FPS, L, UR)])  # a CNN that never sees the ramp
+    rows, _ = compare_filters([seq], HmmForwardFilter())
+    by = {r["filter"]: r for r in rows}
+    assert by["raw"]["detected"] == 0
+    assert by[M.LABELS]["detected"] == 1 and by[M.LABELS]["lead_at_target"] == 1
+    assert by[M.LABELS]["online"] is False

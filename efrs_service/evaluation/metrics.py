@@ -15,6 +15,9 @@ Definitions (the paper leaves some implicit; these are ours, used everywhere in 
   the previous transition in which the new class covers >= 10 % of the window's points in view
   (simulator truth) to the transition. No causal system fed these windows can hold the new class
   longer than that; below 0.6 s the view, not the classifier, limits the lead time.
+- Label ceiling: the anticipating labels `efrs train` uses by default (the class of the next
+  transition once it covers >= 20 % of a mixed window) fed to the HMM as if a classifier were sure
+  of them (p = 0.999). What the filter makes of a perfect classifier of those labels.
 - Spurious switch: a change of the output to a class that, within +-0.5 s, neither is the true
   class of any frame nor covers at least 10 % of any frame's window (when the truth gives the
   window's class shares). Switching early to the terrain coming into the window is the point of
@@ -38,6 +41,9 @@ EARLY_SEARCH_S = 1.0
 # The true class itself run through the same measures: the ceiling a perfect classifier of the
 # window majority would reach (its lead time is what the window's reach allows).
 TRUTH = "truth (window majority)"
+ANTICIPATE_SHARE = 0.2  # as `efrs train`'s default labels (DataRecipe.anticipate_fraction)
+LABEL_CONFIDENCE = 0.999
+LABELS = f"training labels ({ANTICIPATE_SHARE:.0%} ahead) through the hmm"
 
 
 def confusion(truth: np.ndarray, predicted: np.ndarray) -> np.ndarray:
@@ -72,14 +78,48 @@ def filter_outputs(seq: LabelledSequence, hmm: HmmForwardFilter) -> dict[str, np
         out[f"median_centred_{w}"] = centred_median(raw.tolist(), w) if len(raw) else raw
     out[hmm.name] = run_filter(hmm, seq.probabilities, seq.window_far_m)
     out[TRUTH] = seq.label
+    out[LABELS] = run_filter(hmm, _sure_of(anticipating_labels(seq)), seq.window_far_m)
     return out
+
+
+def anticipating_labels(seq: LabelledSequence, share: float = ANTICIPATE_SHARE) -> np.ndarray:
+    """The training label of each frame: in a window of two classes, the class of the next transition
+    once it covers `share` of the window; else (and without class shares) the window's majority."""
+    labels = seq.label.copy()
+    fractions = seq.fractions
+    if fractions is None or len(fractions) != len(labels) or not seq.transitions:
+        return labels
+    times = np.array([tr.time_s for tr in seq.transitions])
+    ahead_index = np.searchsorted(times, seq.t_s, side="right")  # the next transition strictly after t
+    has_next = ahead_index < len(times)
+    ahead = np.array([tr.to_class for tr in seq.transitions] + [0])[ahead_index]
+    share_ahead = np.nan_to_num(fractions[np.arange(len(labels)), ahead])
+    take = has_next & ~seq.pure & (share_ahead >= share)
+    labels[take] = ahead[take]
+    return labels
+
+
+def _sure_of(labels: np.ndarray) -> np.ndarray:
+    probabilities = np.full((len(labels), NUM_CLASSES), (1.0 - LABEL_CONFIDENCE) / (NUM_CLASSES - 1), np.float32)
+    probabilities[np.arange(len(labels)), labels] = LABEL_CONFIDENCE
+    return probabilities
+
+
+def forced_pure_errors(seq: LabelledSequence, lead_s: float) -> int:
+    """Pure frames within `lead_s` before a transition whose class is not the new one: any output
+    that holds every new class for `lead_s` gets these wrong, and no other pure frame need be."""
+    count = 0
+    for tr in seq.transitions:
+        last = (seq.t_s > tr.time_s - lead_s) & (seq.t_s <= tr.time_s)
+        count += int(np.sum(last & seq.pure & (seq.label != tr.to_class)))
+    return count
 
 
 def filter_specs(hmm: HmmForwardFilter) -> list[FilterSpec]:
     return [FilterSpec("raw", 0.0, True), FilterSpec("median_causal_7", 3.0, True),
             FilterSpec("median_causal_11", 5.0, True), FilterSpec("median_centred_7", 0.0, False),
             FilterSpec("median_centred_11", 0.0, False), FilterSpec(hmm.name, hmm.delay_frames, True),
-            FilterSpec(TRUTH, 0.0, False)]  # fmt: skip
+            FilterSpec(TRUTH, 0.0, False), FilterSpec(LABELS, 0.0, False)]  # fmt: skip
 
 
 def _changes(label: np.ndarray) -> np.ndarray:

@@ -140,6 +140,7 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
     first_sight = {"transitions": len(sight), "known": len(known),
                    "below_target": sum(1 for x in known if x < TARGET_LEAD_S),
                    "min_s": min(known) if known else None}  # fmt: skip
+    forced = sum(M.forced_pure_errors(seq, TARGET_LEAD_S) for seq in sequences)
     plot_filter_comparison(rows, out / "filter_comparison.png")
     label = np.concatenate([s.label for s in sequences]) if sequences else np.zeros(0, np.int64)
     pure = np.concatenate([s.pure for s in sequences]) if sequences else np.zeros(0, bool)
@@ -175,6 +176,7 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
         "per_class_accuracy_filtered": M.per_class_accuracy(m_online),
         "confusion_raw": m_raw.tolist(), "confusion_filtered": m_online.tolist(),
         "filters": rows, "filter_details": details, "timelines": timelines, "first_sight": first_sight,
+        "pure_frames_forced_by_lead": forced,
     }  # fmt: skip
 
 
@@ -270,6 +272,12 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
                      f"{r['detected']}/{r['transitions']} | {r.get('lead_at_target', '')} | {_num(r['min_lead_s'])} | "
                      f"{_num(r['mean_lead_s'])} | "
                      f"{r['spurious_switches']} |")  # fmt: skip
+        forced = walks.get("pure_frames_forced_by_lead")
+        if forced is not None and walks["pure_frames"]:
+            L += ["", f"Pure frames that any output holding every new class for the last 0.6 s before its "
+                      f"transition must get wrong (they show another class): {forced} of {walks['pure_frames']} "
+                      f"({_pct(forced / walks['pure_frames'])}). The last row feeds the HMM the training labels "
+                      f"as if the CNN were sure of them: what the filter makes of a perfect classifier."]
         L += ["", "![filters](filter_comparison.png)", "", "### Feature errors (layout of the paper's Tables III / IV)", "",
               "Mean percent error over pure frames of the class that the online filter classified right; "
               "the true value (mean over those frames) in brackets.", ""]  # fmt: skip
