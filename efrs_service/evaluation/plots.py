@@ -7,8 +7,11 @@ from pathlib import Path
 import numpy as np
 
 from efrs_service.classes import CLASS_NAMES
-from efrs_service.evaluation.metrics import LeadTime
+from efrs_service.evaluation.metrics import LABELS, TRUTH, LeadTime
 from efrs_service.evaluation.sequences import LabelledSequence
+
+# Short names: these sit among the filters' labels.
+REFERENCES = {TRUTH: "truth", LABELS: "training labels + hmm"}
 
 
 def _pyplot():
@@ -79,11 +82,16 @@ def plot_filter_comparison(rows: list[dict], path: Path) -> Path:
         x, y = row.get("added_delay_frames"), row.get("accuracy_pure")
         if x is None or y is None:
             continue
+        if row["filter"] in REFERENCES:
+            # Not filters but yardsticks: the truth itself, and the filter fed a perfect classifier.
+            ax.plot(x, 100 * y, "x", color="C2")
+            ax.annotate(REFERENCES[row["filter"]], (x, 100 * y), fontsize=7, xytext=(4, 4), textcoords="offset points")
+            continue
         ax.plot(x, 100 * y, "o" if row["online"] else "s", color="C0" if row["online"] else "C1")
         ax.annotate(row["filter"], (x, 100 * y), fontsize=7, xytext=(4, 3), textcoords="offset points")
     ax.set_xlabel("switch delay added to the raw argmax (frames, mean)")
     ax.set_ylabel("accuracy on pure frames (%)")
-    ax.set_title("decision filters: o online, s offline (centred)", fontsize=9)
+    ax.set_title("decision filters: o online, s offline (centred), x references", fontsize=9)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
