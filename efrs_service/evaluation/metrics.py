@@ -33,6 +33,7 @@ import numpy as np
 from efrs_service.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.evaluation.sequences import LabelledSequence
 from efrs_service.filters import CausalMedianFilter, HmmForwardFilter, centred_median, run_filter
+from efrs_service.training.dataset import DataRecipe
 
 SETTLE_FRAMES = 5
 SPURIOUS_WINDOW_S = 0.5
@@ -41,7 +42,7 @@ EARLY_SEARCH_S = 1.0
 # The true class itself run through the same measures: the ceiling a perfect classifier of the
 # window majority would reach (its lead time is what the window's reach allows).
 TRUTH = "truth (window majority)"
-ANTICIPATE_SHARE = 0.2  # as `efrs train`'s default labels (DataRecipe.anticipate_fraction)
+ANTICIPATE_SHARE = DataRecipe.anticipate_fraction  # the share `efrs train`'s default labels use
 LABEL_CONFIDENCE = 0.999
 LABELS = f"training labels ({ANTICIPATE_SHARE:.0%} ahead) through the hmm"
 
