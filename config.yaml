@@ -7,6 +7,7 @@ source:
   kind: replay
   path: fakes/recordings/indoor_level_stairs_up_level_ramp_down.mcap
   timing: realtime           # realtime | fast | stepped
+  loop: true                 # serve it over and over (the filter and sync reset at each wrap)
 # source:
 #   kind: simulated          # render a walk on the fly
 #   seed: 0
@@ -75,3 +76,16 @@ pipeline:
   classifier:
     model: models/efrs_cnn.onnx    # relative to the project root; metadata beside it (.json)
     intra_op_threads: 1
+
+service:
+  host: 127.0.0.1            # loopback only; another address is an explicit choice, said at start-up
+  port: 8000
+  max_rate_hz: 40.0          # the loop processes at most this many frames a second
+  max_age_ms: 100.0          # an estimate older than this is served as invalid, reason 'stale'
+  view_max_hz: 10.0          # the status page's side view
+  long_poll_max_ms: 10000
+  ws_ping_s: 5.0
+  recordings_dir: recordings # relative to the working directory
+  max_recording_s: 3600.0
+  api_token: null            # set one (or EFRS_API_TOKEN) to enable recording control; null: disabled
+  cors_origins: []           # closed

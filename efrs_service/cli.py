@@ -14,13 +14,9 @@ import sys
 from collections.abc import Sequence
 
 from efrs_service import __version__, commands
-from efrs_service.config import ConfigError
+from efrs_service.errors import ConfigError, UsageError
 
 log = logging.getLogger("efrs")
-
-
-class UsageError(Exception):
-    """A command-line argument or input file that cannot be used; exit code 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,11 +12,9 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from efrs_service.errors import ConfigError
+
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config.yaml"
-
-
-class ConfigError(ValueError):
-    """The configuration cannot be used; the message names the key and the allowed values."""
 
 
 class _Strict(BaseModel):
@@ -155,6 +153,7 @@ class ReplaySource(_Strict):
     kind: Literal["replay"] = "replay"
     path: Path = Field(description="recording (.mcap) or simulated walk (.npz); relative paths from the project root")
     timing: Literal["realtime", "fast", "stepped"] = "realtime"
+    loop: bool = Field(False, description="start again at the end (serving); the filter and sync reset at each wrap")
 
     @property
     def resolved_path(self) -> Path:
@@ -206,9 +205,28 @@ class LiveSource(_Strict):
 Source = Annotated[SimulatedSource | ReplaySource | LiveSource, Field(discriminator="kind")]
 
 
+class ServiceConfig(_Strict):
+    host: str = Field("127.0.0.1", min_length=1, description="address to bind; anything but loopback is said at start-up")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
+    max_rate_hz: float = Field(40.0, gt=0.0, le=200.0, description="the loop processes at most this many frames a second")
+    max_age_ms: float = Field(
+        100.0, gt=0.0, le=5000.0, description="an estimate older than this is never served as valid (reason 'stale')"
+    )
+    view_max_hz: float = Field(10.0, gt=0.0, le=30.0, description="the page's side view is rebuilt at most this often")
+    long_poll_max_ms: int = Field(10_000, ge=1, le=60_000, description="longest timeout_ms a long-poll may ask for")
+    ws_ping_s: float = Field(5.0, gt=0.0, le=300.0, description="WebSocket keep-alive ping interval")
+    recordings_dir: Path = Field(Path("recordings"), description="where recordings are written; relative to the working directory")
+    max_recording_s: float = Field(3600.0, gt=0.0, le=86_400.0, description="longest recording one request may ask for")
+    api_token: str | None = Field(
+        None, min_length=16, description="bearer token for state-changing endpoints (EFRS_API_TOKEN wins); none: disabled"
+    )
+    cors_origins: tuple[str, ...] = Field((), description="origins allowed by CORS; empty: closed")
+
+
 class Config(_Strict):
     source: Source = SimulatedSource()
     pipeline: PipelineConfig = PipelineConfig()
+    service: ServiceConfig = ServiceConfig()
 
 
 def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from efrs_service.classes import Terrain
+from efrs_service.perception.classes import Terrain
 from efrs_service.recording import RecordingWriter
 from efrs_service.simulation.terrain import TerrainSegment
 from efrs_service.simulation.walk import WalkPlan, WalkScenario

@@ -12,11 +12,11 @@ import onnx
 import pytest
 from onnx import helper, numpy_helper
 
-from efrs_service.classes import CLASS_NAMES, NUM_CLASSES
-from efrs_service.classifier import ModelError, OnnxClassifier, load_classifier
 from efrs_service.cli import main
 from efrs_service.config import DEFAULT_CONFIG_PATH, ConfigError, PipelineConfig, load_config, parse_config
-from efrs_service.pipeline import Pipeline
+from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES
+from efrs_service.perception.classifier import ModelError, OnnxClassifier, load_classifier
+from efrs_service.perception.pipeline import Pipeline
 
 MODELS = DEFAULT_CONFIG_PATH.parent / "models"
 SHIPPED = MODELS / "efrs_cnn.onnx"

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from efrs_service.classes import NUM_CLASSES, Terrain
 from efrs_service.cli import main
 from efrs_service.evaluation import metrics as M
 from efrs_service.evaluation.report import compare_filters
 from efrs_service.evaluation.sequences import LabelledSequence, TransitionTruth
-from efrs_service.filters import HmmForwardFilter
+from efrs_service.perception.classes import NUM_CLASSES, Terrain
+from efrs_service.perception.filters import HmmForwardFilter
 
 FPS = 25.0
 L, US, DS, UR, DR = (int(t) for t in Terrain)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from efrs_service.classes import NUM_CLASSES, Terrain
 from efrs_service.config import FilterConfig, parse_config
-from efrs_service.filters import CausalMedianFilter, HmmForwardFilter, RawArgmax, centred_median, run_filter
-from efrs_service.pipeline import build_filter
+from efrs_service.perception.classes import NUM_CLASSES, Terrain
+from efrs_service.perception.filters import CausalMedianFilter, HmmForwardFilter, RawArgmax, centred_median, run_filter
+from efrs_service.perception.pipeline import build_filter
 
 
 def onehot(labels: list[int], confidence: float = 0.99) -> np.ndarray:

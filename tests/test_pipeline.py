@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.classes import CLASS_NAMES, Terrain
 from efrs_service.config import parse_config
-from efrs_service.estimate import Estimate, InvalidReason
-from efrs_service.pipeline import FrameError, Pipeline
+from efrs_service.perception.classes import CLASS_NAMES, Terrain
+from efrs_service.perception.estimate import Estimate, InvalidReason
+from efrs_service.perception.pipeline import FrameError, Pipeline
 from efrs_service.simulation.walk import TerrainSegment, render_static
 
 SEGMENTS = {

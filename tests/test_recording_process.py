@@ -11,12 +11,12 @@ import pytest
 
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import PipelineConfig, load_config
-from efrs_service.inputs import merge_by_host_time, open_input
-from efrs_service.offline import run_stream
-from efrs_service.pipeline import Pipeline
+from efrs_service.offline.inputs import merge_by_host_time, open_input
+from efrs_service.offline.stream import run_stream
+from efrs_service.perception.pipeline import Pipeline
 from efrs_service.recording import RecordingReader, RecordingWriter, quantise
+from efrs_service.sensing.sync import Synchroniser
 from efrs_service.simulation.walk import FrameTruth, Transition, WalkPlan, scenario
-from efrs_service.sync import Synchroniser
 from fakes.make_recordings import MAX_TOTAL_BYTES, RECORDINGS_DIR, WALKS
 
 ROOT = Path(__file__).resolve().parent.parent

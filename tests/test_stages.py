@@ -5,11 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from efrs_service.alignment import OrientationError, ground_rotation, quaternion_to_matrix, to_ground, valid_points
-from efrs_service.filters import CausalMedianFilter, RawArgmax, centred_median
-from efrs_service.projection import Window, binary_image, crop_window, side_view_slab
-from efrs_service.slope import slope_deg
-from efrs_service.stairs import densest_band, estimate_stairs, horizontal_lines, ransac_horizontal_line
+from efrs_service.perception.alignment import (
+    OrientationError,
+    ground_rotation,
+    quaternion_to_matrix,
+    to_ground,
+    valid_points,
+)
+from efrs_service.perception.filters import CausalMedianFilter, RawArgmax, centred_median
+from efrs_service.perception.projection import Window, binary_image, crop_window, side_view_slab
+from efrs_service.perception.slope import slope_deg
+from efrs_service.perception.stairs import densest_band, estimate_stairs, horizontal_lines, ransac_horizontal_line
 from tests.scenes import MOUNT, pose_scene, surface_profile
 
 
@@ -179,7 +185,7 @@ def test_raw_and_bad_probabilities() -> None:
 
 
 def test_flying_pixels_between_two_surfaces_are_found() -> None:
-    from efrs_service.alignment import flying_pixels
+    from efrs_service.perception.alignment import flying_pixels
 
     depth = np.array([[1.0, 1.0, 1.0, 1.5, 2.0, 2.0, 2.0]])
     flags = flying_pixels(depth.ravel(), np.arange(7), 7, 0.05)
@@ -196,7 +202,7 @@ def test_flying_pixels_between_two_surfaces_are_found() -> None:
 
 
 def test_tread_lines_count_columns_not_points() -> None:
-    from efrs_service.stairs import tread_lines
+    from efrs_service.perception.stairs import tread_lines
 
     rng = np.random.default_rng(0)
     tread = np.column_stack((np.linspace(0.0, 0.3, 60), 0.15 + rng.normal(0, 0.002, 60)))

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service import quaternion as quat
 from efrs_service.benchmarks.sync import CAMERA_LINK, Link, SwingModel, sync_errors_deg
 from efrs_service.config import ConfigError, SyncConfig, parse_config
-from efrs_service.sync import (
+from efrs_service.sensing import quaternion as quat
+from efrs_service.sensing.sync import (
     ClockOffsetEstimator,
     ImuHistory,
     Synchroniser,

@@ -11,11 +11,11 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="training tests need the train extra (torch)")
 
-from efrs_service import quaternion as quat  # noqa: E402
-from efrs_service.classes import CLASS_NAMES, NUM_CLASSES  # noqa: E402
-from efrs_service.classifier import OnnxClassifier  # noqa: E402
 from efrs_service.cli import main  # noqa: E402
 from efrs_service.config import PipelineConfig  # noqa: E402
+from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES  # noqa: E402
+from efrs_service.perception.classifier import OnnxClassifier  # noqa: E402
+from efrs_service.sensing import quaternion as quat  # noqa: E402
 from efrs_service.training.augment import AugmentParams, augment_points, drop_pixels, tilt_imu  # noqa: E402
 from efrs_service.training.dataset import DataRecipe, Dataset, ImageSet, build_dataset, walk_specs  # noqa: E402
 from efrs_service.training.export import ParityError, check_parity, export_onnx, file_sha256  # noqa: E402
@@ -142,7 +142,7 @@ def test_tilt_imu_and_drop_pixels() -> None:
 def test_anticipate_label_is_the_class_ahead_once_it_covers_the_share() -> None:
     from types import SimpleNamespace
 
-    from efrs_service.classes import Terrain
+    from efrs_service.perception.classes import Terrain
     from efrs_service.training.dataset import frame_label
 
     transitions = [SimpleNamespace(to_class=Terrain.UP_STAIRS)]

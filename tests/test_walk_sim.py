@@ -8,7 +8,7 @@ import itertools
 import numpy as np
 import pytest
 
-from efrs_service.classes import Terrain
+from efrs_service.perception.classes import Terrain
 from efrs_service.simulation.walk import (
     DEFAULT_MOUNT,
     FrameTruth,

@@ -6,9 +6,9 @@ import numpy as np
 
 from efrs_service.benchmarks.pipeline import simulated_frames
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms, time_calls
-from efrs_service.classifier import load_classifier
 from efrs_service.config import load_config
-from efrs_service.pipeline import Pipeline
+from efrs_service.perception.classifier import load_classifier
+from efrs_service.perception.pipeline import Pipeline
 
 
 def run(quick: bool) -> list[BenchResult]:

@@ -9,11 +9,11 @@ from __future__ import annotations
 import numpy as np
 
 from efrs_service.benchmarks.timing import BenchResult
-from efrs_service.classes import NUM_CLASSES, Terrain
 from efrs_service.config import PipelineConfig, load_config
-from efrs_service.filters import RawArgmax
-from efrs_service.inputs import merge_by_host_time
-from efrs_service.offline import run_stream
+from efrs_service.offline.inputs import merge_by_host_time
+from efrs_service.offline.stream import run_stream
+from efrs_service.perception.classes import NUM_CLASSES, Terrain
+from efrs_service.perception.filters import RawArgmax
 
 SCENARIOS = ("level_stairs_up_level_ramp_down", "ramp_up_level_stairs_down", "random", "random")
 
@@ -29,8 +29,8 @@ class _Oracle:
 
 
 def feature_errors(walks, config: PipelineConfig) -> dict[str, np.ndarray | int]:
-    from efrs_service.inputs import SensorStream
-    from efrs_service.pipeline import Pipeline
+    from efrs_service.offline.inputs import SensorStream
+    from efrs_service.perception.pipeline import Pipeline
 
     slope_abs, width_rel, height_rel = [], [], []
     stair_frames = width_known = 0

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from efrs_service.alignment import ground_rotation, ground_slab
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms, time_calls
-from efrs_service.classes import NUM_CLASSES, Terrain
 from efrs_service.config import load_config
-from efrs_service.pipeline import Pipeline
-from efrs_service.projection import binary_image, crop_window
-from efrs_service.slope import slope_deg
-from efrs_service.stairs import estimate_stairs
+from efrs_service.perception.alignment import ground_rotation, ground_slab
+from efrs_service.perception.classes import NUM_CLASSES, Terrain
+from efrs_service.perception.pipeline import Pipeline
+from efrs_service.perception.projection import binary_image, crop_window
+from efrs_service.perception.slope import slope_deg
+from efrs_service.perception.stairs import estimate_stairs
 
 
 def _constant_classifier(image: np.ndarray) -> np.ndarray:

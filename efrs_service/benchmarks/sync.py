@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service import quaternion as quat
 from efrs_service.benchmarks.timing import BenchResult
 from efrs_service.config import SyncConfig
-from efrs_service.sync import Synchroniser
+from efrs_service.sensing import quaternion as quat
+from efrs_service.sensing.sync import Synchroniser
 
 _EMPTY_POINTS = np.zeros((1, 1, 3), np.float32)
 _EMPTY_CONF = np.zeros((1, 1), np.uint8)

@@ -1,4 +1,5 @@
-"""`efrs bench`: every benchmark module under efrs_service/benchmarks, single thread."""
+"""`efrs bench`: every benchmark module under efrs_service/benchmarks, and the driver benchmarks
+that the sensor factory hands over from `fakes/benchmarks`, single thread."""
 
 from __future__ import annotations
 
@@ -7,9 +8,12 @@ import importlib
 import json
 import os
 import pkgutil
+from types import ModuleType
 
 from efrs_service import benchmarks
 from efrs_service.benchmarks.timing import BenchResult
+from efrs_service.errors import UsageError
+from efrs_service.sensing.factory import driver_benchmarks
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -20,17 +24,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _modules(only: str | None) -> list[str]:
-    names = sorted(m.name for m in pkgutil.iter_modules(benchmarks.__path__) if m.name != "timing")
+def _available() -> dict[str, ModuleType]:
+    found = {
+        m.name: importlib.import_module(f"{benchmarks.__name__}.{m.name}")
+        for m in pkgutil.iter_modules(benchmarks.__path__)
+        if m.name != "timing"
+    }
+    found.update(driver_benchmarks())
+    return dict(sorted(found.items()))
+
+
+def _modules(only: str | None) -> list[ModuleType]:
+    available = _available()
+    names = list(available)
     if only:
         wanted = {n.strip() for n in only.split(",")}
         unknown = wanted - set(names)
         if unknown:
-            from efrs_service.cli import UsageError
 
             raise UsageError(f"unknown benchmark(s) {sorted(unknown)}; available: {names}")
         names = [n for n in names if n in wanted]
-    return names
+    return [available[n] for n in names]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,8 +52,7 @@ def run(args: argparse.Namespace) -> int:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     results: list[BenchResult] = []
-    for name in _modules(args.only):
-        module = importlib.import_module(f"{benchmarks.__name__}.{name}")
+    for module in _modules(args.only):
         results.extend(module.run(quick=args.quick))
     if args.json:
         print(json.dumps([r.to_dict() for r in results], indent=2))

@@ -13,6 +13,7 @@ from collections import Counter
 import numpy as np
 
 from efrs_service.config import ReplaySource, SimulatedSource, load_config
+from efrs_service.errors import UsageError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,7 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _stream(source, scenario_name: str):
-    from efrs_service.inputs import SensorStream, merge_by_host_time, open_input
+    from efrs_service.offline.inputs import SensorStream, merge_by_host_time, open_input
 
     if isinstance(source, ReplaySource):
         return open_input(source.resolved_path)
@@ -37,8 +38,7 @@ def _stream(source, scenario_name: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from efrs_service.cli import UsageError
-    from efrs_service.offline import run_stream
+    from efrs_service.offline.stream import run_stream
 
     config = load_config(args.config)
     if not isinstance(config.source, SimulatedSource | ReplaySource):

@@ -12,6 +12,7 @@ from serial.tools import list_ports
 from drivers.xsens import messages as xm
 from drivers.xsens.errors import XsensConnectionError, XsensError
 from drivers.xsens.session import XbusSession
+from efrs_service.errors import UsageError
 
 log = logging.getLogger(__name__)
 XSENS_USB_VID = 0x2639
@@ -72,7 +73,6 @@ def probe(url: str, baudrate: int, timeout_s: float) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     if args.probe:
-        from efrs_service.cli import UsageError
 
         try:
             lines = probe(args.probe, args.baudrate, args.timeout)

@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from efrs_service.config import ConfigError, load_config
+from efrs_service.errors import UsageError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -23,9 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from efrs_service.cli import UsageError
     from efrs_service.evaluation.report import EvaluationOptions, evaluate
-    from efrs_service.inputs import InputError
+    from efrs_service.offline.inputs import InputError
 
     if args.walks < 0 or args.workers < 1 or args.timelines < 0:
         raise UsageError("--walks and --timelines must be >= 0, --workers >= 1")

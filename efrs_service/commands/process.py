@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from efrs_service.config import load_config
+from efrs_service.errors import UsageError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -18,9 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from efrs_service.cli import UsageError
-    from efrs_service.inputs import InputError, open_input
-    from efrs_service.offline import run_stream
+    from efrs_service.offline.inputs import InputError, open_input
+    from efrs_service.offline.stream import run_stream
 
     config = load_config(args.config)
     try:

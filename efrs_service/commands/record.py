@@ -22,6 +22,7 @@ import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import Config, LiveSource, ReplaySource, load_config
+from efrs_service.errors import UsageError
 
 log = logging.getLogger(__name__)
 
@@ -167,7 +168,6 @@ def _install_sigterm(stop: threading.Event) -> Callable[[], None]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from efrs_service.cli import UsageError
     from efrs_service.recording import RecordingWriter
     from efrs_service.recording.schemas import TOPIC_DEPTH, TOPIC_IMU
 
@@ -182,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     camera = imu = None
     sensors: dict[str, Any] = {}
     if kind in ("live", "replay"):
-        from efrs_service.sensors import SensorSetupError, open_sensors
+        from efrs_service.sensing.factory import SensorSetupError, open_sensors
 
         if kind == "live":
             source = config.source if isinstance(config.source, LiveSource) else LiveSource()

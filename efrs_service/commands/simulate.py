@@ -7,7 +7,8 @@ import json
 from pathlib import Path
 
 from efrs_service.config import load_config
-from efrs_service.progress import progress
+from efrs_service.errors import UsageError
+from efrs_service.offline.progress import progress
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -29,7 +30,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_paper(args: argparse.Namespace) -> int:
-    from efrs_service.cli import UsageError
     from efrs_service.simulation.paper_db import iter_database, write_database
     from efrs_service.simulation.paper_eval import evaluate_paper_features
 
@@ -53,7 +53,6 @@ def run_paper(args: argparse.Namespace) -> int:
 def run_walk(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from efrs_service.cli import UsageError
     from efrs_service.simulation import walk as walk_sim
     from efrs_service.simulation.walk_io import save_walk
 

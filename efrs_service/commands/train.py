@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from efrs_service.config import DEFAULT_CONFIG_PATH, load_config
+from efrs_service.errors import UsageError
 
 log = logging.getLogger(__name__)
 PROJECT_ROOT = DEFAULT_CONFIG_PATH.parent
@@ -45,14 +46,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _positive(name: str, value: float | int | None, allow_zero: bool = False) -> None:
-    from efrs_service.cli import UsageError
 
     if value is not None and (value < 0 or (value == 0 and not allow_zero)):
         raise UsageError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {value}")
 
 
 def run(args: argparse.Namespace) -> int:
-    from efrs_service.cli import UsageError
 
     for name in ("epochs", "lr", "batch_size", "threads", "max_batches", "workers", "walk_duration",
                  "transition_weight"):

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from efrs_service.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.evaluation.sequences import LabelledSequence
-from efrs_service.filters import CausalMedianFilter, HmmForwardFilter, centred_median, run_filter
+from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
+from efrs_service.perception.filters import CausalMedianFilter, HmmForwardFilter, centred_median, run_filter
 from efrs_service.training.dataset import DataRecipe
 
 SETTLE_FRAMES = 5

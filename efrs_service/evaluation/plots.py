@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from efrs_service.classes import CLASS_NAMES
 from efrs_service.evaluation.metrics import LABELS, TRUTH, LeadTime
 from efrs_service.evaluation.sequences import LabelledSequence
+from efrs_service.perception.classes import CLASS_NAMES
 
 # Short names: these sit among the filters' labels.
 REFERENCES = {TRUTH: "truth", LABELS: "training labels + hmm"}

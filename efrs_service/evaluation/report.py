@@ -12,14 +12,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from efrs_service.classes import CLASS_NAMES, Terrain
-from efrs_service.classifier import OnnxClassifier, load_classifier
 from efrs_service.config import PipelineConfig
 from efrs_service.evaluation import metrics as M
 from efrs_service.evaluation.plots import plot_confusion, plot_filter_comparison, plot_timeline
 from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
-from efrs_service.filters import HmmForwardFilter
-from efrs_service.pipeline import Pipeline, build_hmm
+from efrs_service.perception.classes import CLASS_NAMES, Terrain
+from efrs_service.perception.classifier import OnnxClassifier, load_classifier
+from efrs_service.perception.filters import HmmForwardFilter
+from efrs_service.perception.pipeline import Pipeline, build_hmm
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +66,7 @@ def _paper_db(classifier: OnnxClassifier, config: PipelineConfig, out: Path) -> 
 
 
 def _sequences(config: PipelineConfig, options: EvaluationOptions) -> list[LabelledSequence]:
-    from efrs_service.inputs import open_input
+    from efrs_service.offline.inputs import open_input
     from efrs_service.training.dataset import walk_specs
 
     out = []

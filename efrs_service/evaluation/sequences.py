@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 
 from drivers.types import DepthFrame
-from efrs_service.classes import NUM_CLASSES, Terrain
 from efrs_service.config import PipelineConfig
-from efrs_service.inputs import SensorStream, merge_by_host_time
-from efrs_service.pipeline import Pipeline
-from efrs_service.sync import Synchroniser
+from efrs_service.offline.inputs import SensorStream, merge_by_host_time
+from efrs_service.perception.classes import NUM_CLASSES, Terrain
+from efrs_service.perception.pipeline import Pipeline
+from efrs_service.sensing.sync import Synchroniser
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ IMU_SCHEMA = {
 ESTIMATE_SCHEMA = {
     "title": "efrs.Estimate",
     "type": "object",
-    "description": "efrs_service.estimate.Estimate.to_dict()",
+    "description": "efrs_service.perception.estimate.Estimate.to_dict()",
     "properties": {
         "sequence": {"type": "integer"},
         "frame_device_time_ns": {"type": "integer"},

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from efrs_service.classes import Terrain
+from efrs_service.perception.classes import Terrain
 from efrs_service.simulation.terrain import TerrainProfile
 
 # Columns = camera x (right), y (down), z (optical axis) in the body frame (x fwd, y left, z up).

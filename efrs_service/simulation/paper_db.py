@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from efrs_service.classes import CLASS_NAMES, Terrain
-from efrs_service.projection import Window, binary_image, crop_window
+from efrs_service.perception.classes import CLASS_NAMES, Terrain
+from efrs_service.perception.projection import Window, binary_image, crop_window
 
 GRID_M = 0.002
 NOISE_M = 0.01

@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from efrs_service.classes import Terrain
+from efrs_service.perception.classes import Terrain
+from efrs_service.perception.slope import slope_deg
+from efrs_service.perception.stairs import estimate_stairs
 from efrs_service.simulation.paper_db import PaperSample, sample_window
-from efrs_service.slope import slope_deg
-from efrs_service.stairs import estimate_stairs
 
 
 @dataclass

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from efrs_service.classes import NUM_CLASSES, Terrain
+from efrs_service.perception.classes import NUM_CLASSES, Terrain
 
 LEAD_IN_M = 10.0
 RUN_OUT_M = 12.0

@@ -32,8 +32,8 @@ from typing import Literal
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.classes import NUM_CLASSES, Terrain
 from efrs_service.config import DEFAULT_CAMERA_TO_IMU
+from efrs_service.perception.classes import NUM_CLASSES, Terrain
 from efrs_service.simulation.gait import (
     GaitParams,
     Trajectory,

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service import quaternion as quat
+from efrs_service.sensing import quaternion as quat
 
 
 @dataclass(frozen=True)

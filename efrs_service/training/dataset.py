@@ -22,13 +22,13 @@ import numpy as np
 from tqdm import tqdm
 
 from drivers.types import DepthFrame
-from efrs_service.classes import NUM_CLASSES
 from efrs_service.config import PipelineConfig
-from efrs_service.inputs import merge_by_host_time
-from efrs_service.pipeline import Pipeline
-from efrs_service.projection import binary_image, crop_window
+from efrs_service.offline.inputs import merge_by_host_time
+from efrs_service.perception.classes import NUM_CLASSES
+from efrs_service.perception.pipeline import Pipeline
+from efrs_service.perception.projection import binary_image, crop_window
+from efrs_service.sensing.sync import Synchroniser
 from efrs_service.simulation.paper_db import iter_database
-from efrs_service.sync import Synchroniser
 from efrs_service.training.augment import AugmentParams, augment_points, drop_pixels, tilt_imu
 
 log = logging.getLogger(__name__)

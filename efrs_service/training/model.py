@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from efrs_service.classes import NUM_CLASSES
+from efrs_service.perception.classes import NUM_CLASSES
 
 FILTERS = (16, 32, 64)
 

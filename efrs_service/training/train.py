@@ -14,8 +14,8 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from efrs_service.classes import CLASS_NAMES, NUM_CLASSES
 from efrs_service.config import PipelineConfig
+from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES
 from efrs_service.training.dataset import SOURCE_PAPER, SOURCE_WALK, Dataset, ImageSet
 from efrs_service.training.export import OPSET, check_parity, export_onnx, file_sha256, write_metadata
 from efrs_service.training.model import FILTERS, EfrsCnn

@@ -13,7 +13,7 @@ from typing import Protocol
 
 import numpy as np
 
-from efrs_service.classes import NUM_CLASSES
+from efrs_service.perception.classes import NUM_CLASSES
 
 
 class DecisionFilter(Protocol):

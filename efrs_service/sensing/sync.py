@@ -21,8 +21,8 @@ import threading
 from dataclasses import dataclass
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service import quaternion as quat
 from efrs_service.config import SyncConfig
+from efrs_service.sensing import quaternion as quat
 
 log = logging.getLogger(__name__)
 

@@ -6,10 +6,10 @@ from collections.abc import Iterator
 
 from drivers.types import DepthFrame
 from efrs_service.config import PipelineConfig
-from efrs_service.estimate import Estimate
-from efrs_service.inputs import SensorStream
-from efrs_service.pipeline import Pipeline
-from efrs_service.sync import Synchroniser
+from efrs_service.offline.inputs import SensorStream
+from efrs_service.perception.estimate import Estimate
+from efrs_service.perception.pipeline import Pipeline
+from efrs_service.sensing.sync import Synchroniser
 
 
 def run_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline | None = None) -> Iterator[Estimate]:

@@ -7,15 +7,15 @@ import time
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.alignment import OrientationError, ground_rotation, ground_slab
-from efrs_service.classes import CLASS_NAMES, NUM_CLASSES, Terrain
-from efrs_service.classifier import Classifier, load_classifier
 from efrs_service.config import ConfigError, FilterConfig, PipelineConfig
-from efrs_service.estimate import Estimate, InvalidReason
-from efrs_service.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
-from efrs_service.projection import binary_image, crop_window
-from efrs_service.slope import slope_deg
-from efrs_service.stairs import estimate_stairs
+from efrs_service.perception.alignment import OrientationError, ground_rotation, ground_slab
+from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
+from efrs_service.perception.classifier import Classifier, load_classifier
+from efrs_service.perception.estimate import Estimate, InvalidReason
+from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
+from efrs_service.perception.projection import binary_image, crop_window
+from efrs_service.perception.slope import slope_deg
+from efrs_service.perception.stairs import estimate_stairs
 
 
 class FrameError(ValueError):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 from efrs_service.config import LiveSource, ReplaySource
@@ -73,3 +74,10 @@ def open_sensors(source: LiveSource | ReplaySource, timing: str | None = None) -
     if isinstance(source, LiveSource):
         return open_live(source)
     return open_replay(source.resolved_path, timing or source.timing)
+
+
+def driver_benchmarks() -> dict[str, ModuleType]:
+    """The driver benchmarks that run against the hardware stand-ins, by name (for `efrs bench`)."""
+    from fakes.benchmarks import royale, xsens
+
+    return {"royale": royale, "xsens": xsens}

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from efrs_service.classes import CLASS_NAMES, NUM_CLASSES
 from efrs_service.config import ConfigError, PipelineConfig
+from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES
 
 log = logging.getLogger(__name__)
 
