@@ -24,6 +24,9 @@ class DepthFrame:
     points: np.ndarray
     confidence: np.ndarray
     sequence: int = 0
+    # Counts restarts of the stream (a replay's laps): items of one epoch share one continuous
+    # history, and a consumer that sees a new epoch starts its own state afresh.
+    epoch: int = 0
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -43,6 +46,7 @@ class ImuSample:
     acceleration: tuple[float, float, float] | None = None  # m/s^2, sensor frame
     rate_of_turn: tuple[float, float, float] | None = None  # rad/s, sensor frame
     packet_counter: int | None = None
+    epoch: int = 0  # as DepthFrame.epoch
 
 
 class SensorState(StrEnum):

@@ -14,7 +14,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from efrs_service.errors import ConfigError
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config.yaml"
+_PACKAGE_DIR = Path(__file__).resolve().parent
+# The root that the default config and every relative path in a config are read from. A checkout
+# (or editable install) is its own root and never holds `_bundled/`; a regular install has no checkout
+# beside it, so its build (setup.py) copies the root's files into `_bundled/` with the same layout.
+_BUNDLED = _PACKAGE_DIR / "_bundled"
+PROJECT_ROOT = _BUNDLED if _BUNDLED.is_dir() else _PACKAGE_DIR.parent
+DEFAULT_CONFIG_PATH = PROJECT_ROOT / "config.yaml"
 
 
 class _Strict(BaseModel):
@@ -123,13 +129,13 @@ class ClassifierConfig(_Strict):
 
     @property
     def model_path(self) -> Path:
-        return self.model if self.model.is_absolute() else DEFAULT_CONFIG_PATH.parent / self.model
+        return self.model if self.model.is_absolute() else PROJECT_ROOT / self.model
 
     @property
     def metadata_path(self) -> Path:
         if self.metadata is None:
             return self.model_path.with_suffix(".json")
-        return self.metadata if self.metadata.is_absolute() else DEFAULT_CONFIG_PATH.parent / self.metadata
+        return self.metadata if self.metadata.is_absolute() else PROJECT_ROOT / self.metadata
 
 
 class PipelineConfig(_Strict):
@@ -147,6 +153,9 @@ class SimulatedSource(_Strict):
     seed: int = Field(0, ge=0)
     duration_s: float = Field(20.0, gt=0.0, le=600.0)
     environment: Literal["indoor", "outdoor"] = "indoor"
+    scenario: str = Field("level_stairs_up_level_ramp_down", min_length=1, description="built-in walk scenario")
+    timing: Literal["realtime", "fast", "stepped"] = "realtime"
+    loop: bool = Field(False, description="walk it again at the end (serving)")
 
 
 class ReplaySource(_Strict):
@@ -157,7 +166,7 @@ class ReplaySource(_Strict):
 
     @property
     def resolved_path(self) -> Path:
-        return self.path if self.path.is_absolute() else DEFAULT_CONFIG_PATH.parent / self.path
+        return self.path if self.path.is_absolute() else PROJECT_ROOT / self.path
 
 
 class LiveSource(_Strict):
@@ -251,11 +260,13 @@ def parse_config(data: dict[str, Any] | None, origin: str = "config") -> Config:
 
 
 def load_config(path: Path | str | None = None) -> Config:
-    path = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    given = path is not None
+    path = Path(path) if given else DEFAULT_CONFIG_PATH
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read configuration ({exc.strerror})") from None
+        hint = "" if given else " - no config was given and this is the default location; pass --config PATH"
+        raise ConfigError(f"{path}: cannot read configuration ({exc.strerror}){hint}") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

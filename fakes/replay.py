@@ -9,18 +9,27 @@ Timing, chosen per `ReplayClock`:
 Sources sharing one clock deliver in the recorded relative order, whatever the mode.
 Delivered items keep their device times; host times are shifted by one constant (the
 replay's start minus the recording's first receipt), so ages and intervals stay right.
+With `loop=True` the recording starts again after its end: every lap's device and host times
+are shifted on by one lap, so time stays monotonic, and its items carry the lap as their
+`epoch`, which tells a consumer that the stream restarted.
+What is played is a `Playback`: a recording file, or anything else with the same three methods
+(the walk simulator, `fakes/simulated.py`).
 """
 
 from __future__ import annotations
 
+import bisect
 import collections
+import itertools
 import logging
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Generic, Literal, TypeVar
+from typing import Any, Generic, Literal, Protocol, TypeVar
 
+from drivers.sensor import ImuBatch, SensorClosedError, SensorFinishedError, batch_after
 from drivers.threads import join_bounded
 from drivers.types import DepthFrame, ImuSample, SensorState, SensorStatus
 from efrs_service.recording import RecordingError, RecordingReader
@@ -35,8 +44,49 @@ _POLL_S = 0.1
 T = TypeVar("T", DepthFrame, ImuSample)
 
 
-class ReplayFinished(EOFError):
+class ReplayFinished(SensorFinishedError):
     """The recording has been played to its end."""
+
+
+class Playback(Protocol):
+    """What a replay plays: a timeline known up front, and the items, decoded as they are needed."""
+
+    name: str
+
+    def timeline(self, kinds: tuple[str, ...]) -> list[tuple[int, str]]: ...
+
+    def frames(self, start: int = 0) -> Iterator[DepthFrame]: ...
+
+    def imu_samples(self, start: int = 0) -> Iterator[ImuSample]: ...
+
+
+class RecordingPlayback:
+    """A recording file; every call to frames() / imu_samples() reads it afresh (one reader per thread)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.name = str(self.path)
+
+    def timeline(self, kinds: tuple[str, ...]) -> list[tuple[int, str]]:
+        return RecordingReader(self.path).timeline(kinds)
+
+    def frames(self, start: int = 0) -> Iterator[DepthFrame]:
+        with RecordingReader(self.path) as reader:
+            yield from itertools.islice(reader.frames(), start, None)
+
+    def imu_samples(self, start: int = 0) -> Iterator[ImuSample]:
+        with RecordingReader(self.path) as reader:
+            yield from itertools.islice(reader.imu_samples(), start, None)
+
+
+def _lap_ns(timeline: list[tuple[int, str]]) -> int:
+    """How far each lap of a looped replay is shifted: the recording's span plus one frame interval."""
+    if not timeline:
+        return 1
+    times = [t for t, kind in timeline if kind == "depth"] or [t for t, _ in timeline]
+    gaps = sorted(b - a for a, b in itertools.pairwise(times))
+    step = gaps[len(gaps) // 2] if gaps else 1_000_000
+    return max(1, timeline[-1][0] - timeline[0][0] + step)
 
 
 class ReplayClock:
@@ -47,8 +97,8 @@ class ReplayClock:
     """
 
     def __init__(
-        self, path: str | Path, timing: Timing = "realtime", *, speed: float = 1.0,
-        kinds: tuple[str, ...] = ("depth", "imu"),
+        self, source: str | Path | Playback, timing: Timing = "realtime", *, speed: float = 1.0,
+        kinds: tuple[str, ...] = ("depth", "imu"), loop: bool = False,
     ) -> None:
         if timing not in TIMINGS:
             raise ValueError(f"replay timing must be one of {TIMINGS}, got {timing!r}")
@@ -57,25 +107,42 @@ class ReplayClock:
         unknown = set(kinds) - {"depth", "imu"}
         if unknown or not kinds:
             raise ValueError(f"replay kinds must be depth and/or imu, got {kinds!r}")
-        self.path = Path(path)
+        self.playback: Playback = RecordingPlayback(source) if isinstance(source, str | Path) else source
+        self.path = Path(self.playback.name)
         self.timing: Timing = timing
         self.speed = float(speed)
         self.kinds = tuple(kinds)
-        reader = RecordingReader(self.path)
-        self._timeline = reader.timeline(self.kinds)
+        self.loop = bool(loop)
+        self._timeline = self.playback.timeline(self.kinds)
+        if self.loop and not self._timeline:
+            raise RecordingError(f"{self.path}: nothing to loop over")
         self._by_kind: dict[str, list[int]] = {k: [] for k in self.kinds}
         for index, (_t, kind) in enumerate(self._timeline):
             self._by_kind[kind].append(index)
         self._first_ns = self._timeline[0][0] if self._timeline else 0
+        self.lap_ns = _lap_ns(self._timeline)
         self._cond = threading.Condition()
         self._attached: set[str] = set()
         self._started = False
         self._start_mono = 0
+        self._paused_at: int | None = None
         self._next = 0
         self._allowed = 0
         self._last_ns: int | None = None
         # What was delivered, in order: (timeline index, kind). Tests check the ordering.
         self.delivered: collections.deque[tuple[int, str]] = collections.deque(maxlen=100_000)
+
+    # -- the looped timeline: event i is recorded event i % n of lap i // n --------------------
+
+    def _event(self, index: int) -> tuple[int, str]:
+        n = len(self._timeline)
+        lap, k = divmod(index, n)
+        t, kind = self._timeline[k]
+        return t + lap * self.lap_ns, kind
+
+    @property
+    def _end(self) -> float:
+        return float("inf") if self.loop else len(self._timeline)
 
     # -- queries -----------------------------------------------------------------------
 
@@ -101,7 +168,12 @@ class ReplayClock:
     @property
     def finished(self) -> bool:
         with self._cond:
-            return self._next >= len(self._timeline)
+            return self._next >= self._end
+
+    @property
+    def paused(self) -> bool:
+        with self._cond:
+            return self._paused_at is not None
 
     # -- control -----------------------------------------------------------------------
 
@@ -115,6 +187,20 @@ class ReplayClock:
             self._start_mono = time.monotonic_ns()
             self._skip_unattached()
             self._cond.notify_all()
+
+    def pause(self) -> None:
+        """Hold every delivery until resume(); a realtime replay then goes on where it stopped."""
+        with self._cond:
+            if self._paused_at is None:
+                self._paused_at = time.monotonic_ns()
+
+    def resume(self) -> None:
+        with self._cond:
+            if self._paused_at is not None:
+                if self._started:
+                    self._start_mono += time.monotonic_ns() - self._paused_at
+                self._paused_at = None
+                self._cond.notify_all()
 
     def attach(self, kind: str) -> None:
         if kind not in self._by_kind:
@@ -143,14 +229,16 @@ class ReplayClock:
         with self._cond:
             self._start_locked()
             target = self._next
-            while target < len(self._timeline) and (
-                self._timeline[target][1] not in self._attached
-                or (kind is not None and self._timeline[target][1] != kind)
+            while target < self._end and (
+                self._event(target)[1] not in self._attached
+                or (kind is not None and self._event(target)[1] != kind)
             ):
                 target += 1
-            if target >= len(self._timeline):
+                if self.loop and target - self._next > len(self._timeline):
+                    raise RuntimeError(f"no {kind} source is connected to step")
+            if target >= self._end:
                 raise ReplayFinished(f"replay:{self.path}: no {kind or 'event'} left to step to")
-            if self._timeline[target][1] not in self._attached:
+            if self._event(target)[1] not in self._attached:
                 raise RuntimeError(f"no {kind} source is connected to step")
             self._allowed = max(self._allowed, target + 1)
             self._cond.notify_all()
@@ -159,7 +247,7 @@ class ReplayClock:
                 if remaining <= 0:
                     raise TimeoutError(f"replay:{self.path}: event {target} not delivered within {timeout_s} s")
                 self._cond.wait(min(remaining, _POLL_S))
-            return self._timeline[target][1]
+            return self._event(target)[1]
 
     # -- used by the sources' threads ----------------------------------------------------
 
@@ -168,8 +256,15 @@ class ReplayClock:
         """(recorded host time, kind) of every event this clock plays, in order."""
         return list(self._timeline)
 
-    def index(self, kind: str, nth: int) -> int:
-        return self._by_kind[kind][nth]
+    def index(self, kind: str, nth: int, lap: int = 0) -> int:
+        return lap * len(self._timeline) + self._by_kind[kind][nth]
+
+    def pending(self, kind: str) -> tuple[int, int]:
+        """(lap, nth) of the first `kind` item not yet past: where a (re)connected source starts."""
+        with self._cond:
+            n = len(self._timeline)
+            lap, k = divmod(self._next, n) if n else (0, 0)
+            return lap, bisect.bisect_left(self._by_kind[kind], k)
 
     def wait_turn(self, index: int, stop: threading.Event) -> bool | None:
         """Block until event `index` may be delivered: True; None if it was skipped (its
@@ -180,14 +275,14 @@ class ReplayClock:
                     return False
                 if index < self._next:
                     return None
-                if index == self._next and self._started:
+                if index == self._next and self._started and self._paused_at is None:
                     if self.timing == "fast":
                         return True
                     if self.timing == "stepped":
                         if index < self._allowed:
                             return True
                     else:
-                        due = self._start_mono + (self._timeline[index][0] - self._first_ns) / self.speed
+                        due = self._start_mono + (self._event(index)[0] - self._first_ns) / self.speed
                         remaining = (due - time.monotonic_ns()) / 1e9
                         if remaining <= 0:
                             return True
@@ -199,16 +294,20 @@ class ReplayClock:
         with self._cond:
             if index + 1 > self._next:
                 self._next = index + 1
-                self._last_ns = self._timeline[index][0]
-                self.delivered.append((index, self._timeline[index][1]))
+                self._last_ns, kind = self._event(index)
+                self.delivered.append((index, kind))
             self._skip_unattached()
             self._cond.notify_all()
 
     def _skip_unattached(self) -> None:
         if not self._started:
             return  # sources may still be connecting: nothing is skipped yet
-        while self._next < len(self._timeline) and self._timeline[self._next][1] not in self._attached:
+        skipped = 0
+        while self._next < self._end and self._event(self._next)[1] not in self._attached:
             self._next += 1
+            skipped += 1
+            if skipped > len(self._timeline):  # a looped replay with nothing attached: wait for a source
+                break
 
 
 class _ReplaySource(Generic[T]):
@@ -216,12 +315,12 @@ class _ReplaySource(Generic[T]):
     noun = ""
 
     def __init__(
-        self, path: str | Path, timing: Timing | None = None, *, clock: ReplayClock | None = None,
-        speed: float = 1.0, history_size: int = 1024,
+        self, source: str | Path | Playback, timing: Timing | None = None, *, clock: ReplayClock | None = None,
+        speed: float = 1.0, history_size: int = 1024, loop: bool = False,
     ) -> None:
-        path = Path(path)
+        path = Path(source.name) if not isinstance(source, str | Path) else Path(source)
         if clock is None:
-            clock = ReplayClock(path, timing or "realtime", speed=speed, kinds=(self.kind,))
+            clock = ReplayClock(source, timing or "realtime", speed=speed, kinds=(self.kind,), loop=loop)
         elif clock.path != path:
             raise ValueError(f"replay clock plays {clock.path}, not {path}")
         elif timing is not None and timing != clock.timing:
@@ -298,7 +397,7 @@ class _ReplaySource(Generic[T]):
             seen = self._delivered
             while self._delivered == seen:
                 if self._state is SensorState.CLOSED:
-                    raise RuntimeError(f"{self._source()}: replay is closed")
+                    raise SensorClosedError(f"{self._source()}: replay is closed")
                 if self._finished:
                     raise ReplayFinished(f"{self._source()}: recording played to its end")
                 remaining = deadline - time.monotonic()
@@ -321,6 +420,15 @@ class _ReplaySource(Generic[T]):
         with self._cond:
             return list(self._history)
 
+    def drain(self, cursor: int = 0) -> ImuBatch:
+        """The items delivered after item number `cursor` (1-based), oldest first."""
+        with self._cond:
+            return batch_after(list(self._history), self._delivered, cursor)  # type: ignore[arg-type]
+
+    @property
+    def is_connected(self) -> bool:
+        return self._thread is not None
+
     @property
     def status(self) -> SensorStatus:
         with self._cond:
@@ -339,6 +447,8 @@ class _ReplaySource(Generic[T]):
                     "timing": self.clock.timing,
                     "speed": self.clock.speed,
                     "recorded": self.clock.count(self.kind),
+                    "loop": self.clock.loop,
+                    "paused": self.clock.paused,
                     "skipped": self._skipped,
                     "finished": self._finished,
                     "fps": round(rate, 2),
@@ -350,38 +460,44 @@ class _ReplaySource(Generic[T]):
     def _source(self) -> str:
         return f"replay:{self.path}"
 
-    def _shift(self, item: T, offset_ns: int) -> T:
+    def _shift(self, item: T, offset_ns: int, lap: int) -> T:
         raise NotImplementedError
 
-    def _items(self, reader: RecordingReader) -> Any:
+    def _items(self, start: int) -> Any:
         raise NotImplementedError
 
     def _run(self) -> None:
         try:
-            reader = RecordingReader(self.path)
             with self._cond:
                 self._state = SensorState.STREAMING
-            for nth, item in enumerate(self._items(reader)):
-                index = self.clock.index(self.kind, nth)
-                turn = self.clock.wait_turn(index, self._stop)
-                if turn is False:
-                    return
-                if turn is None:
+            count = self.clock.count(self.kind)
+            first_lap, start = self.clock.pending(self.kind)
+            laps = itertools.count(first_lap) if self.clock.loop else range(first_lap, 1)
+            for lap in laps:
+                begin, start = start, 0
+                for nth, item in enumerate(self._items(begin), start=begin):
+                    if nth >= count:
+                        break  # more items than the timeline announced: not this replay's to play
+                    index = self.clock.index(self.kind, nth, lap)
+                    turn = self.clock.wait_turn(index, self._stop)
+                    if turn is False:
+                        return
+                    if turn is None:
+                        with self._cond:
+                            self._skipped += 1
+                        continue
+                    shifted = self._shift(item, self.clock.offset_ns, lap)
+                    last = not self.clock.loop and nth == count - 1
                     with self._cond:
-                        self._skipped += 1
-                    continue
-                shifted = self._shift(item, self.clock.offset_ns)
-                last = nth == self.clock.count(self.kind) - 1
-                with self._cond:
-                    self._latest = shifted
-                    self._delivered += 1
-                    self._history.append(shifted)
-                    self._times.append(time.monotonic_ns())
-                    if last:  # before the clock hears of it, so a finished clock means finished sources
-                        self._finished = True
-                        self._state = SensorState.STALE
-                    self._cond.notify_all()
-                self.clock.done(index)
+                        self._latest = shifted
+                        self._delivered += 1
+                        self._history.append(shifted)
+                        self._times.append(time.monotonic_ns())
+                        if last:  # before the clock hears of it, so a finished clock means finished sources
+                            self._finished = True
+                            self._state = SensorState.STALE
+                        self._cond.notify_all()
+                    self.clock.done(index)
             with self._cond:
                 self._finished = True
                 self._state = SensorState.STALE
@@ -401,12 +517,13 @@ class ReplayCamera(_ReplaySource[DepthFrame]):
     kind = "depth"
     noun = "frame"
 
-    def _items(self, reader: RecordingReader) -> Any:
-        return reader.frames()
+    def _items(self, start: int) -> Any:
+        return self.clock.playback.frames(start)
 
-    def _shift(self, item: DepthFrame, offset_ns: int) -> DepthFrame:
-        return DepthFrame(item.device_time_ns, item.host_time_ns + offset_ns, item.points, item.confidence,
-                          item.sequence)
+    def _shift(self, item: DepthFrame, offset_ns: int, lap: int) -> DepthFrame:
+        lap_ns = lap * self.clock.lap_ns
+        return DepthFrame(item.device_time_ns + lap_ns, item.host_time_ns + offset_ns + lap_ns, item.points,
+                          item.confidence, item.sequence, epoch=lap)
 
 
 class ReplayImu(_ReplaySource[ImuSample]):
@@ -415,17 +532,18 @@ class ReplayImu(_ReplaySource[ImuSample]):
     kind = "imu"
     noun = "IMU sample"
 
-    def _items(self, reader: RecordingReader) -> Any:
-        return reader.imu_samples()
+    def _items(self, start: int) -> Any:
+        return self.clock.playback.imu_samples(start)
 
-    def _shift(self, item: ImuSample, offset_ns: int) -> ImuSample:
-        return ImuSample(item.device_time_ns, item.host_time_ns + offset_ns, item.quaternion, item.acceleration,
-                         item.rate_of_turn, item.packet_counter)
+    def _shift(self, item: ImuSample, offset_ns: int, lap: int) -> ImuSample:
+        lap_ns = lap * self.clock.lap_ns
+        return ImuSample(item.device_time_ns + lap_ns, item.host_time_ns + offset_ns + lap_ns, item.quaternion,
+                         item.acceleration, item.rate_of_turn, item.packet_counter, epoch=lap)
 
 
 def open_replay(
-    path: str | Path, timing: Timing = "realtime", speed: float = 1.0
+    source: str | Path | Playback, timing: Timing = "realtime", speed: float = 1.0, loop: bool = False
 ) -> tuple[ReplayCamera, ReplayImu]:
     """A camera and an IMU replaying one recording on a shared clock (not yet connected)."""
-    clock = ReplayClock(path, timing, speed=speed)
-    return ReplayCamera(path, clock=clock), ReplayImu(path, clock=clock)
+    clock = ReplayClock(source, timing, speed=speed, loop=loop)
+    return ReplayCamera(source, clock=clock), ReplayImu(source, clock=clock)

@@ -56,8 +56,9 @@ def test_runtime_reaches_fakes_only_through_the_factory(path: Path) -> None:
 OFFLINE = ("efrs_service.simulation", "efrs_service.training", "efrs_service.evaluation", "efrs_service.benchmarks",
            "efrs_service.offline")
 ABOVE = {
+    # The factory opens recordings for replay, so sensing may use recording; perception may not.
     "sensing": ("efrs_service.perception", "efrs_service.service", "efrs_service.commands", "efrs_service.cli",
-                "efrs_service.recording", *OFFLINE),
+                *OFFLINE),
     "perception": ("efrs_service.service", "efrs_service.commands", "efrs_service.cli", "efrs_service.recording",
                    *OFFLINE),
     "service": ("efrs_service.commands", "efrs_service.cli", *OFFLINE),

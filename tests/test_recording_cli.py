@@ -46,7 +46,7 @@ def test_record_from_the_replay_fakes_keeps_every_imu_sample(tmp_path: Path) -> 
 def test_ctrl_c_closes_the_recording_properly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     real_open = replay.open_replay
 
-    def interrupted(path, timing="realtime", speed=1.0):
+    def interrupted(path, timing="realtime", speed=1.0, loop=False):
         camera, imu = real_open(path, timing="fast")
         wait_next = camera.wait_next
         calls = {"n": 0}

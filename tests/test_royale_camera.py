@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from drivers.royale import CameraNotFoundError, ExposureError, PicoFlexxCamera, RoyaleError, UseCaseError
+from drivers.sensor import SensorClosedError
 from drivers.types import DepthFrame, SensorState
 from fakes.roypy_fake import FakeUseCase, make_roypy
 
@@ -272,7 +273,7 @@ def test_close_is_idempotent_and_prompt(roypy):
     assert cam.status.state is SensorState.CLOSED
     assert not any(d.isCapturing() for d in hw.live_devices())
     assert not [t for t in threading.enumerate() if t.name.startswith(("royale-", "roypy-fake"))]
-    with pytest.raises(RoyaleError, match="closed"):
+    with pytest.raises(SensorClosedError, match="closed"):
         cam.wait_next(0.1)
     with pytest.raises(TimeoutError):
         cam.read_latest()

@@ -17,6 +17,7 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from drivers.sensor import SensorClosedError
 from drivers.types import SensorState
 from drivers.xsens import (
     XsensConfigurationError,
@@ -246,7 +247,7 @@ def test_consumers_and_close_semantics(emulator):
         imu.close()
         assert time.monotonic() - t0 < 0.5
     assert imu.status.state is SensorState.CLOSED
-    with pytest.raises(TimeoutError, match="no new IMU sample"):
+    with pytest.raises(SensorClosedError, match="not connected"):
         imu.wait_next(0.05)
 
 

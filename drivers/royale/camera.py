@@ -19,6 +19,7 @@ from drivers.royale.errors import RoyaleError
 from drivers.royale.loader import load_roypy
 from drivers.royale.session import Session, open_session
 from drivers.royale.usecase import Exposure, validate_exposure
+from drivers.sensor import SensorClosedError
 from drivers.threads import join_bounded
 from drivers.types import DepthFrame, SensorState, SensorStatus
 
@@ -83,11 +84,11 @@ class PicoFlexxCamera:
         self._watchdog: threading.Thread | None = None
 
     # --- lifecycle ------------------------------------------------------------------------------
-    def connect(self) -> None:
+    def connect(self) -> PicoFlexxCamera:
         """Import roypy if needed, open the camera and start the watchdog. Raises what went wrong."""
         with self._dev_lock:
             if self._session is not None or (self._watchdog is not None and self._watchdog.is_alive()):
-                return  # open, or the watchdog is already reopening it
+                return self  # open, or the watchdog is already reopening it
             self._stop.clear()
             self._wake.clear()
             with self._cond:
@@ -105,6 +106,7 @@ class PicoFlexxCamera:
                 target=self._watch, name=f"royale-watchdog-{self._label()}", daemon=True
             )
             self._watchdog.start()
+        return self
 
     def close(self) -> None:
         """Stop streaming and the watchdog; safe to call any number of times."""
@@ -121,8 +123,11 @@ class PicoFlexxCamera:
             self._cond.notify_all()
 
     def __enter__(self) -> PicoFlexxCamera:
-        self.connect()
-        return self
+        return self.connect()
+
+    @property
+    def is_connected(self) -> bool:
+        return self._watchdog is not None
 
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
@@ -148,8 +153,8 @@ class PicoFlexxCamera:
         with self._cond:
             seen = self._sequence
             while True:
-                if self._state is SensorState.CLOSED:
-                    raise RoyaleError(f"{self._source()}: camera is closed")
+                if self._state is SensorState.CLOSED or (self._state is SensorState.FAILED and self._watchdog is None):
+                    raise SensorClosedError(f"{self._source()}: camera is not connected (state {self._state.value})")
                 frame = self._latest
                 if frame is not None and frame.sequence > seen:
                     return frame

@@ -10,6 +10,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import replace
 
+from drivers.sensor import ImuBatch, SensorClosedError, batch_after
 from drivers.threads import join_bounded
 from drivers.types import ImuSample, SensorState, SensorStatus
 from drivers.xsens import messages as m
@@ -142,7 +143,10 @@ class XsensImu:
 
     def close(self) -> None:
         self._stop.set()
-        thread, self._thread = self._thread, None
+        with self._cond:
+            thread, self._thread = self._thread, None
+            self._latest = None  # nothing a closed sensor holds may pass for its newest sample
+            self._cond.notify_all()  # a caller in wait_next learns of the close at once
         if thread is not None:
             join_bounded(thread, 2.0, f"{self.port_url}: acquisition thread")
         session, self._session = self._session, None
@@ -176,17 +180,30 @@ class XsensImu:
     def wait_next(self, timeout_s: float) -> ImuSample:
         with self._cond:
             seq = self._seq
-            if not self._cond.wait_for(lambda: self._seq != seq, timeout=timeout_s):
+            if self._thread is None:
+                raise SensorClosedError(f"{self._status.source}: IMU is not connected")
+            if not self._cond.wait_for(lambda: self._seq != seq or self._thread is None, timeout=timeout_s):
                 raise TimeoutError(
                     f"{self._status.source}: no new IMU sample within {timeout_s:g} s "
                     f"(state {self._status.state.value})"
                 )
+            if self._seq == seq:
+                raise SensorClosedError(f"{self._status.source}: IMU closed while waiting")
             assert self._latest is not None
             return self._latest
 
     def history(self) -> list[ImuSample]:
         with self._cond:
             return list(self._history)
+
+    def drain(self, cursor: int = 0) -> ImuBatch:
+        """The samples delivered after sample number `cursor` (1-based), oldest first."""
+        with self._cond:
+            return batch_after(list(self._history), self._seq, cursor)
+
+    @property
+    def is_connected(self) -> bool:
+        return self._thread is not None
 
     @property
     def device(self) -> DeviceInfo | None:

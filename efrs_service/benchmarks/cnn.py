@@ -8,7 +8,7 @@ from efrs_service.benchmarks.pipeline import simulated_frames
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms, time_calls
 from efrs_service.config import load_config
 from efrs_service.perception.classifier import load_classifier
-from efrs_service.perception.pipeline import Pipeline
+from efrs_service.perception.pipeline import Pipeline, SideView, side_view
 
 
 def run(quick: bool) -> list[BenchResult]:
@@ -16,11 +16,8 @@ def run(quick: bool) -> list[BenchResult]:
     pairs = simulated_frames(quick)
     classifier = load_classifier(config)
     pipeline = Pipeline(config, classifier=classifier)
-    images = []
-    for frame, imu, _ in pairs:
-        pipeline.process(frame, imu)
-        if pipeline.last_image is not None:
-            images.append(pipeline.last_image.copy())
+    views = (side_view(frame, imu, config) for frame, imu, _ in pairs)
+    images = [view.image for view in views if isinstance(view, SideView)]
     repeat = 2 if quick else 10
 
     cnn = []

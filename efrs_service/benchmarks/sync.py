@@ -10,6 +10,7 @@ exposure. Both methods see only what had been received when the frame arrived.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +18,7 @@ import numpy as np
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.benchmarks.timing import BenchResult
 from efrs_service.config import SyncConfig
+from efrs_service.perception.step import paired_frames
 from efrs_service.sensing import quaternion as quat
 from efrs_service.sensing.sync import Synchroniser
 
@@ -117,11 +119,9 @@ def sync_errors_deg(
     errors: list[float] = []
     unpaired = 0
     warmup_ns = start_ns + 1_000_000_000  # let the clock estimates see a second of traffic
-    for _host, kind, item, true_ns in events:
-        if kind == 0:
-            sync.add_imu(item)  # type: ignore[arg-type]
-            continue
-        paired = sync.pair(item)  # type: ignore[arg-type]
+    true_times = {id(item): true_ns for _host, kind, item, true_ns in events if kind == 1}
+    for frame, paired in paired_frames((item for _host, _kind, item, _t in events), sync):  # type: ignore[misc]
+        true_ns = true_times[id(frame)]
         if true_ns < warmup_ns:
             continue
         if paired is None:
@@ -157,14 +157,18 @@ def walk_sync_errors_deg(
     sync = Synchroniser(config)
     errors: list[float] = []
     unpaired = 0
-    for _host, kind, index in events:
-        if kind == 0:
-            sync.add_imu(plan.imu_sample(index))
-            continue
-        t_ns = round(plan.frame_times[index] * 1e9)
-        frame = DepthFrame(plan.camera_epoch_ns + t_ns, int(plan.frame_host_ns[index]), _EMPTY_POINTS, _EMPTY_CONF,
-                           index)
-        paired = sync.pair(frame)
+
+    def items() -> Iterator[DepthFrame | ImuSample]:
+        for _host, kind, index in events:
+            if kind == 0:
+                yield plan.imu_sample(index)
+            else:
+                t_ns = round(plan.frame_times[index] * 1e9)
+                yield DepthFrame(plan.camera_epoch_ns + t_ns, int(plan.frame_host_ns[index]), _EMPTY_POINTS,
+                                 _EMPTY_CONF, index)
+
+    for frame, paired in paired_frames(items(), sync):
+        index = frame.sequence
         if plan.frame_times[index] < 1.0:
             continue  # clock estimates warming up
         if paired is None:

@@ -99,16 +99,18 @@ def record_sensors(
     """Write every frame the camera delivers and every IMU sample (taken from the IMU's
     history, so none is lost between frames) until `stop` or `duration_s`."""
     frames = samples = 0
-    last_imu: int | None = None
+    cursor = 0
     deadline = None if duration_s is None else time.monotonic() + duration_s
 
     def drain_imu() -> None:
-        nonlocal last_imu, samples
-        for s in imu.history():
-            if last_imu is None or s.device_time_ns > last_imu:
-                writer.write_imu(s)
-                last_imu = s.device_time_ns
-                samples += 1
+        nonlocal cursor, samples
+        batch = imu.drain(cursor)
+        cursor = batch.cursor
+        if batch.missed:
+            log.warning("recording missed %d IMU samples (drained too late)", batch.missed)
+        for s in batch.samples:
+            writer.write_imu(s)
+            samples += 1
 
     while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
         try:

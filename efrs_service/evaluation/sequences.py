@@ -10,11 +10,11 @@ from typing import Any
 
 import numpy as np
 
-from drivers.types import DepthFrame
 from efrs_service.config import PipelineConfig
 from efrs_service.offline.inputs import SensorStream, merge_by_host_time
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
 from efrs_service.perception.pipeline import Pipeline
+from efrs_service.perception.step import paired_frames
 from efrs_service.sensing.sync import Synchroniser
 
 
@@ -129,16 +129,12 @@ def run_labelled(
     fps: float = 0.0,
 ) -> LabelledSequence:
     """Runs the pipeline (with Synchroniser pairing, as online) over one stream with per-frame truth."""
-    synchroniser = Synchroniser(config.sync)
     pipeline.filter.reset()
     rows: list[tuple] = []
     k = 0
     t0_ns: int | None = None
-    for item in frames_and_imu:
-        if not isinstance(item, DepthFrame):
-            synchroniser.add_imu(item)
-            continue
-        estimate = pipeline.process(item, synchroniser.pair(item))
+    for item, imu in paired_frames(frames_and_imu, Synchroniser(config.sync)):
+        estimate = pipeline.process(item, imu)
         truth = truths[k] if k < len(truths) else None
         k += 1
         if t0_ns is None:

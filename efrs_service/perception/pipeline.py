@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -13,7 +14,7 @@ from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.classifier import Classifier, load_classifier
 from efrs_service.perception.estimate import Estimate, InvalidReason
 from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
-from efrs_service.perception.projection import binary_image, crop_window
+from efrs_service.perception.projection import Window, binary_image, crop_window
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
 
@@ -60,6 +61,50 @@ def build_classifier(config: PipelineConfig) -> Classifier:
     return load_classifier(config)
 
 
+@dataclass(frozen=True)
+class SideView:
+    """Stages 1-3 of one frame: the levelled slab, the window ahead, and the image the CNN sees."""
+
+    slab: np.ndarray  # (N, 2) x ahead, z up, metres
+    window: Window
+    image: np.ndarray  # uint8 (size, size)
+
+
+def side_view(
+    frame: DepthFrame, imu: ImuSample | None, config: PipelineConfig, timings: dict[str, float] | None = None,
+) -> SideView | tuple[InvalidReason, int]:
+    """Stages 1-3 (eqs. 1-3), or why the frame gives no image and how many slab points it had.
+
+    The seam between geometry and classification: training takes its images here.
+    """
+    check_frame(frame)
+    geometry = config.geometry
+    clock = time.perf_counter_ns
+    t0 = clock()
+    if imu is None:
+        return InvalidReason.STALE_IMU, 0
+    try:
+        rotation = ground_rotation(imu.quaternion, np.asarray(config.mount.camera_to_imu, dtype=np.float64))
+    except OrientationError:
+        return InvalidReason.BAD_ORIENTATION, 0
+    slab, measured = ground_slab(
+        frame.points, frame.confidence, rotation, geometry.slab_half_width_m, geometry.max_range_m,
+        geometry.flying_pixel_jump,
+    )  # fmt: skip
+    if measured == 0:
+        return InvalidReason.NO_POINTS, 0
+    t1 = clock()
+    if timings is not None:
+        timings["align_slab"] = (t1 - t0) / 1e6
+    if slab.shape[0] < geometry.min_slab_points:
+        return InvalidReason.TOO_FEW_SLAB_POINTS, int(slab.shape[0])
+    window = crop_window(slab, geometry.window_m)
+    image = binary_image(window, geometry.pixel_m, geometry.image_size)
+    if timings is not None:
+        timings["window_image"] = (clock() - t1) / 1e6
+    return SideView(slab, window, image)
+
+
 class Pipeline:
     """Runs stages 1-6 on each frame. Not thread-safe: one processing loop owns it."""
 
@@ -72,51 +117,29 @@ class Pipeline:
         self.config = config
         self.classifier = classifier if classifier is not None else build_classifier(config)
         self.filter = decision_filter if decision_filter is not None else build_filter(config.filter)
-        self._mount = np.asarray(config.mount.camera_to_imu, dtype=np.float64)
         self._sequence = 0
-        self.last_image: np.ndarray | None = None
+        # Stages 1-3 of the last frame processed (None if it gave no image), for a live view.
+        self.last_view: SideView | None = None
 
     def process(self, frame: DepthFrame, imu: ImuSample | None) -> Estimate:
-        check_frame(frame)
         sequence = self._sequence
         self._sequence += 1
-        geometry = self.config.geometry
         timings: dict[str, float] = {}
         clock = time.perf_counter_ns
         t0 = clock()
-
-        def invalid(reason: InvalidReason, slab: int = 0) -> Estimate:
+        view = side_view(frame, imu, self.config, timings)
+        if not isinstance(view, SideView):
+            reason, slab_points = view
             timings["total"] = (clock() - t0) / 1e6
-            self.last_image = None
+            self.last_view = None
             return Estimate(
                 sequence, frame.device_time_ns, frame.host_time_ns, False, reason,
-                slab_points=slab, timings_ms=timings,
+                slab_points=slab_points, timings_ms=timings,
             )  # fmt: skip
-
-        if imu is None:
-            return invalid(InvalidReason.STALE_IMU)
-        try:
-            rotation = ground_rotation(imu.quaternion, self._mount)
-        except OrientationError:
-            return invalid(InvalidReason.BAD_ORIENTATION)
-        slab, measured = ground_slab(
-            frame.points, frame.confidence, rotation, geometry.slab_half_width_m, geometry.max_range_m,
-            geometry.flying_pixel_jump,
-        )  # fmt: skip
-        if measured == 0:
-            return invalid(InvalidReason.NO_POINTS)
-        t1 = clock()
-        timings["align_slab"] = (t1 - t0) / 1e6
-        if slab.shape[0] < geometry.min_slab_points:
-            return invalid(InvalidReason.TOO_FEW_SLAB_POINTS, slab.shape[0])
-
-        window = crop_window(slab, geometry.window_m)
-        image = binary_image(window, geometry.pixel_m, geometry.image_size)
-        self.last_image = image
+        self.last_view = view
+        window = view.window
         t2 = clock()
-        timings["window_image"] = (t2 - t1) / 1e6
-
-        probabilities = np.asarray(self.classifier(image), dtype=np.float32).reshape(-1)
+        probabilities = np.asarray(self.classifier(view.image), dtype=np.float32).reshape(-1)
         if probabilities.shape != (NUM_CLASSES,) or not np.all(np.isfinite(probabilities)):
             raise RuntimeError(f"classifier returned {probabilities.tolist()}, expected {NUM_CLASSES} probabilities")
         raw = int(np.argmax(probabilities))
@@ -150,7 +173,7 @@ class Pipeline:
             slope_deg=slope,
             stair_width_m=width,
             stair_height_m=height,
-            slab_points=int(slab.shape[0]),
+            slab_points=int(view.slab.shape[0]),
             window_points=int(window.points.shape[0]),
             window_near_m=window.x_min,
             window_far_m=window_far_m,

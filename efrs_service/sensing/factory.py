@@ -1,8 +1,7 @@
-"""The one factory from the configured source to sensor objects: live drivers or replay fakes.
+"""The one factory from the configured source to sensor objects: live drivers, replay or simulator.
 
-Runtime code reaches `fakes/` only through here, so what runs is always what config says.
-Both kinds share the drivers' interface: connect(), close(), read_latest(max_age_s),
-wait_next(timeout_s), status.
+Runtime code reaches `fakes/` only through here, so what runs is always what config says. Every
+kind returns the same typed pair: a `drivers.sensor.Camera` and a `drivers.sensor.Imu`.
 """
 
 from __future__ import annotations
@@ -12,7 +11,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from efrs_service.config import LiveSource, ReplaySource
+from drivers.sensor import Camera, Imu
+from efrs_service.config import LiveSource, ReplaySource, SimulatedSource
 
 
 class SensorSetupError(RuntimeError):
@@ -21,9 +21,12 @@ class SensorSetupError(RuntimeError):
 
 @dataclass
 class SensorPair:
-    camera: Any
-    imu: Any
+    camera: Camera
+    imu: Imu
+    kind: str = "replay"  # the source.kind that built them
     description: dict[str, Any] = field(default_factory=dict)
+    # The replay clock both fakes share (replay and simulated sources): pause, resume, finished.
+    clock: Any = None
 
     def close(self) -> None:
         for device in (self.camera, self.imu):
@@ -36,44 +39,72 @@ def open_live(source: LiveSource) -> SensorPair:
         from drivers.xsens import XsensImu
     except ImportError as exc:
         raise SensorSetupError(f"the live sensor drivers cannot be imported: {exc}") from exc
-    camera = PicoFlexxCamera(
-        camera_id=source.camera_id,
-        use_case=source.camera_use_case,
-        exposure=source.camera_exposure,
-        watchdog_s=source.camera_watchdog_s,
-    )
-    imu = XsensImu(
-        source.imu_port,
-        baudrate=source.imu_baudrate,
-        rate_hz=source.imu_rate_hz,
-        outputs=source.imu_outputs,
-        precision=source.imu_precision,
-        frame=source.imu_frame,
-        history_s=source.imu_history_s,
-        request_timeout_s=source.imu_request_timeout_s,
-        config_timeout_s=source.imu_config_timeout_s,
-        stall_timeout_s=source.imu_stall_timeout_s,
-        reconnect_backoff_s=source.imu_reconnect_backoff_s,
-    )
+    try:
+        camera = PicoFlexxCamera(
+            camera_id=source.camera_id,
+            use_case=source.camera_use_case,
+            exposure=source.camera_exposure,
+            watchdog_s=source.camera_watchdog_s,
+        )
+        imu = XsensImu(
+            source.imu_port,
+            baudrate=source.imu_baudrate,
+            rate_hz=source.imu_rate_hz,
+            outputs=source.imu_outputs,
+            precision=source.imu_precision,
+            frame=source.imu_frame,
+            history_s=source.imu_history_s,
+            request_timeout_s=source.imu_request_timeout_s,
+            config_timeout_s=source.imu_config_timeout_s,
+            stall_timeout_s=source.imu_stall_timeout_s,
+            reconnect_backoff_s=source.imu_reconnect_backoff_s,
+        )
+    except ValueError as exc:
+        raise SensorSetupError(f"live sensors: {exc}") from exc
     description = {
         "camera": {"driver": "royale", "id": source.camera_id, "use_case": source.camera_use_case},
         "imu": {"driver": "xsens", "port": source.imu_port, "rate_hz": source.imu_rate_hz},
     }
-    return SensorPair(camera, imu, description)
+    return SensorPair(camera, imu, "live", description)
 
 
-def open_replay(path: Path, timing: str) -> SensorPair:
+def open_replay(path: Path, timing: str, loop: bool = False) -> SensorPair:
+    from efrs_service.recording import RecordingError
     from fakes.replay import open_replay as open_replay_fakes
 
-    camera, imu = open_replay_fakes(path, timing=timing)
+    if not path.is_file():
+        raise SensorSetupError(f"replay: {path}: no such file")
+    try:
+        camera, imu = open_replay_fakes(path, timing=timing, loop=loop)  # type: ignore[arg-type]
+    except (RecordingError, OSError, ValueError) as exc:
+        raise SensorSetupError(f"replay: {path}: {exc}") from exc
     description = {"camera": {"driver": "replay", "file": str(path)}, "imu": {"driver": "replay", "file": str(path)}}
-    return SensorPair(camera, imu, description)
+    return SensorPair(camera, imu, "replay", description, camera.clock)
 
 
-def open_sensors(source: LiveSource | ReplaySource, timing: str | None = None) -> SensorPair:
+def open_simulated(source: SimulatedSource, timing: str | None = None) -> SensorPair:
+    from fakes.simulated import open_simulated as open_simulated_fakes
+
+    try:
+        camera, imu = open_simulated_fakes(
+            source.seed, source.duration_s, source.environment, timing or source.timing,  # type: ignore[arg-type]
+            source.loop, source.scenario,
+        )
+    except (KeyError, ValueError) as exc:
+        raise SensorSetupError(f"simulated source: {exc}") from exc
+    what = {"driver": "simulated", "scenario": source.scenario, "seed": source.seed}
+    return SensorPair(camera, imu, "simulated", {"camera": what, "imu": what}, camera.clock)
+
+
+def open_sensors(source: LiveSource | ReplaySource | SimulatedSource, timing: str | None = None) -> SensorPair:
+    """The sensors `source` configures, built but not connected. `timing` overrides a fake's pacing."""
     if isinstance(source, LiveSource):
         return open_live(source)
-    return open_replay(source.resolved_path, timing or source.timing)
+    if isinstance(source, ReplaySource):
+        return open_replay(source.resolved_path, timing or source.timing, source.loop)
+    if isinstance(source, SimulatedSource):
+        return open_simulated(source, timing)
+    raise SensorSetupError(f"unknown source kind {getattr(source, 'kind', source)!r}")
 
 
 def driver_benchmarks() -> dict[str, ModuleType]:

@@ -1,7 +1,7 @@
 """Training and validation images: the paper database (eqs. 6-9) and simulated walks, mixed.
 
 Every image comes out of the pipeline's own functions (`crop_window` + `binary_image`; for walks
-the whole `Pipeline` with `Synchroniser` pairing), so training and run time see the same images.
+the pipeline's stages 1-3, `side_view`, with `Synchroniser` pairing), so training and run time see the same images.
 Splits are by scene, never by frame: the paper database by its index t (all five classes of one
 t in the same split), walks by walk. Neighbouring walk frames are near-duplicates; splitting
 them frame by frame would overstate accuracy.
@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from drivers.types import DepthFrame
 from efrs_service.config import PipelineConfig
 from efrs_service.offline.inputs import merge_by_host_time
 from efrs_service.perception.classes import NUM_CLASSES
-from efrs_service.perception.pipeline import Pipeline
+from efrs_service.perception.pipeline import SideView, side_view
 from efrs_service.perception.projection import binary_image, crop_window
+from efrs_service.perception.step import paired_frames
 from efrs_service.sensing.sync import Synchroniser
 from efrs_service.simulation.paper_db import iter_database
 from efrs_service.training.augment import AugmentParams, augment_points, drop_pixels, tilt_imu
@@ -191,10 +191,6 @@ def paper_images(recipe: DataRecipe, config: PipelineConfig) -> tuple[ImageSet, 
     return build(rows[False]), build(rows[True])
 
 
-def _capture(image: np.ndarray) -> np.ndarray:
-    return np.full(NUM_CLASSES, 1.0 / NUM_CLASSES, dtype=np.float32)
-
-
 def walk_frame_images(walk, config: PipelineConfig, rng: np.random.Generator | None = None,
                       augment: AugmentParams | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """(frame index, window image) for each frame the pipeline accepts, run exactly as online.
@@ -215,16 +211,11 @@ def walk_frame_images(walk, config: PipelineConfig, rng: np.random.Generator | N
             tilted.append(tilt_imu(s, float(np.clip(east0 + wave[0], -augment.max_tilt_deg, augment.max_tilt_deg)),
                                    float(np.clip(north0 + wave[1], -augment.max_tilt_deg, augment.max_tilt_deg))))
         imu = tilted
-    pipeline = Pipeline(config, classifier=_capture)
-    synchroniser = Synchroniser(config.sync)
     index = {id(f): k for k, f in enumerate(frames)}
-    for item in merge_by_host_time(frames, imu):
-        if isinstance(item, DepthFrame):
-            estimate = pipeline.process(item, synchroniser.pair(item))
-            if estimate.valid and pipeline.last_image is not None:
-                yield index[id(item)], pipeline.last_image
-        else:
-            synchroniser.add_imu(item)
+    for frame, paired in paired_frames(merge_by_host_time(frames, imu), Synchroniser(config.sync)):
+        view = side_view(frame, paired, config)
+        if isinstance(view, SideView):
+            yield index[id(frame)], view.image
 
 
 IN_VIEW_MIN = 0.05  # share of the window's points in view below which a class is not in the image
