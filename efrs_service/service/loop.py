@@ -1,0 +1,350 @@
+"""The processing loop: one thread owns the perception step, takes the newest frame, publishes.
+
+- Every IMU sample reaches the synchroniser exactly once and in order (drained by cursor).
+- The newest unprocessed frame is taken; frames it passes over are counted, never worked through.
+- At most `max_rate_hz` frames a second (a token bucket on the frames' receipt times, so camera
+  jitter does not cost frames when the camera runs below the limit).
+- With no frame to process, an explicit invalid message goes out within `max_age_ms` of the last
+  frame, and again every half of that, naming the cause.
+- A new epoch (a looped replay's next lap) resets the filter and the synchroniser.
+- A pipeline exception on one frame is logged, counted and published as `internal_error`.
+
+Time comes from an injectable clock, so pacing and freshness are tested without wall time.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.sensor import SensorClosedError, SensorFinishedError
+from drivers.threads import join_bounded
+from drivers.types import DepthFrame, ImuSample, SensorState
+from efrs_service.config import ServiceConfig
+from efrs_service.perception.classes import CLASS_NAMES
+from efrs_service.perception.estimate import Estimate, InvalidReason
+from efrs_service.perception.pipeline import SideView
+from efrs_service.perception.step import PerceptionStep
+from efrs_service.sensing.factory import SensorPair
+from efrs_service.service.message import (
+    EstimateMessage,
+    Reason,
+    SensorsHealth,
+    from_estimate,
+    sensor_health,
+    without_frame,
+)
+
+log = logging.getLogger(__name__)
+
+Clock = Callable[[], int]  # monotonic nanoseconds
+_DOWN = (SensorState.RECONNECTING, SensorState.FAILED, SensorState.CLOSED)
+_MAX_WAIT_S = 0.02
+_TIMINGS_KEPT = 512
+_VIEW_POINTS = 2000
+
+
+@dataclass
+class LoopStats:
+    processed: int = 0
+    skipped: int = 0  # frames the camera delivered that the loop passed over to take a newer one
+    rate_limited: int = 0  # frames left out to stay under max_rate_hz
+    seam_frames: int = 0  # frames of an epoch already left behind
+    imu_samples: int = 0
+    imu_missed: int = 0
+    errors: int = 0
+    published: int = 0
+    resets: int = 0
+    invalid: Counter[str] = field(default_factory=Counter)
+    timings: deque[dict[str, float]] = field(default_factory=lambda: deque(maxlen=_TIMINGS_KEPT))
+    loop_ms: deque[float] = field(default_factory=lambda: deque(maxlen=_TIMINGS_KEPT))
+
+
+@dataclass(frozen=True)
+class LiveView:
+    """What the status page draws: the image the CNN saw and the side view around it."""
+
+    seq: int
+    capture_host_ns: int
+    image_bits: bytes  # np.packbits of the (size, size) image, row 0 = lowest z
+    image_size: int
+    window: tuple[float, float, float]  # x_min, z_min, side (m)
+    slab: np.ndarray  # (<= 2000, 2) x, z
+
+
+class TokenBucket:
+    """At most `rate_hz` on average, bursts of two, on the times it is asked at."""
+
+    def __init__(self, rate_hz: float, burst: float = 2.0) -> None:
+        self.period_ns = 1e9 / rate_hz
+        self.burst = burst
+        self._tokens = burst
+        self._last_ns: int | None = None
+
+    def take(self, t_ns: int) -> bool:
+        if self._last_ns is not None:
+            self._tokens = min(self.burst, self._tokens + max(0, t_ns - self._last_ns) / self.period_ns)
+        self._last_ns = t_ns
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
+    def reset(self) -> None:
+        self._tokens, self._last_ns = self.burst, None
+
+
+def filter_confidence(step: PerceptionStep, estimate: Estimate) -> float | None:
+    """The filter's belief in its class (the HMM's posterior), else the CNN's probability of it."""
+    if not estimate.valid or estimate.filtered_class is None:
+        return None
+    index = CLASS_NAMES.index(estimate.filtered_class)
+    belief = getattr(step.pipeline.filter, "belief", None)
+    if belief is not None:
+        return float(np.clip(belief[index], 0.0, 1.0))
+    return float(estimate.probabilities[index]) if estimate.probabilities else None
+
+
+class ProcessingLoop:
+    def __init__(
+        self,
+        sensors: SensorPair,
+        step: PerceptionStep,
+        config: ServiceConfig,
+        publish: Callable[[EstimateMessage], None],
+        *,
+        clock: Clock = time.monotonic_ns,
+        on_frame: Callable[[DepthFrame, tuple[ImuSample, ...], EstimateMessage], None] | None = None,
+    ) -> None:
+        self.sensors = sensors
+        self.step = step
+        self.config = config
+        self._publish = publish
+        self._clock = clock
+        self._on_frame = on_frame
+        self.stats = LoopStats()
+        self.observe_duration: Callable[[float], None] | None = None  # a metrics histogram, in seconds
+        self.view: LiveView | None = None
+        self.last_message: EstimateMessage | None = None
+        self._bucket = TokenBucket(config.max_rate_hz)
+        self._max_age_ns = int(config.max_age_ms * 1e6)
+        self._view_period_ns = int(1e9 / config.view_max_hz)
+        self._last_view_ns: int | None = None
+        self._imu_cursor = 0
+        # Samples drained since the last processed frame, for on_frame (a recording keeps them all).
+        self._imu_pending: deque[ImuSample] = deque(maxlen=8192)
+        self._imu_newest_ns: int | None = None
+        self._epoch = 0
+        self._last_frame: DepthFrame | None = None  # the newest frame taken (processed or left out)
+        self._last_frame_ns: int | None = None  # when the last frame was processed (loop clock)
+        self._last_invalid_ns: int | None = None
+        self._finished = False
+        self._started_ns = clock()
+        self._seq = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- the thread ----------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="efrs-loop", daemon=True)
+            self._thread.start()
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            join_bounded(thread, timeout_s, "processing loop")
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.run_once(_MAX_WAIT_S)
+            except Exception:  # the loop must outlive anything one iteration does
+                self.stats.errors += 1
+                log.exception("processing loop iteration failed")
+                self._stop.wait(_MAX_WAIT_S)
+
+    # -- one iteration ---------------------------------------------------------------------
+
+    def run_once(self, wait_s: float) -> EstimateMessage | None:
+        """Process the newest new frame (waiting up to `wait_s` for one), or publish why there is
+        none once that is due. Returns what was published, if anything."""
+        self._drain_imu()
+        frame = self._newest_new_frame(wait_s)
+        if frame is not None:
+            self._drain_imu()  # samples that came while waiting
+            return self._process(frame)
+        return self._maybe_publish_invalid()
+
+    def _drain_imu(self) -> None:
+        try:
+            batch = self.sensors.imu.drain(self._imu_cursor)
+        except SensorClosedError:
+            return
+        self._imu_cursor = batch.cursor
+        self.stats.imu_missed += batch.missed
+        for sample in batch.samples:
+            if sample.epoch != self._epoch:
+                self._new_epoch(sample.epoch)
+            self.step.add_imu(sample)
+        self.stats.imu_samples += len(batch.samples)
+        if self._on_frame is not None:
+            self._imu_pending.extend(batch.samples)
+        if batch.samples:
+            self._imu_newest_ns = batch.samples[-1].host_time_ns
+
+    def _new_epoch(self, epoch: int) -> None:
+        log.debug("stream epoch %d -> %d: filter and synchroniser reset", self._epoch, epoch)
+        self._epoch = epoch
+        self.step.reset()
+        self._bucket.reset()
+        self.stats.resets += 1
+
+    def _is_new(self, frame: DepthFrame) -> bool:
+        last = self._last_frame
+        return last is None or (frame.epoch, frame.host_time_ns) > (last.epoch, last.host_time_ns)
+
+    def _newest_new_frame(self, wait_s: float) -> DepthFrame | None:
+        camera = self.sensors.camera
+        try:
+            frame = camera.read_latest()
+        except TimeoutError:
+            frame = None
+        if frame is None or not self._is_new(frame):
+            try:
+                camera.wait_next(wait_s)
+                frame = camera.read_latest()
+            except (TimeoutError, SensorClosedError):
+                if not camera.is_connected:
+                    self._stop.wait(wait_s)  # wait_next does not wait on a sensor not yet connected
+                return None
+            except SensorFinishedError:
+                self._finished = True
+                return None
+        if not self._is_new(frame):
+            return None
+        last = self._last_frame
+        self._last_frame = frame
+        if frame.epoch < self._epoch:
+            self.stats.seam_frames += 1
+            return None
+        if frame.epoch > self._epoch:
+            self._new_epoch(frame.epoch)
+        elif last is not None and last.epoch == frame.epoch:
+            self.stats.skipped += max(0, frame.sequence - last.sequence - 1)
+        if not self._bucket.take(frame.host_time_ns):
+            self.stats.rate_limited += 1
+            return None
+        return frame
+
+    def _process(self, frame: DepthFrame) -> EstimateMessage:
+        t0 = time.perf_counter_ns()
+        try:
+            estimate = self.step.process(frame)
+        except Exception as exc:
+            self.stats.errors += 1
+            if self.stats.errors <= 10 or self.stats.errors % 100 == 0:
+                log.error("frame %d: pipeline failed (%d so far): %s", frame.sequence, self.stats.errors, exc,
+                          exc_info=self.stats.errors <= 10)  # fmt: skip
+            estimate = Estimate(frame.sequence, frame.device_time_ns, frame.host_time_ns, False)
+            reason: Reason | None = Reason.INTERNAL_ERROR
+        else:
+            reason = self._imu_reason() if estimate.reason is InvalidReason.STALE_IMU else None
+            self.stats.timings.append(estimate.timings_ms)
+        now = self._clock()
+        confidence = filter_confidence(self.step, estimate)
+        message = from_estimate(estimate, self._next_seq(), now, self.health(now), confidence, reason)
+        self.stats.processed += 1
+        self._last_frame_ns = now
+        self._last_invalid_ns = None
+        self._finished = False
+        self._emit(message)
+        self._update_view(message, now)
+        if self._on_frame is not None:
+            imu = tuple(self._imu_pending)
+            self._imu_pending.clear()
+            self._on_frame(frame, imu, message)
+        elapsed_ns = time.perf_counter_ns() - t0
+        self.stats.loop_ms.append(elapsed_ns / 1e6)
+        if self.observe_duration is not None:
+            self.observe_duration(elapsed_ns / 1e9)
+        return message
+
+    def _imu_reason(self) -> Reason:
+        imu = self.sensors.imu
+        if not imu.is_connected or imu.status.state in _DOWN:
+            return Reason.IMU_DISCONNECTED
+        return Reason.IMU_STALE
+
+    def _camera_reason(self) -> Reason:
+        camera = self.sensors.camera
+        if self._finished:
+            return Reason.REPLAY_FINISHED
+        if not camera.is_connected or camera.status.state in _DOWN:
+            return Reason.CAMERA_DISCONNECTED
+        if self._last_frame is None and self.stats.processed == 0:
+            return Reason.STARTING
+        return Reason.CAMERA_STALE
+
+    def _maybe_publish_invalid(self) -> EstimateMessage | None:
+        now = self._clock()
+        since = self._last_frame_ns if self._last_frame_ns is not None else self._started_ns
+        if self._last_invalid_ns is None:
+            due = since + self._max_age_ns
+        else:
+            due = self._last_invalid_ns + self._max_age_ns // 2
+        if now < due and not (self._finished and self._last_invalid_ns is None):
+            return None
+        message = without_frame(self._next_seq(), now, self.health(now), self._camera_reason())
+        self._last_invalid_ns = now
+        self._emit(message)
+        return message
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def _emit(self, message: EstimateMessage) -> None:
+        self.last_message = message
+        self.stats.published += 1
+        if not message.valid and message.reason is not None:
+            self.stats.invalid[message.reason.value] += 1
+        self._publish(message)
+
+    def health(self, now_ns: int) -> SensorsHealth:
+        frame_ns = self._last_frame.host_time_ns if self._last_frame is not None else None
+        return SensorsHealth(
+            camera=sensor_health(self.sensors.camera.status, frame_ns, now_ns),
+            imu=sensor_health(self.sensors.imu.status, self._imu_newest_ns, now_ns),
+        )
+
+    def _update_view(self, message: EstimateMessage, now_ns: int) -> None:
+        if self._last_view_ns is not None and now_ns - self._last_view_ns < self._view_period_ns:
+            return
+        view = self.step.pipeline.last_view
+        if not isinstance(view, SideView) or message.capture_host_ns is None:
+            return
+        self._last_view_ns = now_ns
+        slab = view.slab
+        if slab.shape[0] > _VIEW_POINTS:
+            slab = slab[:: -(-slab.shape[0] // _VIEW_POINTS)]
+        geometry = self.step.config.geometry
+        self.view = LiveView(
+            seq=message.seq, capture_host_ns=message.capture_host_ns,
+            image_bits=np.packbits(view.image.astype(bool)).tobytes(), image_size=int(view.image.shape[0]),
+            window=(float(view.window.x_min), float(view.window.z_min), float(geometry.window_m)),
+            slab=np.round(slab.astype(np.float64), 4),
+        )  # fmt: skip

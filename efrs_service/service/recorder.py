@@ -1,0 +1,192 @@
+"""Recording on request while serving: what the loop processed, written to MCAP by its own thread.
+
+The loop hands each processed frame, the IMU samples drained with it and the published message
+to `offer()`, which only queues them, so compression never delays the loop. The queue is bounded
+(about two seconds); anything it must refuse is counted and reported, never silently lost.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import re
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from drivers.threads import join_bounded
+from drivers.types import DepthFrame, ImuSample
+from efrs_service.recording import RecordingWriter
+from efrs_service.service.message import EstimateMessage
+
+log = logging.getLogger(__name__)
+
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
+_QUEUE_ITEMS = 90  # ~2 s at 45 fps
+_JOIN_S = 10.0
+
+
+class RecordingRequestError(ValueError):
+    """A recording request that cannot be honoured; `status` is the HTTP status to answer with."""
+
+    def __init__(self, message: str, status: int) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def recording_path(directory: Path, name: str) -> Path:
+    """`directory/name.mcap`, or a RecordingRequestError for any name that would leave `directory`."""
+    stem = name[:-5] if name.endswith(".mcap") else name
+    if not _NAME.fullmatch(stem) or ".." in stem:
+        raise RecordingRequestError(
+            f"recording name {name!r} is not allowed: use 1-100 of A-Z a-z 0-9 _ . - (no '/', no '..')", 400
+        )
+    path = (directory / f"{stem}.mcap").resolve()
+    if path.parent != directory.resolve():
+        raise RecordingRequestError(f"recording name {name!r} leaves the recordings directory", 400)
+    return path
+
+
+@dataclass
+class ActiveRecording:
+    name: str
+    path: Path
+    started_unix: float
+    duration_s: float | None
+    frames: int = 0
+    imu_samples: int = 0
+    estimates: int = 0
+    dropped: int = 0
+    error: str | None = None
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.name, "started_unix": round(self.started_unix, 3), "duration_s": self.duration_s,
+            "frames": self.frames, "imu_samples": self.imu_samples, "estimates": self.estimates,
+            "dropped": self.dropped, "error": self.error,
+        }  # fmt: skip
+
+
+class Recorder:
+    def __init__(self, directory: Path, max_duration_s: float, sensors: dict[str, Any], config: dict[str, Any],
+                 source: str) -> None:  # fmt: skip
+        self.directory = directory
+        self.max_duration_s = max_duration_s
+        self._sensors, self._config, self._source = sensors, config, source
+        self._lock = threading.Lock()
+        self._active: ActiveRecording | None = None
+        self._queue: queue.Queue[tuple[DepthFrame, tuple[ImuSample, ...], EstimateMessage] | None] | None = None
+        self._thread: threading.Thread | None = None
+        self.last: ActiveRecording | None = None
+
+    @property
+    def current(self) -> ActiveRecording | None:
+        return self._active
+
+    def start(self, name: str | None, duration_s: float | None) -> ActiveRecording:
+        if duration_s is not None and not 0 < duration_s <= self.max_duration_s:
+            raise RecordingRequestError(f"duration_s must be in (0, {self.max_duration_s:g}] s, got {duration_s:g}", 400)
+        name = name or time.strftime("efrs-%Y%m%d-%H%M%S")
+        path = recording_path(self.directory, name)
+        with self._lock:
+            if self._active is not None:
+                raise RecordingRequestError(f"recording {self._active.name!r} is already running; stop it first", 409)
+            if path.exists():
+                raise RecordingRequestError(f"recording {path.name!r} exists already; pick another name", 409)
+            self.directory.mkdir(parents=True, exist_ok=True)
+            writer = RecordingWriter(path, sensors=self._sensors, config=self._config, source=self._source)
+            try:
+                writer.open()
+            except OSError as exc:
+                raise RecordingRequestError(f"cannot write {path.name}: {exc.strerror}", 500) from exc
+            active = ActiveRecording(path.stem, path, time.time(), duration_s)
+            self._queue = queue.Queue(maxsize=_QUEUE_ITEMS)
+            self._thread = threading.Thread(target=self._write, args=(writer, active, self._queue),
+                                            name=f"efrs-recorder-{active.name}", daemon=True)  # fmt: skip
+            self._active = active
+            self._thread.start()
+        log.info("recording %s started", path)
+        return active
+
+    def stop(self) -> ActiveRecording:
+        with self._lock:
+            active, q, thread = self._active, self._queue, self._thread
+            if active is None or q is None or thread is None:
+                raise RecordingRequestError("no recording is running", 404)
+            self._active = self._queue = self._thread = None
+        q.put(None)  # after everything queued: the writer drains it, then closes the file
+        join_bounded(thread, _JOIN_S, f"recorder {active.name}")
+        self.last = active
+        log.info("recording %s stopped: %d frames, %d IMU samples, %d dropped", active.path, active.frames,
+                 active.imu_samples, active.dropped)  # fmt: skip
+        return active
+
+    def offer(self, frame: DepthFrame, imu: tuple[ImuSample, ...], message: EstimateMessage) -> None:
+        """Called by the loop thread for every processed frame; never blocks."""
+        active, q = self._active, self._queue
+        if active is None or q is None:
+            return
+        try:
+            q.put_nowait((frame, imu, message))
+        except queue.Full:
+            active.dropped += 1
+
+    def _expire(self, active: ActiveRecording) -> bool:
+        """On the writer thread: end a recording whose duration is up (True if it was this one)."""
+        with self._lock:
+            if self._active is not active:
+                return False
+            self._active = self._queue = self._thread = None
+            self.last = active
+        log.info("recording %s reached its duration: %d frames", active.path, active.frames)
+        return True
+
+    def close(self) -> None:
+        if self._active is not None:
+            self.stop()
+
+    def list(self) -> list[dict[str, Any]]:
+        if not self.directory.is_dir():
+            return []
+        out = []
+        for path in sorted(self.directory.glob("*.mcap")):
+            stat = path.stat()
+            out.append({"name": path.stem, "bytes": stat.st_size, "modified_unix": round(stat.st_mtime, 3)})
+        return out
+
+    def _write(self, writer: RecordingWriter, active: ActiveRecording,
+               q: queue.Queue[tuple[DepthFrame, tuple[ImuSample, ...], EstimateMessage] | None]) -> None:  # fmt: skip
+        deadline = None if active.duration_s is None else time.monotonic() + active.duration_s
+        expired = False
+        try:
+            while True:
+                if deadline is not None and time.monotonic() >= deadline and self._expire(active):
+                    deadline, expired = None, True  # write what was queued before the end, then stop
+                try:
+                    item = q.get(timeout=0.1)
+                except queue.Empty:
+                    if expired:
+                        break
+                    continue
+                if item is None:
+                    break
+                frame, imu, message = item
+                if active.error is not None:
+                    active.dropped += 1
+                    continue
+                try:
+                    for sample in imu:
+                        writer.write_imu(sample)
+                        active.imu_samples += 1
+                    writer.write_depth(frame)
+                    active.frames += 1
+                    writer.write_estimate({**message.model_dump(mode="json", by_alias=True),
+                                           "frame_host_time_ns": frame.host_time_ns, "sequence": message.seq})
+                    active.estimates += 1
+                except Exception as exc:  # a full disk must not take the service down; say so instead
+                    active.error = str(exc)
+                    log.error("recording %s: %s", active.path, exc)
+        finally:
+            writer.close()

@@ -1,0 +1,88 @@
+"""WS /api/v1/stream: every message to every client, the newest one to a slow client.
+
+One task per client writes (messages and pong replies), one reads. A client may send
+`{"type": "ping"}` (answered with `{"type": "pong"}`); anything else is a protocol violation and
+closes that client with 1008. A client that cannot take a message within `SEND_TIMEOUT_S` is
+closed with 1013; neither ever touches the loop or another client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+from collections.abc import Callable
+
+from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
+
+from efrs_service.service.hub import Client, Hub
+from efrs_service.service.message import EstimateMessage
+
+log = logging.getLogger(__name__)
+
+SEND_TIMEOUT_S = 2.0
+PONG = json.dumps({"type": "pong"})
+MAX_CLIENT_MESSAGE = 256
+
+
+class ProtocolViolation(Exception):
+    pass
+
+
+async def _send(websocket: WebSocket, client: Client, prepare: Callable[[EstimateMessage], EstimateMessage]) -> None:
+    while True:
+        replies, message = await client.next()
+        for text in replies:
+            await asyncio.wait_for(websocket.send_text(text), SEND_TIMEOUT_S)
+        if message is not None:
+            await asyncio.wait_for(websocket.send_text(prepare(message).model_dump_json(by_alias=True)),
+                                   SEND_TIMEOUT_S)  # fmt: skip
+            client.sent += 1
+
+
+async def _receive(websocket: WebSocket, client: Client) -> None:
+    while True:
+        event = await websocket.receive()
+        if event["type"] == "websocket.disconnect":
+            return
+        text = event.get("text")
+        if text is None or len(text) > MAX_CLIENT_MESSAGE:
+            raise ProtocolViolation("only short JSON text messages are accepted")
+        try:
+            data = json.loads(text)
+        except ValueError:
+            raise ProtocolViolation("not JSON") from None
+        if data != {"type": "ping"}:
+            raise ProtocolViolation('the only message a client may send is {"type": "ping"}')
+        client.reply(PONG)
+
+
+async def serve_stream(websocket: WebSocket, hub: Hub, prepare: Callable[[EstimateMessage], EstimateMessage]) -> None:
+    await websocket.accept()
+    client = Client(f"{websocket.client.host}:{websocket.client.port}" if websocket.client else "?")
+    hub.add(client)
+    sender = asyncio.create_task(_send(websocket, client, prepare), name=f"ws-send-{client.name}")
+    receiver = asyncio.create_task(_receive(websocket, client), name=f"ws-recv-{client.name}")
+    close: tuple[int, str] | None = None
+    try:
+        done, _ = await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
+        for task in done:
+            exc = task.exception()
+            if isinstance(exc, ProtocolViolation):
+                close = (1008, str(exc))
+            elif isinstance(exc, TimeoutError):
+                close = (1013, f"client too slow: no message taken within {SEND_TIMEOUT_S:g} s")
+            elif exc is not None and not isinstance(exc, WebSocketDisconnect | RuntimeError | OSError):
+                log.warning("websocket %s: %s", client.name, exc)
+                close = (1011, "internal error")
+    finally:
+        for task in (sender, receiver):
+            task.cancel()
+        await asyncio.gather(sender, receiver, return_exceptions=True)
+        hub.remove(client)
+        if close is not None:
+            hub.rejected_total += 1
+            if websocket.client_state is WebSocketState.CONNECTED:
+                with contextlib.suppress(RuntimeError, OSError):  # gone already
+                    await websocket.close(code=close[0], reason=close[1][:120])
