@@ -3,9 +3,11 @@
 One worker. The lifespan builds the `ServiceRuntime` (model, sensors, loop) and stops it.
 Read endpoints are open; anything that changes state needs the bearer token, and with no token
 configured those endpoints are disabled (403), never open.
+
+No `from __future__ import annotations` here: FastAPI reads the routes' annotations at run
+time, and some close over the configuration.
 """
 
-from __future__ import annotations
 
 import asyncio
 import base64
@@ -40,7 +42,7 @@ JSON = "application/json"
 class RecordingRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    name: str | None = Field(None, max_length=100, description="file name without .mcap (default: a timestamp)")
+    name: str | None = Field(None, min_length=1, max_length=100, description="file name without .mcap (default: a timestamp)")
     duration_s: float | None = Field(None, gt=0, description="stop by itself after this long")
 
 

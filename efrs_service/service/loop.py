@@ -4,8 +4,8 @@
 - The newest unprocessed frame is taken; frames it passes over are counted, never worked through.
 - At most `max_rate_hz` frames a second (a token bucket on the frames' receipt times, so camera
   jitter does not cost frames when the camera runs below the limit).
-- With no frame to process, an explicit invalid message goes out within `max_age_ms` of the last
-  frame, and again every half of that, naming the cause.
+- With no frame to process, an explicit invalid message goes out before the last frame is
+  `max_age_ms` old, and again every half of that while it lasts, naming the cause.
 - A new epoch (a looped replay's next lap) resets the filter and the synchroniser.
 - A pipeline exception on one frame is logged, counted and published as `internal_error`.
 
@@ -134,6 +134,9 @@ class ProcessingLoop:
         self.last_message: EstimateMessage | None = None
         self._bucket = TokenBucket(config.max_rate_hz)
         self._max_age_ns = int(config.max_age_ms * 1e6)
+        # Say why before the REST side's own max_age check would have to: one wait early, so the
+        # loop's named reason, not the generic 'stale', is what a poller sees first.
+        self._stale_ns = max(self._max_age_ns // 2, self._max_age_ns - int(_MAX_WAIT_S * 1e9))
         self._view_period_ns = int(1e9 / config.view_max_hz)
         self._last_view_ns: int | None = None
         self._imu_cursor = 0
@@ -142,7 +145,6 @@ class ProcessingLoop:
         self._imu_newest_ns: int | None = None
         self._epoch = 0
         self._last_frame: DepthFrame | None = None  # the newest frame taken (processed or left out)
-        self._last_frame_ns: int | None = None  # when the last frame was processed (loop clock)
         self._last_invalid_ns: int | None = None
         self._finished = False
         self._started_ns = clock()
@@ -268,7 +270,6 @@ class ProcessingLoop:
         confidence = filter_confidence(self.step, estimate)
         message = from_estimate(estimate, self._next_seq(), now, self.health(now), confidence, reason)
         self.stats.processed += 1
-        self._last_frame_ns = now
         self._last_invalid_ns = None
         self._finished = False
         self._emit(message)
@@ -301,11 +302,9 @@ class ProcessingLoop:
 
     def _maybe_publish_invalid(self) -> EstimateMessage | None:
         now = self._clock()
-        since = self._last_frame_ns if self._last_frame_ns is not None else self._started_ns
-        if self._last_invalid_ns is None:
-            due = since + self._max_age_ns
-        else:
-            due = self._last_invalid_ns + self._max_age_ns // 2
+        since = self._last_frame.host_time_ns if self._last_frame is not None else self._started_ns
+        # The first notice just before max_age, then a heartbeat every half of it.
+        due = since + self._stale_ns if self._last_invalid_ns is None else self._last_invalid_ns + self._max_age_ns // 2
         if now < due and not (self._finished and self._last_invalid_ns is None):
             return None
         message = without_frame(self._next_seq(), now, self.health(now), self._camera_reason())

@@ -102,6 +102,8 @@ class ServiceRuntime:
             connector.join(5.0)
         self.recorder.close()
         self.sensors.close()
+        log.info("service stopped: %d frames processed, %d messages published", self.loop.stats.processed,
+                 self.loop.stats.published)  # fmt: skip
 
     # -- what the API reports ----------------------------------------------------------------
 

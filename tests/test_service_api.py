@@ -1,0 +1,253 @@
+"""The app in-process (Starlette's TestClient runs the real lifespan: replay, loop, hub).
+
+WebSockets are tested against the real server (test_service_server.py): the TestClient cancels
+a WebSocket handler that is still cleaning up when the client closes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from efrs_service.config import Config, LiveSource, ReplaySource, ServiceConfig
+from efrs_service.recording import RecordingReader
+from efrs_service.service.app import create_app
+from efrs_service.service.hub import Client, Hub
+from efrs_service.service.message import EstimateMessage, Reason, as_sent, without_frame
+
+ROOT = Path(__file__).resolve().parent.parent
+BUNDLED = ROOT / "fakes" / "recordings" / "indoor_level_stairs_up_level_ramp_down.mcap"
+TOKEN = "t0ken-for-the-tests-0123456789abcdef"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def wait_for(predicate, timeout_s: float, what: str, accept=bool):
+    """The first value of `predicate()` that `accept` takes, polling for at most `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if accept(value):
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def replay_config(tmp_path: Path, token: str | None = TOKEN) -> Config:
+    return Config(
+        source=ReplaySource(path=BUNDLED, timing="realtime", loop=True),
+        service=ServiceConfig(api_token=token, recordings_dir=tmp_path / "recordings"),
+    )
+
+
+@pytest.fixture
+def client(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[TestClient]:
+    monkeypatch.delenv("EFRS_API_TOKEN", raising=False)
+    with TestClient(create_app(replay_config(tmp_path))) as c:
+        wait_for(lambda: c.get("/api/v1/estimate").json()["valid"], 10, "a first valid estimate")
+        yield c
+
+
+def test_estimate_is_a_fresh_valid_schema_1_message(client: TestClient) -> None:
+    body = client.get("/api/v1/estimate").json()
+    message = EstimateMessage.model_validate(body)
+    assert body["schema"] == 1 and message.valid and message.mode in body["probabilities"]
+    assert 0 <= message.age_ms <= 100 and message.sensors.camera.state.value == "streaming"
+    assert set(body) == set(client.get("/api/v1/schema/estimate").json()["properties"])
+
+
+def test_long_poll_wakes_on_the_next_message_and_times_out_without_one(client: TestClient) -> None:
+    seq = client.get("/api/v1/estimate").json()["seq"]
+    t0 = time.monotonic()
+    woke = client.get("/api/v1/estimate", params={"after_seq": seq, "timeout_ms": 2000}).json()
+    assert woke["seq"] > seq and time.monotonic() - t0 < 0.5
+    t0 = time.monotonic()
+    timed_out = client.get("/api/v1/estimate", params={"after_seq": 10**12, "timeout_ms": 300}).json()
+    elapsed = time.monotonic() - t0
+    assert timed_out["seq"] < 10**12 and 0.28 <= elapsed < 1.5
+
+
+@pytest.mark.parametrize(("params", "field"), [
+    ({"after_seq": "abc"}, "after_seq"), ({"after_seq": -1}, "after_seq"), ({"timeout_ms": 10**9}, "timeout_ms"),
+])  # fmt: skip
+def test_bad_query_parameters_get_422_naming_the_field(client: TestClient, params: dict, field: str) -> None:
+    response = client.get("/api/v1/estimate", params=params)
+    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["query", field]
+
+
+def test_unknown_routes_get_404_json(client: TestClient) -> None:
+    response = client.get("/api/v2/nothing")
+    assert response.status_code == 404 and response.json() == {"detail": "Not Found"}
+
+
+def test_a_paused_replay_turns_invalid_and_readyz_flips_then_recovers(client: TestClient) -> None:
+    assert client.get("/readyz").status_code == 200
+    assert client.post("/api/v1/replay", json={"paused": True}, headers=AUTH).json() == {"paused": True}
+    t0 = time.monotonic()
+    first = wait_for(lambda: client.get("/api/v1/estimate").json(), 2, "stale", lambda m: not m["valid"])
+    assert time.monotonic() - t0 < 0.4  # 100 ms of max_age, plus the test's own polling
+    # the server's own age check ('stale') may answer a poll a moment before the loop names the cause
+    assert first["reason"] in (Reason.STALE.value, Reason.CAMERA_STALE.value) and first["mode"] is None
+    named = wait_for(lambda: client.get("/api/v1/estimate").json(), 0.2, "the cause",
+                     lambda m: m["reason"] == Reason.CAMERA_STALE.value)
+    assert named["mode"] is None and not named["valid"]
+    ready = client.get("/readyz")
+    assert ready.status_code == 503 and any("data" in r for r in ready.json()["reasons"])
+    client.post("/api/v1/replay", json={"paused": False}, headers=AUTH)
+    wait_for(lambda: client.get("/api/v1/estimate").json()["valid"], 2, "valid again")
+    wait_for(lambda: client.get("/readyz").status_code == 200, 2, "ready again")
+
+
+def test_state_changing_endpoints_need_the_token(client: TestClient) -> None:
+    assert client.post("/api/v1/recordings", json={}).status_code == 401
+    assert client.post("/api/v1/recordings", json={}, headers={"Authorization": "Bearer wrong"}).status_code == 401
+    assert client.post("/api/v1/replay", json={"paused": True}, headers={"Authorization": TOKEN}).status_code == 401
+    assert client.delete("/api/v1/recordings/current").status_code == 401
+    assert client.get("/api/v1/estimate").json()["valid"]  # nothing changed
+
+
+def test_with_no_token_configured_state_changes_are_disabled(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.delenv("EFRS_API_TOKEN", raising=False)
+    with TestClient(create_app(replay_config(tmp_path, token=None))) as c:
+        response = c.post("/api/v1/recordings", json={}, headers=AUTH)
+        assert response.status_code == 403 and "disabled" in response.json()["detail"]
+        assert c.post("/api/v1/replay", json={"paused": True}, headers=AUTH).status_code == 403
+    monkeypatch.setenv("EFRS_API_TOKEN", TOKEN)
+    with TestClient(create_app(replay_config(tmp_path, token=None))) as c:
+        assert c.post("/api/v1/replay", json={"paused": False}, headers=AUTH).status_code == 200
+
+
+def test_recordings_start_stop_list_and_hold_what_was_processed(client: TestClient, tmp_path: Path) -> None:
+    started = client.post("/api/v1/recordings", json={"name": "fitting-1"}, headers=AUTH)
+    assert started.status_code == 201 and started.json()["name"] == "fitting-1"
+    assert client.post("/api/v1/recordings", json={"name": "other"}, headers=AUTH).status_code == 409
+    assert client.get("/api/v1/recordings").json()["current"]["name"] == "fitting-1"
+    time.sleep(0.6)
+    stopped = client.delete("/api/v1/recordings/current", headers=AUTH).json()
+    assert stopped["frames"] >= 5 and stopped["imu_samples"] >= 4 * stopped["frames"] and stopped["dropped"] == 0
+    assert client.delete("/api/v1/recordings/current", headers=AUTH).status_code == 404
+    files = client.get("/api/v1/recordings").json()["files"]
+    assert [f["name"] for f in files] == ["fitting-1"] and files[0]["bytes"] > 0
+    with RecordingReader(tmp_path / "recordings" / "fitting-1.mcap") as reader:
+        assert len(list(reader.frames())) == stopped["frames"]
+        imu = list(reader.imu_samples())
+        assert len(imu) == stopped["imu_samples"]
+        assert [s.host_time_ns for s in imu] == sorted(s.host_time_ns for s in imu)
+        assert len(reader.estimates()) == stopped["frames"]
+
+
+@pytest.mark.parametrize("name", ["../escape", "a/b", "..", "/etc/passwd", "", "x" * 101, "bad name", ".hidden"])
+def test_recording_names_that_would_leave_the_directory_get_400(client: TestClient, name: str) -> None:
+    response = client.post("/api/v1/recordings", json={"name": name}, headers=AUTH)
+    assert response.status_code in (400, 422), response.text
+    assert client.get("/api/v1/recordings").json()["current"] is None
+
+
+def test_a_recording_with_a_duration_stops_by_itself(client: TestClient) -> None:
+    assert client.post("/api/v1/recordings", json={"name": "short", "duration_s": 0.3}, headers=AUTH).status_code == 201
+    wait_for(lambda: client.get("/api/v1/recordings").json()["current"] is None, 3, "the recording to end")
+    assert client.get("/api/v1/recordings").json()["files"][0]["name"] == "short"
+
+
+def test_view_status_metrics_and_health(client: TestClient) -> None:
+    view = wait_for(lambda: client.get("/api/v1/view").json(), 3, "a view", lambda v: v["available"])
+    assert view["image"]["size"] == 100 and len(view["image"]["bits"]) == 1668  # base64 of 1250 bytes
+    assert 50 <= len(view["slab"]) <= 2000 and view["window"]["side_m"] == 1.0
+    status = client.get("/api/v1/status").json()
+    assert status["sensors"]["camera"]["state"] == "streaming" and status["model"]["sha256"]
+    assert status["loop"]["processed"] > 0 and "classify" in status["loop"]["stage_ms"]
+    assert status["replay"]["paused"] is False and status["service"]["source"] == "replay"
+    metrics = client.get("/metrics")
+    assert metrics.headers["content-type"].startswith("text/plain")
+    for name in ("efrs_frames_processed_total", "efrs_invalid_messages_total{reason=\"camera_stale\"}",
+                 "efrs_loop_duration_seconds_bucket", "efrs_ws_clients", "efrs_sensor_reconnects_total"):
+        assert name in metrics.text, name
+    assert client.get("/healthz").json() == {"status": "alive"}
+    assert "EFRS" in client.get("/").text
+
+
+def test_a_live_source_without_its_sensors_still_serves_and_says_why(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("EFRS_ROYPY_DIR", str(tmp_path / "no-royale-here"))
+    config = Config(source=LiveSource(imu_port=str(tmp_path / "no-such-tty")), service=ServiceConfig())
+    with TestClient(create_app(config)) as c:
+        status = wait_for(lambda: c.get("/api/v1/status").json(), 5, "both sensors to report why they failed",
+                          lambda s: s["sensors"]["imu"]["last_error"] and s["sensors"]["camera"]["last_error"])
+        assert status["sensors"]["camera"]["state"] == "failed" and "roypy" in status["sensors"]["camera"]["last_error"]
+        assert "no-such-tty" in status["sensors"]["imu"]["last_error"]
+        message = wait_for(lambda: c.get("/api/v1/estimate").json(), 2, "an invalid state naming the camera",
+                           lambda m: m["reason"] != "starting")
+        assert not message["valid"] and message["reason"] == Reason.CAMERA_DISCONNECTED.value
+        ready = c.get("/readyz")
+        assert ready.status_code == 503 and any(r.startswith("camera: failed") for r in ready.json()["reasons"])
+        assert "EFRS" in c.get("/").text
+
+
+# -- the hub alone: conflation, deterministic ------------------------------------------------------
+
+
+def _message(seq: int) -> EstimateMessage:
+    from efrs_service.service.message import SensorHealth, SensorsHealth
+
+    health = SensorHealth(state="streaming", rate_hz=45.0, age_ms=1.0)
+    return without_frame(seq, 0, SensorsHealth(camera=health, imu=health), Reason.CAMERA_STALE)
+
+
+def test_a_slow_client_gets_the_newest_message_and_a_count_not_a_backlog() -> None:
+    async def scenario() -> tuple[list[int], int, list[int]]:
+        hub = Hub()
+        hub.bind(asyncio.get_running_loop())
+        slow, fast = Client("slow"), Client("fast")
+        hub.add(slow)
+        hub.add(fast)
+        got_fast = []
+        for seq in range(1, 51):
+            hub._deliver(_message(seq))
+            _, m = await fast.next()
+            got_fast.append(m.seq)
+        _, newest = await slow.next()  # the slow client only now takes one
+        return got_fast, slow.conflated, [newest.seq]
+
+    got_fast, conflated, newest = asyncio.run(scenario())
+    assert got_fast == list(range(1, 51)) and newest == [50] and conflated == 49
+
+
+def test_the_loop_thread_hands_each_message_to_the_event_loop_once() -> None:
+    async def scenario() -> tuple[int, int]:
+        hub = Hub()
+        loop = asyncio.get_running_loop()
+        hub.bind(loop)
+        clients = [Client(str(i)) for i in range(20)]
+        for c in clients:
+            hub.add(c)
+        calls = 0
+        real = loop.call_soon_threadsafe
+
+        def counting(callback, *args, **kwargs):
+            nonlocal calls
+            calls += callback == hub._deliver  # to_thread's own hand-backs are not the hub's
+            return real(callback, *args, **kwargs)
+
+        loop.call_soon_threadsafe = counting  # type: ignore[method-assign]
+        await asyncio.to_thread(lambda: [hub.publish(_message(s)) for s in range(1, 11)])
+        await asyncio.sleep(0.05)
+        return calls, hub.latest.seq
+
+    calls, latest = asyncio.run(scenario())
+    assert calls == 10 and latest == 10
+
+
+def test_an_old_valid_message_is_never_sent_as_valid() -> None:
+    from efrs_service.service.message import SensorHealth, SensorsHealth
+
+    health = SensorHealth(state="streaming", rate_hz=45.0, age_ms=1.0)
+    fresh = EstimateMessage(seq=1, capture_device_ns=0, capture_host_ns=1_000 * 10**6, publish_host_ns=1_001 * 10**6,
+                            age_ms=1.0, valid=True, mode="up_stairs", confidence=0.9,
+                            sensors=SensorsHealth(camera=health, imu=health))  # fmt: skip
+    assert as_sent(fresh, 1_099 * 10**6, 100.0).valid
+    old = as_sent(fresh, 1_101 * 10**6, 100.0)
+    assert not old.valid and old.reason is Reason.STALE and old.mode is None and old.age_ms == 101.0
