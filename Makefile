@@ -18,12 +18,24 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $@ $(RUN_STAMP)
 
-## Runs the main job on built-in simulated data: no hardware needed.
+## Serves the live service on the bundled recording, looping: no hardware needed. Open the URL it prints.
 run: $(RUN_STAMP)
-	$(BIN)/efrs demo
+	$(BIN)/efrs serve
 
-## Installs the test extras and runs lint plus the whole test suite.
+## Installs the test extras (and, as root, Debian's chromium for the status page's browser test) and
+## runs lint plus the whole test suite. Playwright drives that chromium: its own browser download needs
+## a network this machine does not have.
 test: $(STAMP)
+	@if [ ! -x /usr/bin/chromium ]; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing Debian's chromium for the status page's browser test (log: /tmp/efrs-chromium-install.log)"; \
+	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } \
+	      >/tmp/efrs-chromium-install.log 2>&1 \
+	      || { tail -n 5 /tmp/efrs-chromium-install.log; echo "chromium install FAILED: the browser test will skip"; }; \
+	  else \
+	    echo "no /usr/bin/chromium and not root: the status page's browser test will skip"; \
+	  fi; \
+	fi
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
