@@ -48,9 +48,11 @@ def replay_config(tmp_path: Path, token: str | None = TOKEN) -> Config:
 @pytest.fixture
 def client(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[TestClient]:
     monkeypatch.delenv("EFRS_API_TOKEN", raising=False)
-    with TestClient(create_app(replay_config(tmp_path))) as c:
+    app = create_app(replay_config(tmp_path))
+    with TestClient(app) as c:
         wait_for(lambda: c.get("/api/v1/estimate").json()["valid"], 10, "a first valid estimate")
         yield c
+    assert app.state.leftover_tasks == []  # leaked tasks fail the test, as leaked threads do
 
 
 def test_estimate_is_a_fresh_valid_schema_1_message(client: TestClient) -> None:

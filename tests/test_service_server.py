@@ -84,6 +84,7 @@ def stop_server(server: Server) -> str:
     stderr = server.log.read_text()
     assert server.process.returncode in (0, -signal.SIGTERM), (server.process.returncode, stderr)
     assert "Traceback" not in stderr and "service stopped:" in stderr, stderr
+    assert "0 WebSocket tasks left at shutdown" in stderr, stderr  # leaked tasks fail the test
     return stderr
 
 

@@ -12,6 +12,7 @@ time, and some close over the configuration.
 import asyncio
 import base64
 import hmac
+import logging
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -34,6 +35,8 @@ from efrs_service.service.recorder import RecordingRequestError
 from efrs_service.service.runtime import ServiceRuntime
 from efrs_service.service.status import readiness, status_report
 from efrs_service.service.stream import serve_stream
+
+log = logging.getLogger(__name__)
 
 STATIC = Path(__file__).resolve().parent / "static"
 JSON = "application/json"
@@ -67,6 +70,11 @@ def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: Se
             yield
         finally:
             await asyncio.to_thread(rt.stop)
+            # Every WebSocket's tasks end with its connection; any still here is a leak, said out loud.
+            leftover = [t.get_name() for t in asyncio.all_tasks() if t.get_name().startswith("ws-") and not t.done()]
+            app.state.leftover_tasks = leftover
+            log.log(logging.WARNING if leftover else logging.INFO, "%d WebSocket tasks left at shutdown%s",
+                    len(leftover), f": {leftover}" if leftover else "")  # fmt: skip
 
     app = FastAPI(
         title="EFRS service", version="1", lifespan=lifespan,
