@@ -79,14 +79,32 @@ class RecordingPlayback:
             yield from itertools.islice(reader.imu_samples(), start, None)
 
 
-def _lap_ns(timeline: list[tuple[int, str]]) -> int:
-    """How far each lap of a looped replay is shifted: the recording's span plus one frame interval."""
-    if not timeline:
-        return 1
+def _frame_step_ns(timeline: list[tuple[int, str]]) -> int:
     times = [t for t, kind in timeline if kind == "depth"] or [t for t, _ in timeline]
     gaps = sorted(b - a for a, b in itertools.pairwise(times))
-    step = gaps[len(gaps) // 2] if gaps else 1_000_000
-    return max(1, timeline[-1][0] - timeline[0][0] + step)
+    return gaps[len(gaps) // 2] if gaps else 1_000_000
+
+
+def _loopable(timeline: list[tuple[int, str]]) -> tuple[list[tuple[int, str]], dict[str, int], int]:
+    """The part of a timeline that repeats without a hole, how many leading items of each kind it
+    leaves out, and the lap length.
+
+    A recording's IMU usually starts before its first frame and may end after its last; looped
+    as they are, those stretches would leave the camera silent at every seam for longer than a
+    frame interval. So a lap keeps the IMU from one frame interval before the first frame to the
+    last frame, and the next lap's first frame follows the last one by one frame interval.
+    """
+    step = _frame_step_ns(timeline)
+    depth = [t for t, kind in timeline if kind == "depth"]
+    if not depth:
+        return timeline, {}, max(1, timeline[-1][0] - timeline[0][0] + step)
+    start, end = depth[0] - step // 2, depth[-1]
+    kept = [(t, kind) for t, kind in timeline if start <= t <= end]
+    leading: dict[str, int] = {}
+    for t, kind in timeline:
+        if t < start:
+            leading[kind] = leading.get(kind, 0) + 1
+    return kept, leading, max(1, end - depth[0] + step)
 
 
 class ReplayClock:
@@ -116,11 +134,15 @@ class ReplayClock:
         self._timeline = self.playback.timeline(self.kinds)
         if self.loop and not self._timeline:
             raise RecordingError(f"{self.path}: nothing to loop over")
+        # Items of each kind a source passes over before its first turn (a looped replay's trim).
+        self.leading: dict[str, int] = {}
+        self.lap_ns = 1
+        if self.loop:
+            self._timeline, self.leading, self.lap_ns = _loopable(self._timeline)
         self._by_kind: dict[str, list[int]] = {k: [] for k in self.kinds}
         for index, (_t, kind) in enumerate(self._timeline):
             self._by_kind[kind].append(index)
         self._first_ns = self._timeline[0][0] if self._timeline else 0
-        self.lap_ns = _lap_ns(self._timeline)
         self._cond = threading.Condition()
         self._attached: set[str] = set()
         self._started = False
@@ -475,7 +497,8 @@ class _ReplaySource(Generic[T]):
             laps = itertools.count(first_lap) if self.clock.loop else range(first_lap, 1)
             for lap in laps:
                 begin, start = start, 0
-                for nth, item in enumerate(self._items(begin), start=begin):
+                skip = self.clock.leading.get(self.kind, 0)
+                for nth, item in enumerate(self._items(begin + skip), start=begin):
                     if nth >= count:
                         break  # more items than the timeline announced: not this replay's to play
                     index = self.clock.index(self.kind, nth, lap)

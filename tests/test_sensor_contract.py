@@ -141,11 +141,16 @@ def test_a_looping_replay_stays_monotonic_and_marks_each_lap() -> None:
         while len(frames) < count + 5:
             frames.append(pair.camera.wait_next(5.0))
             pair.imu.drain(0)
+        delivered = pair.camera.history()
     pair.close()
     epochs = sorted({f.epoch for f in frames})
     assert epochs[0] == 0 and epochs[-1] >= 1
     for a, b in itertools.pairwise(frames):
         assert b.host_time_ns > a.host_time_ns and b.device_time_ns > a.device_time_ns
+    # no hole at the seam: the next lap's first frame follows the last one by about one interval
+    assert len(delivered) > count  # every frame delivered, where wait_next may have missed some in fast mode
+    gaps = sorted(b.host_time_ns - a.host_time_ns for a, b in itertools.pairwise(delivered))
+    assert gaps[-1] <= 1.5 * gaps[len(gaps) // 2], (gaps[-1], gaps[len(gaps) // 2])
 
 
 def test_the_factory_builds_every_source_kind_or_says_why_not(tmp_path: Path) -> None:

@@ -174,7 +174,7 @@ def test_a_stuck_client_is_conflated_then_dropped_and_slows_nobody(server: Serve
         try:
             arrivals: list[float] = []
             async with connect(server.ws_url) as good:
-                t_end = time.monotonic() + 25
+                t_end = time.monotonic() + 45  # ~8 s here: the kernel's and the transport's buffers fill first
                 while time.monotonic() < t_end:
                     await asyncio.wait_for(good.recv(), 5)
                     arrivals.append(time.monotonic())
@@ -186,7 +186,7 @@ def test_a_stuck_client_is_conflated_then_dropped_and_slows_nobody(server: Serve
             stuck.close()
 
     arrivals, dropped = asyncio.run(run())
-    assert dropped, "the stuck client was neither conflated nor dropped within 25 s"
+    assert dropped, "the stuck client was neither conflated nor dropped within 45 s"
     gaps = [b - a for a, b in itertools.pairwise(arrivals)]
     assert max(gaps) < 0.3, f"the good client waited {max(gaps):.2f} s for a message"
     rate = (len(arrivals) - 1) / (arrivals[-1] - arrivals[0])
