@@ -288,6 +288,22 @@ class ReplayClock:
             lap, k = divmod(self._next, n) if n else (0, 0)
             return lap, bisect.bisect_left(self._by_kind[kind], k)
 
+    def wait_until_near(self, index: int, lead_ns: int, stop: threading.Event) -> bool:
+        """Realtime: block until `lead_ns` before event `index` is due (at once in other modes, or
+        while not started or paused: wait_turn then holds it). False if `stop` was set."""
+        if self.timing != "realtime":
+            return not stop.is_set()
+        with self._cond:
+            while not stop.is_set():
+                if not self._started or self._paused_at is not None:
+                    return True
+                due = self._start_mono + (self._event(index)[0] - self._first_ns) / self.speed - lead_ns
+                remaining = (due - time.monotonic_ns()) / 1e9
+                if remaining <= 0:
+                    return True
+                self._cond.wait(min(remaining, _POLL_S))
+            return False
+
     def wait_turn(self, index: int, stop: threading.Event) -> bool | None:
         """Block until event `index` may be delivered: True; None if it was skipped (its
         source was not connected when its turn came); False if `stop` was set."""
@@ -362,6 +378,11 @@ class _ReplaySource(Generic[T]):
         self._finished = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._decode_ns = 2e6  # running estimate of one item's decode time
+
+    @property
+    def _decode_lead_ns(self) -> int:
+        return int(2 * self._decode_ns + 1e6)
 
     # -- lifecycle ---------------------------------------------------------------------
 
@@ -498,10 +519,18 @@ class _ReplaySource(Generic[T]):
             for lap in laps:
                 begin, start = start, 0
                 skip = self.clock.leading.get(self.kind, 0)
-                for nth, item in enumerate(self._items(begin + skip), start=begin):
-                    if nth >= count:
-                        break  # more items than the timeline announced: not this replay's to play
+                items = iter(self._items(begin + skip))
+                for nth in range(begin, count):
                     index = self.clock.index(self.kind, nth, lap)
+                    # Decode just before the item is due, not just after the last one went out:
+                    # that is when the consumer works on it, and the two would fight for the GIL.
+                    if not self.clock.wait_until_near(index, self._decode_lead_ns, self._stop):
+                        return
+                    t0 = time.perf_counter_ns()
+                    item = next(items, None)
+                    if item is None:
+                        break  # fewer items than the timeline announced
+                    self._decode_ns = 0.9 * self._decode_ns + 0.1 * (time.perf_counter_ns() - t0)
                     turn = self.clock.wait_turn(index, self._stop)
                     if turn is False:
                         return

@@ -7,6 +7,7 @@ a WebSocket handler that is still cleaning up when the client closes.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -131,15 +132,20 @@ def test_recordings_start_stop_list_and_hold_what_was_processed(client: TestClie
     assert client.get("/api/v1/recordings").json()["current"]["name"] == "fitting-1"
     time.sleep(0.6)
     stopped = client.delete("/api/v1/recordings/current", headers=AUTH).json()
-    assert stopped["frames"] >= 5 and stopped["imu_samples"] >= 4 * stopped["frames"] and stopped["dropped"] == 0
+    assert stopped["frames"] >= 5 and stopped["imu_samples"] >= 3 * stopped["frames"] and stopped["dropped"] == 0
     assert client.delete("/api/v1/recordings/current", headers=AUTH).status_code == 404
     files = client.get("/api/v1/recordings").json()["files"]
     assert [f["name"] for f in files] == ["fitting-1"] and files[0]["bytes"] > 0
     with RecordingReader(tmp_path / "recordings" / "fitting-1.mcap") as reader:
         assert len(list(reader.frames())) == stopped["frames"]
+        frames = list(reader.frames())
         imu = list(reader.imu_samples())
         assert len(imu) == stopped["imu_samples"]
-        assert [s.host_time_ns for s in imu] == sorted(s.host_time_ns for s in imu)
+        times = [s.host_time_ns for s in imu]
+        assert times == sorted(times)
+        # every IMU sample of the recorded stretch is there (the replay runs at 100 Hz: no gap of 2 periods)
+        assert max(b - a for a, b in itertools.pairwise(times)) < 20_000_000
+        assert times[0] <= frames[0].host_time_ns and times[-1] >= frames[-1].host_time_ns - 20_000_000
         assert len(reader.estimates()) == stopped["frames"]
 
 

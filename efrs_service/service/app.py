@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from efrs_service.config import Config
 from efrs_service.sensing.factory import SensorPair
 from efrs_service.service.loop import Clock
-from efrs_service.service.message import EstimateMessage, Reason, as_sent, without_frame
+from efrs_service.service.message import EstimateMessage, Reason, Renderer, as_sent, without_frame
 from efrs_service.service.recorder import RecordingRequestError
 from efrs_service.service.runtime import ServiceRuntime
 from efrs_service.service.status import readiness, status_report
@@ -53,6 +53,27 @@ class ReplayControl(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     paused: bool
+
+
+class EstimateFastPath:
+    """`GET /api/v1/estimate` with no query: the shared rendering of the latest message, straight
+    to the socket. A 200 Hz poller is the hottest path; FastAPI's per-request machinery (routing,
+    dependencies, validation) would be most of its cost. Anything else goes through FastAPI."""
+
+    def __init__(self, app: Any, render: Renderer, clock: Clock) -> None:
+        self.app, self.render, self.clock = app, render, clock
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if (scope["type"] == "http" and scope["path"] == "/api/v1/estimate" and scope["method"] == "GET"
+                and not scope["query_string"]):  # fmt: skip
+            latest = scope["app"].state.runtime.hub.latest
+            if latest is not None:
+                body = self.render(latest, self.clock()).encode()
+                await send({"type": "http.response.start", "status": 200, "headers": [
+                    (b"content-type", JSON.encode()), (b"content-length", str(len(body)).encode())]})
+                await send({"type": "http.response.body", "body": body})
+                return
+        await self.app(scope, receive, send)
 
 
 def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: ServiceRuntime | None = None,
@@ -81,6 +102,8 @@ def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: Se
         description="Terrain class and geometry ahead of a powered lower-limb prosthesis. "
         "Read endpoints are open; state-changing ones need `Authorization: Bearer <token>`.",
     )  # fmt: skip
+    render = Renderer(service.max_age_ms)
+    app.add_middleware(EstimateFastPath, render=render, clock=clock)  # added first: inside CORS
     if service.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=list(service.cors_origins), allow_methods=["GET"])
 
@@ -114,12 +137,15 @@ def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: Se
         rt = rt_of(request)
         if after_seq is not None:
             await rt.hub.wait_after(after_seq, timeout_ms / 1000)
-        return Response(now_message(rt).model_dump_json(by_alias=True), media_type=JSON)
+        latest = rt.hub.latest
+        if latest is None:
+            return Response(now_message(rt).model_dump_json(by_alias=True), media_type=JSON)
+        return Response(render(latest, clock()), media_type=JSON)
 
     @app.websocket("/api/v1/stream")
     async def stream(websocket: WebSocket) -> None:
         rt: ServiceRuntime = websocket.app.state.runtime
-        await serve_stream(websocket, rt.hub, lambda m: as_sent(m, clock(), service.max_age_ms))
+        await serve_stream(websocket, rt.hub, lambda m: render(m, clock()))
 
     @app.get("/api/v1/schema/estimate", tags=["estimates"], summary="the message's JSON Schema")
     async def schema() -> dict[str, Any]:

@@ -25,7 +25,7 @@ import numpy as np
 
 from drivers.sensor import SensorClosedError, SensorFinishedError
 from drivers.threads import join_bounded
-from drivers.types import DepthFrame, ImuSample, SensorState
+from drivers.types import DepthFrame, ImuSample, SensorState, SensorStatus
 from efrs_service.config import ServiceConfig
 from efrs_service.perception.classes import CLASS_NAMES
 from efrs_service.perception.estimate import Estimate, InvalidReason
@@ -48,6 +48,7 @@ _DOWN = (SensorState.RECONNECTING, SensorState.FAILED, SensorState.CLOSED)
 _MAX_WAIT_S = 0.02
 _TIMINGS_KEPT = 512
 _VIEW_POINTS = 2000
+_STATUS_EVERY_NS = 50_000_000
 
 
 @dataclass
@@ -107,7 +108,7 @@ def filter_confidence(step: PerceptionStep, estimate: Estimate) -> float | None:
     index = CLASS_NAMES.index(estimate.filtered_class)
     belief = getattr(step.pipeline.filter, "belief", None)
     if belief is not None:
-        return float(np.clip(belief[index], 0.0, 1.0))
+        return min(1.0, max(0.0, float(belief[index])))
     return float(estimate.probabilities[index]) if estimate.probabilities else None
 
 
@@ -149,6 +150,7 @@ class ProcessingLoop:
         self._finished = False
         self._started_ns = clock()
         self._seq = 0
+        self._status_cache: tuple[int, SensorStatus, SensorStatus] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -324,10 +326,14 @@ class ProcessingLoop:
         self._publish(message)
 
     def health(self, now_ns: int) -> SensorsHealth:
+        # A sensor's status is a locked copy of its counters: read it at most every 50 ms for the
+        # messages (the loop's own decisions read it fresh).
+        if self._status_cache is None or now_ns - self._status_cache[0] >= _STATUS_EVERY_NS:
+            self._status_cache = (now_ns, self.sensors.camera.status, self.sensors.imu.status)
+        _, camera, imu = self._status_cache
         frame_ns = self._last_frame.host_time_ns if self._last_frame is not None else None
         return SensorsHealth(
-            camera=sensor_health(self.sensors.camera.status, frame_ns, now_ns),
-            imu=sensor_health(self.sensors.imu.status, self._imu_newest_ns, now_ns),
+            camera=sensor_health(camera, frame_ns, now_ns), imu=sensor_health(imu, self._imu_newest_ns, now_ns)
         )
 
     def _update_view(self, message: EstimateMessage, now_ns: int) -> None:

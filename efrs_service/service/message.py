@@ -120,7 +120,7 @@ def without_frame(seq: int, now_ns: int, sensors: SensorsHealth, reason: Reason)
 def as_sent(message: EstimateMessage, now_ns: int, max_age_ms: float) -> EstimateMessage:
     """The message as it leaves the server: `age_ms` at send time, and never valid past `max_age_ms`."""
     since = message.capture_host_ns if message.capture_host_ns is not None else message.publish_host_ns
-    age_ms = round((now_ns - since) / 1e6, 3)
+    age_ms = round((now_ns - since) / 1e6, 1)
     if message.valid and age_ms > max_age_ms:
         return message.model_copy(update={
             "age_ms": age_ms, "valid": False, "reason": Reason.STALE, "mode": None, "raw_mode": None,
@@ -128,3 +128,21 @@ def as_sent(message: EstimateMessage, now_ns: int, max_age_ms: float) -> Estimat
             "stair_height_m": None,
         })  # fmt: skip
     return message.model_copy(update={"age_ms": age_ms})
+
+
+class Renderer:
+    """JSON of messages as sent, rendered once per message and tenth of a millisecond of age:
+    20 WebSocket clients and a 200 Hz poller mostly share one rendering."""
+
+    def __init__(self, max_age_ms: float) -> None:
+        self.max_age_ms = max_age_ms
+        self._key: tuple[int, int, int] | None = None
+        self._text = ""
+
+    def __call__(self, message: EstimateMessage, now_ns: int) -> str:
+        since = message.capture_host_ns if message.capture_host_ns is not None else message.publish_host_ns
+        key = (message.seq, message.publish_host_ns, (now_ns - since) // 100_000)
+        if key != self._key:
+            self._text = as_sent(message, now_ns, self.max_age_ms).model_dump_json(by_alias=True)
+            self._key = key
+        return self._text

@@ -24,10 +24,20 @@ def _is_loopback(host: str) -> bool:
         return host == "localhost"
 
 
+# Accepted connections inherit the listener's send buffer. Left to autotune, the kernel would
+# queue megabytes (minutes of messages) for a client that stopped reading before the server's
+# send ever blocked; capped, a stuck client backs up within seconds and is conflated, then closed.
+SEND_BUFFER_BYTES = 32 * 1024
+
+
 def bind(host: str, port: int) -> socket.socket:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # IPPROTO_TCP explicitly: asyncio turns Nagle off (TCP_NODELAY) only on sockets that say so,
+    # and with Nagle each small reply waits ~40 ms for the client's delayed ACK.
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
     try:
         sock.bind((host, port))
     except OSError:
@@ -41,6 +51,9 @@ def bind(host: str, port: int) -> socket.socket:
 def serve(config: Config) -> None:
     """Serve until SIGINT/SIGTERM. Binding happens first, so the printed URL has the real port."""
     service = config.service
+    # The loop thread and the event loop share the GIL; at the default 5 ms switch interval a frame
+    # that arrives while the event loop is busy waits up to 5 ms for its turn.
+    sys.setswitchinterval(0.0005)
     sock = bind(service.host, service.port)
     host, port = sock.getsockname()[:2]
     shown = f"[{host}]" if ":" in host else host

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any
 
@@ -70,6 +71,8 @@ def status_report(rt: ServiceRuntime) -> dict[str, Any]:
                     "conflated": rt.hub.conflated_total, "rejected": rt.hub.rejected_total},
         "recording": recording.describe() if recording is not None else None,
         "replay": None if clock is None else {"paused": clock.paused, "loop": clock.loop, "finished": clock.finished},
+        # native ids let a profiler or /proc/PID/task tell the threads' CPU apart
+        "threads": [{"name": t.name, "native_id": t.native_id, "daemon": t.daemon} for t in threading.enumerate()],
     }  # fmt: skip
 
 

@@ -30,15 +30,16 @@ class ProtocolViolation(Exception):
     pass
 
 
-async def _send(websocket: WebSocket, client: Client, prepare: Callable[[EstimateMessage], EstimateMessage]) -> None:
+async def _send(websocket: WebSocket, client: Client, render: Callable[[EstimateMessage], str]) -> None:
     while True:
         replies, message = await client.next()
-        for text in replies:
-            await asyncio.wait_for(websocket.send_text(text), SEND_TIMEOUT_S)
-        if message is not None:
-            await asyncio.wait_for(websocket.send_text(prepare(message).model_dump_json(by_alias=True)),
-                                   SEND_TIMEOUT_S)  # fmt: skip
-            client.sent += 1
+        # asyncio.timeout, not wait_for: no extra task per send
+        async with asyncio.timeout(SEND_TIMEOUT_S):
+            for text in replies:
+                await websocket.send_text(text)
+            if message is not None:
+                await websocket.send_text(render(message))
+                client.sent += 1
 
 
 async def _receive(websocket: WebSocket, client: Client) -> None:
@@ -58,11 +59,12 @@ async def _receive(websocket: WebSocket, client: Client) -> None:
         client.reply(PONG)
 
 
-async def serve_stream(websocket: WebSocket, hub: Hub, prepare: Callable[[EstimateMessage], EstimateMessage]) -> None:
+async def serve_stream(websocket: WebSocket, hub: Hub, render: Callable[[EstimateMessage], str]) -> None:
+    """`render` turns a message into the JSON text sent, with its age at send time."""
     await websocket.accept()
     client = Client(f"{websocket.client.host}:{websocket.client.port}" if websocket.client else "?")
     hub.add(client)
-    sender = asyncio.create_task(_send(websocket, client, prepare), name=f"ws-send-{client.name}")
+    sender = asyncio.create_task(_send(websocket, client, render), name=f"ws-send-{client.name}")
     receiver = asyncio.create_task(_receive(websocket, client), name=f"ws-recv-{client.name}")
     close: tuple[int, str] | None = None
     try:
@@ -84,5 +86,5 @@ async def serve_stream(websocket: WebSocket, hub: Hub, prepare: Callable[[Estima
         if close is not None:
             hub.rejected_total += 1
             if websocket.client_state is WebSocketState.CONNECTED:
-                with contextlib.suppress(RuntimeError, OSError):  # gone already
+                with contextlib.suppress(RuntimeError, OSError, WebSocketDisconnect):  # gone already
                     await websocket.close(code=close[0], reason=close[1][:120])

@@ -1,0 +1,418 @@
+"""The live service end to end: `efrs serve` as a subprocess replaying a 45 fps walk in real time,
+loaded from this process by 20 WebSocket clients and one REST client polling at 200 Hz.
+
+Measured: frame capture -> message received on each WebSocket (the server stamps the frame's
+receipt on the host's CLOCK_MONOTONIC, which this process reads too), REST round trips, the
+loop's processing rate and the server's CPU time over the window.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from efrs_service.benchmarks.timing import BenchResult
+from efrs_service.config import load_config
+from efrs_service.errors import UsageError
+
+FPS = 45.0
+# 45 Hz would do on paper, but the token bucket runs on receipt times, and camera jitter
+# (5-15 ms in the simulator) brings two frames closer than 1/45 s often enough to drain it.
+MAX_RATE_HZ = 60.0
+WS_CLIENTS = 20
+POLL_HZ = 200.0
+START_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 10.0
+_URL = re.compile(r"EFRS service: open (http://\S+?)/? ")
+
+
+@dataclass
+class _Window:
+    """Samples count only while `open`: the warm-up and the wind-down stay out."""
+
+    open: bool = False
+
+
+@dataclass
+class _Load:
+    ws_received: list[list[tuple[int, str]]]  # per client: (monotonic ns at receipt, raw text)
+    rest_ms: list[float]
+    rest_errors: int
+    window_s: float
+    status_before: dict[str, Any]
+    status_after: dict[str, Any]
+    status_span_s: float
+    server_cpu_s: float
+    bench_cpu_s: float
+    thread_cpu_s: dict[str, float]  # by thread name, over the window
+
+
+@dataclass
+class ServiceRun:
+    results: list[BenchResult]
+    server_pid: int
+    server_returncode: int | None
+    messages: int
+    details: dict[str, Any] = field(default_factory=dict)
+
+
+def _scenario(walk_s: float):
+    from efrs_service.perception.classes import Terrain
+    from efrs_service.simulation.terrain import TerrainSegment
+    from efrs_service.simulation.walk import WalkScenario
+
+    # fakes/make_recordings.py's indoor walk, then back over a ramp and stairs, long enough that
+    # `walk_s` ends it. A looped replay's seam opens a ~135 ms gap without frames (the IMU starts
+    # 0.1 s before the first frame) and resets the filter: the window must fit inside one lap.
+    segments = (
+        TerrainSegment(Terrain.LEVEL_GROUND, 1.5),
+        TerrainSegment(Terrain.UP_STAIRS, 4 * 0.28, tread_m=0.28, riser_m=0.17),
+        TerrainSegment(Terrain.LEVEL_GROUND, 1.6),
+        TerrainSegment(Terrain.DOWN_RAMP, 2.2, slope_deg=-7.0),
+        TerrainSegment(Terrain.LEVEL_GROUND, 1.5),
+        TerrainSegment(Terrain.UP_RAMP, 2.4, slope_deg=6.0),
+        TerrainSegment(Terrain.LEVEL_GROUND, 1.6),
+        TerrainSegment(Terrain.DOWN_STAIRS, 4 * 0.28, tread_m=0.28, riser_m=0.17),
+        TerrainSegment(Terrain.LEVEL_GROUND, 4.5),
+    )
+    return WalkScenario(f"bench_service_{walk_s:g}s", segments, environment="indoor", fps=FPS, walls_m=(0.8, 0.9))
+
+
+def render_walk(path: Path, walk_s: float, seed: int = 11) -> int:
+    """Writes a simulated 45 fps walk of at most `walk_s` to `path`; returns the frame count."""
+    from efrs_service.recording import RecordingWriter
+    from efrs_service.simulation.walk import WalkPlan
+
+    plan = WalkPlan(_scenario(walk_s), seed, duration_s=walk_s)
+    frames = 0
+    with RecordingWriter(path, source=f"simulated:{plan.scenario.name}:seed={seed}", fsync_interval_s=None) as writer:
+        for step in plan.steps():
+            for sample in step.imu:
+                writer.write_imu(sample)
+            writer.write_depth(step.frame)
+            frames += 1
+    return frames
+
+
+def write_config(directory: Path, recording: Path) -> Path:
+    """The project's config with this replay and rate cap; recordings (none are made) stay in `directory`."""
+    config = load_config().model_dump(mode="json")
+    config["source"] = {"kind": "replay", "path": str(recording), "timing": "realtime", "loop": True}
+    config["pipeline"]["frame_rate_hz"] = FPS
+    config["service"].update(max_rate_hz=MAX_RATE_HZ, recordings_dir=str(directory / "recordings"),
+                             host="127.0.0.1", port=0)  # fmt: skip
+    path = directory / "config.yaml"
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
+    return path
+
+
+def _tail(path: Path, chars: int = 2000) -> str:
+    try:
+        return path.read_text(errors="replace")[-chars:]
+    except OSError:
+        return ""
+
+
+def _wait_url(proc: subprocess.Popen, stdout: Path, stderr: Path, timeout_s: float) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        match = _URL.search(_tail(stdout, 10_000))
+        if match:
+            return match.group(1)
+        if proc.poll() is not None:
+            raise RuntimeError(f"efrs serve exited with {proc.returncode} before listening:\n{_tail(stderr)}")
+        time.sleep(0.05)
+    raise RuntimeError(f"efrs serve printed no URL within {timeout_s:g} s:\n{_tail(stderr)}")
+
+
+def _wait_ready(httpx: Any, proc: subprocess.Popen, base: str, stderr: Path, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    last = "no answer"
+    with httpx.Client(base_url=base, timeout=2.0) as client:
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise RuntimeError(f"efrs serve exited with {proc.returncode} before ready:\n{_tail(stderr)}")
+            try:
+                response = client.get("/readyz")
+            except httpx.TransportError as exc:
+                last = str(exc)
+            else:
+                if response.status_code == 200:
+                    return
+                last = response.text
+            time.sleep(0.1)
+    raise RuntimeError(f"efrs serve not ready within {timeout_s:g} s ({last}):\n{_tail(stderr)}")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(STOP_TIMEOUT_S)
+
+
+def thread_cpu_seconds(pid: int) -> dict[int, float]:
+    """utime + stime of each thread (native id) of `pid` so far."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue  # the thread ended meanwhile
+        fields = stat[stat.rindex(")") + 2 :].split()
+        out[int(tid)] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of every thread of `pid` so far."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    # comm (field 2) may hold spaces and parentheses: count fields from the last ')'.
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def _ws_client(url: str, window: _Window, sink: list[tuple[int, str]]) -> None:
+    """Receives until cancelled. No timeout around recv(): asyncio.wait_for would add a task and an
+    event-loop pass to every message, on this side of the measurement."""
+    from websockets.asyncio.client import connect
+
+    # No permessage-deflate, which this client offers by default and uvicorn accepts: the
+    # prosthesis's controller is taken not to inflate, so plain frames are what is measured.
+    # No keep-alive pings either: nothing but messages crosses the socket.
+    async with connect(url, compression=None, ping_interval=None, open_timeout=10, close_timeout=2) as ws:
+        while True:
+            raw = await ws.recv()
+            now = time.monotonic_ns()
+            # Parsed after the window, so twenty clients decoding JSON do not delay each other's stamps.
+            if window.open:
+                sink.append((now, raw))
+
+
+async def _poll(client: Any, hz: float, window: _Window, stop: asyncio.Event, sink: list[float],
+                errors: list[int]) -> None:  # fmt: skip
+    loop = asyncio.get_running_loop()
+    period = 1.0 / hz
+    due = loop.time()
+    while not stop.is_set():
+        counted = window.open
+        t0 = time.perf_counter_ns()
+        try:
+            response = await client.get("/api/v1/estimate")
+            ok = response.status_code == 200
+        except Exception:  # a failed request is counted, not fatal: the figures say how many
+            ok = False
+        elapsed_ms = (time.perf_counter_ns() - t0) / 1e6
+        if counted and ok:
+            sink.append(elapsed_ms)
+        elif counted:
+            errors.append(1)
+        due += period
+        delay = due - loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        else:
+            due = loop.time()  # behind schedule: go on from now rather than burst to catch up
+
+
+async def _load(base: str, pid: int, clients: int, poll_hz: float, warmup_s: float, load_s: float) -> _Load:
+    import httpx
+
+    ws_url = base.replace("http://", "ws://", 1) + "/api/v1/stream"
+    window, stop = _Window(), asyncio.Event()
+    received: list[list[tuple[int, str]]] = [[] for _ in range(clients)]
+    rest_ms: list[float] = []
+    rest_errors: list[int] = []
+    limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
+    async with httpx.AsyncClient(base_url=base, timeout=2.0, limits=limits) as poller, \
+            httpx.AsyncClient(base_url=base, timeout=5.0) as control:  # fmt: skip
+        receivers = [asyncio.create_task(_ws_client(ws_url, window, sink)) for sink in received]
+        tasks = list(receivers)
+        if poll_hz > 0:
+            tasks.append(asyncio.create_task(_poll(poller, poll_hz, window, stop, rest_ms, rest_errors)))
+        try:
+            await asyncio.sleep(warmup_s)
+            for task in tasks:
+                if task.done():
+                    task.result()  # a client that could not connect: its error, now
+            s0 = time.monotonic()
+            before = (await control.get("/api/v1/status")).raise_for_status().json()
+            s1 = time.monotonic()
+            threads0 = thread_cpu_seconds(pid)
+            cpu0, bench0, t0 = cpu_seconds(pid), time.process_time(), time.monotonic()
+            window.open = True
+            await asyncio.sleep(load_s)
+            window.open = False
+            cpu1, bench1, t1 = cpu_seconds(pid), time.process_time(), time.monotonic()
+            threads1 = thread_cpu_seconds(pid)
+            s2 = time.monotonic()
+            after = (await control.get("/api/v1/status")).raise_for_status().json()
+            s3 = time.monotonic()
+        finally:
+            stop.set()
+            for task in receivers:
+                task.cancel()  # closes each socket with a close handshake, bounded by close_timeout
+            done, pending = await asyncio.wait(tasks, timeout=5.0) if tasks else (set(), set())
+            for task in pending:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+        for task in done:
+            if not task.cancelled() and task.exception() is not None:
+                raise task.exception()  # type: ignore[misc]
+    names = {t["native_id"]: t["name"] for t in before.get("threads", [])}
+    by_name: dict[str, float] = {}
+    for tid, seconds in threads1.items():
+        name = names.get(tid, "other")
+        by_name[name] = by_name.get(name, 0.0) + seconds - threads0.get(tid, 0.0)
+    return _Load(received, rest_ms, len(rest_errors), t1 - t0, before, after, (s2 + s3 - s0 - s1) / 2,
+                 cpu1 - cpu0, bench1 - bench0, by_name)  # fmt: skip
+
+
+def _delta(load: _Load, *keys: str) -> int:
+    def get(d: dict[str, Any]) -> int:
+        for key in keys:
+            d = d[key]
+        return int(d)  # type: ignore[arg-type]
+
+    return get(load.status_after) - get(load.status_before)
+
+
+def _split(name: str, samples_ms: list[float]) -> dict[str, float]:
+    if not samples_ms:
+        return {}
+    return {f"{name}_p50": round(float(np.median(samples_ms)), 3),
+            f"{name}_p99": round(float(np.percentile(samples_ms, 99)), 3)}  # fmt: skip
+
+
+def _results(load: _Load, clients: int, poll_hz: float) -> tuple[list[BenchResult], int]:
+    latencies, processing, delivery, messages, no_frame = [], [], [], 0, 0
+    for sink in load.ws_received:
+        for received_ns, raw in sink:
+            messages += 1
+            message = json.loads(raw)
+            capture = message.get("capture_host_ns")
+            if capture is None:
+                no_frame += 1
+                continue
+            latencies.append((received_ns - capture) / 1e6)
+            # publish_host_ns splits it: the loop's share (replay wake-up, perception) and the hand-over's.
+            processing.append((message["publish_host_ns"] - capture) / 1e6)
+            delivery.append((received_ns - message["publish_host_ns"]) / 1e6)
+    ws = np.asarray(latencies) if latencies else np.full(1, np.nan)
+    ws_p50, ws_p99 = float(np.median(ws)), float(np.percentile(ws, 99))
+
+    rest = np.asarray(load.rest_ms) if load.rest_ms else np.full(1, np.nan)
+    rest_p50, rest_p99 = float(np.median(rest)), float(np.percentile(rest, 99))
+    achieved_hz = len(load.rest_ms) / load.window_s
+
+    processed = _delta(load, "loop", "processed")
+    skipped, rate_limited = _delta(load, "loop", "skipped"), _delta(load, "loop", "rate_limited")
+    rate_hz = processed / load.status_span_s
+    cpu_pct = 100.0 * load.server_cpu_s / load.window_s
+    per_client = [len(s) for s in load.ws_received]
+    threads_pct = {name.replace(" ", "_"): round(100.0 * s / load.window_s, 1)
+                   for name, s in sorted(load.thread_cpu_s.items(), key=lambda kv: -kv[1]) if s > 0}  # fmt: skip
+    replay_pct = 100.0 * sum(s for name, s in load.thread_cpu_s.items() if name.startswith("replay-")) / load.window_s
+    service_pct = cpu_pct - replay_pct
+
+    results = [
+        BenchResult(
+            "service.capture_to_ws_ms", "ms", ws_p50, ws_p99, len(latencies), "p50 <= 3 ms, p99 <= 10 ms",
+            bool(ws_p50 <= 3.0 and ws_p99 <= 10.0),
+            {"clients": clients, "messages": messages, "no_frame": no_frame, "per_client_min": min(per_client, default=0),
+             "conflated": _delta(load, "clients", "conflated"), "poll_hz": poll_hz, "ws_compression": "none",
+             "max_ms": round(float(np.max(ws)), 3), **_split("capture_to_publish", processing),
+             **_split("publish_to_ws", delivery)},
+        ),
+        BenchResult(
+            "service.rest_estimate_ms", "ms", rest_p50, rest_p99, len(load.rest_ms), "p99 <= 2 ms at 200 Hz",
+            bool(rest_p99 <= 2.0 and achieved_hz >= 0.95 * poll_hz and load.rest_errors == 0),
+            {"achieved_hz": round(achieved_hz, 1), "errors": load.rest_errors, "keep_alive": "yes"},
+        ),
+        BenchResult(
+            "service.loop_rate_hz", "Hz", rate_hz, rate_hz, processed, ">= 44.5 Hz, no frame skipped by the loop",
+            bool(rate_hz >= 44.5 and skipped == 0 and rate_limited == 0),
+            {"skipped": skipped, "rate_limited": rate_limited, "expected": round(FPS * load.status_span_s, 1),
+             "errors": _delta(load, "loop", "errors"), "resets": _delta(load, "loop", "resets"),
+             "max_rate_hz": f"{MAX_RATE_HZ:g} (headroom over 45 fps for the token bucket under camera jitter)"},
+        ),
+        # The replay threads stand in for the drivers' acquisition threads and cost more than they do
+        # (decoding a recorded frame vs copying the SDK's buffer): the target is judged without
+        # them, and the whole process is reported beside it.
+        BenchResult(
+            "service.cpu_percent_of_one_core", "%", service_pct, service_pct, 1,
+            "<= 25 % (without the replay stand-in's threads)", bool(service_pct <= 25.0),
+            {"window_s": round(load.window_s, 2), "whole_process_pct": round(cpu_pct, 1),
+             "replay_fake_pct": round(replay_pct, 1), **{f"thread_{k}_pct": v for k, v in threads_pct.items()},
+             "bench_process_cpu_pct": round(100 * load.bench_cpu_s / load.window_s, 1)},
+        ),
+    ]  # fmt: skip
+    return results, messages
+
+
+def server_command(config: Path) -> list[str]:
+    serve = ["serve", "--host", "127.0.0.1", "--port", "0"]
+    return [sys.executable, "-m", "efrs_service", "--config", str(config), *serve]
+
+
+def measure(walk_s: float, load_s: float, *, warmup_s: float = 1.0, clients: int = WS_CLIENTS,
+            poll_hz: float = POLL_HZ) -> ServiceRun:  # fmt: skip
+    """Renders the walk, serves it, loads the server for `load_s` after `warmup_s`; the server is
+    gone and the temporary files removed when this returns or raises."""
+    try:
+        import httpx
+    except ImportError:
+        raise UsageError("the service benchmark needs httpx (pip install -e '.[test]')") from None
+
+    # httpx logs every request at INFO, which `efrs` turns on: 200 lines a second of noise and CPU.
+    httpx_log = logging.getLogger("httpx")
+    level = httpx_log.level
+    httpx_log.setLevel(logging.WARNING)
+    try:
+        with tempfile.TemporaryDirectory(prefix="efrs-bench-service-") as tmp:
+            directory = Path(tmp)
+            t0 = time.monotonic()
+            frames = render_walk(directory / "walk.mcap", walk_s)
+            render_s = time.monotonic() - t0
+            config = write_config(directory, directory / "walk.mcap")
+            env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+            stdout_path, stderr_path = directory / "serve.out", directory / "serve.err"
+            with stdout_path.open("wb") as out, stderr_path.open("wb") as err:
+                proc = subprocess.Popen(server_command(config), stdin=subprocess.DEVNULL, stdout=out, stderr=err,
+                                        env=env, cwd=directory)  # fmt: skip
+                try:
+                    t0 = time.monotonic()
+                    base = _wait_url(proc, stdout_path, stderr_path, START_TIMEOUT_S)
+                    _wait_ready(httpx, proc, base, stderr_path, START_TIMEOUT_S)
+                    start_s = time.monotonic() - t0
+                    load = asyncio.run(asyncio.wait_for(_load(base, proc.pid, clients, poll_hz, warmup_s, load_s),
+                                                        warmup_s + load_s + 30.0))  # fmt: skip
+                finally:
+                    _stop(proc)
+    finally:
+        httpx_log.setLevel(level)
+    results, messages = _results(load, clients, poll_hz)
+    details = {"frames": frames, "walk_s": walk_s, "render_s": round(render_s, 2), "start_s": round(start_s, 2)}
+    return ServiceRun(results, proc.pid, proc.returncode, messages, details)
+
+
+def run(quick: bool) -> list[BenchResult]:
+    # Each walk outlasts start-up (~1-3 s), warm-up and window, so no seam falls in the window.
+    service = measure(walk_s=8.0 if quick else 16.0, load_s=4.0 if quick else 10.0)
+    return service.results

@@ -1,0 +1,38 @@
+"""`efrs bench --only service` end to end on a short walk: well-formed figures, no server left behind.
+
+The timing targets are the bench's to judge, not this test's: shared machines are too noisy."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import pytest
+
+from efrs_service.benchmarks import service
+from efrs_service.benchmarks.timing import BenchResult
+
+NAMES = ["service.capture_to_ws_ms", "service.rest_estimate_ms", "service.loop_rate_hz",
+         "service.cpu_percent_of_one_core"]  # fmt: skip
+
+
+@pytest.mark.timeout(90)
+def test_service_bench_measures_and_leaves_no_server() -> None:
+    run = service.measure(walk_s=3.0, load_s=2.0, warmup_s=0.5, clients=4, poll_hz=50.0)
+
+    assert [r.name for r in run.results] == NAMES
+    for result in run.results:
+        assert isinstance(result, BenchResult)
+        assert math.isfinite(result.median) and math.isfinite(result.p99), result
+        assert result.count > 0, result
+        assert isinstance(result.passed, bool), result
+    assert run.messages > 0
+    ws, rest, loop, cpu = run.results
+    assert ws.extra["clients"] == 4 and ws.extra["messages"] == run.messages
+    assert 0 < ws.median <= ws.p99
+    assert rest.extra["errors"] == 0
+    assert loop.median > 0 and cpu.median > 0
+
+    assert run.server_returncode is not None
+    with pytest.raises(ProcessLookupError):
+        os.kill(run.server_pid, 0)
