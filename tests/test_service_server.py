@@ -44,7 +44,8 @@ def start_server(tmp_path: Path, *extra: str) -> Server:
     config = tmp_path / "config.yaml"
     config.write_text(json.dumps({
         "source": {"kind": "replay", "path": str(BUNDLED), "timing": "realtime", "loop": True},
-        "service": {"api_token": TOKEN, "recordings_dir": str(tmp_path / "recordings")},
+        # keep-alive pings rarer than the stuck-client test lasts, so that test sees conflation close it
+        "service": {"api_token": TOKEN, "recordings_dir": str(tmp_path / "recordings"), "ws_ping_s": 60.0},
     }))  # fmt: skip
     log = tmp_path / "server.log"  # a file, not a pipe: a chatty server must never block on a full pipe
     with log.open("w") as stderr:
@@ -174,7 +175,7 @@ def test_a_stuck_client_is_conflated_then_dropped_and_slows_nobody(server: Serve
         try:
             arrivals: list[float] = []
             async with connect(server.ws_url) as good:
-                t_end = time.monotonic() + 45  # ~8 s here: the kernel's and the transport's buffers fill first
+                t_end = time.monotonic() + 30  # ~8 s: the capped send buffer and the transport's fill first
                 while time.monotonic() < t_end:
                     await asyncio.wait_for(good.recv(), 5)
                     arrivals.append(time.monotonic())
@@ -186,7 +187,7 @@ def test_a_stuck_client_is_conflated_then_dropped_and_slows_nobody(server: Serve
             stuck.close()
 
     arrivals, dropped = asyncio.run(run())
-    assert dropped, "the stuck client was neither conflated nor dropped within 45 s"
+    assert dropped, "the stuck client was neither conflated nor dropped within 30 s"
     gaps = [b - a for a, b in itertools.pairwise(arrivals)]
     assert max(gaps) < 0.3, f"the good client waited {max(gaps):.2f} s for a message"
     rate = (len(arrivals) - 1) / (arrivals[-1] - arrivals[0])
