@@ -208,3 +208,26 @@ def test_sync_error_on_simulated_walks() -> None:
     assert np.percentile(latest, 99) > 5 * np.percentile(slerp, 99)
     uncalibrated, _, _ = walk_sync_errors_deg("slerp", seed=1, duration_s=6.0)
     assert np.percentile(uncalibrated, 99) < np.percentile(latest, 99)
+
+
+@pytest.mark.parametrize("device_step_ms", [-500, -200, +300])
+def test_pairing_recovers_at_once_when_the_imu_clock_pauses_or_steps(device_step_ms: int) -> None:
+    """An IMU whose clock paused through a stall (or stepped back after a reboot behind the same
+    port) pairs again within a few samples, not after the 10 s offset window (a fault test found it)."""
+    sync = Synchroniser(SyncConfig())
+    host = 1_000 * MS
+    device = 50_000 * MS
+    paired_after: list[bool] = []
+    for i in range(300):  # 3 s at 100 Hz, with a 45 fps camera
+        if i == 150:
+            host += 500 * MS  # the link was silent for half a second
+            device += (500 + device_step_ms) * MS if device_step_ms > 0 else device_step_ms * MS
+        host += 10 * MS
+        device += 10 * MS
+        sync.add_imu(ImuSample(device, host + 2 * MS, _yaw(0.1 * i)))
+        if i % 2 == 0:
+            frame = _frame(host + 123_456 * MS, host + 6 * MS)  # the camera keeps its own clock, any offset
+            paired = sync.pair(frame) is not None
+            if i > 150:
+                paired_after.append(paired)
+    assert all(paired_after[3:]), paired_after[:12]

@@ -27,7 +27,12 @@ from efrs_service.sensing import quaternion as quat
 log = logging.getLogger(__name__)
 
 # A device clock that jumps by more than this against the host is taken as a reset.
-_CLOCK_JUMP_NS = 1_000_000_000
+# One serial or USB link delivers in device order and never this late: a device clock that steps
+# back by more than a few sample periods restarted (a reboot behind the same port, a paused clock
+# resumed), and a receipt this much later than the fastest one means the device clock fell behind.
+# Either way the old history and offset would misplace every new sample; start them afresh.
+_BACKWARDS_NS = 50_000_000
+_OFFSET_JUMP_NS = 100_000_000
 
 
 class ImuHistory:
@@ -44,7 +49,7 @@ class ImuHistory:
     def add(self, sample: ImuSample) -> None:
         with self._lock:
             if self._times and sample.device_time_ns <= self._times[-1]:
-                if self._times[-1] - sample.device_time_ns > _CLOCK_JUMP_NS:
+                if self._times[-1] - sample.device_time_ns > _BACKWARDS_NS:
                     log.warning("IMU device clock went back %.3f s; history cleared",
                                 (self._times[-1] - sample.device_time_ns) / 1e9)
                     self._samples.clear()
@@ -102,7 +107,7 @@ class ClockOffsetEstimator:
     def update(self, device_time_ns: int, host_time_ns: int) -> None:
         offset = host_time_ns - device_time_ns
         with self._lock:
-            if self._candidates and offset - self._candidates[0][1] > _CLOCK_JUMP_NS:
+            if self._candidates and offset - self._candidates[0][1] > _OFFSET_JUMP_NS:
                 log.warning("device clock jumped by %.3f s against the host; offset estimate reset",
                             (offset - self._candidates[0][1]) / 1e9)
                 self._candidates.clear()
