@@ -76,6 +76,52 @@ class EstimateFastPath:
         await self.app(scope, receive, send)
 
 
+MAX_BODY_BYTES = 16 * 1024  # the largest request body is a recording request of a few dozen bytes
+
+
+class BodyLimit:
+    """Refuses request bodies over MAX_BODY_BYTES with 413 before any route reads them."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope["headers"])
+        declared = headers.get(b"content-length")
+        if declared is not None and (not declared.isdigit() or int(declared) > MAX_BODY_BYTES):
+            await self._refuse(send)
+            return
+        chunks, size = [], 0
+        while True:  # buffer it (it is small or refused): a chunked body has no length to check first
+            message = await receive()
+            if message["type"] != "http.request":
+                await self.app(scope, receive, send)
+                return
+            size += len(message.get("body", b""))
+            if size > MAX_BODY_BYTES:
+                await self._refuse(send)
+                return
+            chunks.append(message.get("body", b""))
+            if not message.get("more_body"):
+                break
+        replay = [{"type": "http.request", "body": b"".join(chunks), "more_body": False}]
+
+        async def replayed() -> dict:
+            return replay.pop() if replay else await receive()
+
+        await self.app(scope, replayed, send)
+
+    @staticmethod
+    async def _refuse(send: Any) -> None:
+        body = f'{{"detail":"request body over {MAX_BODY_BYTES} bytes"}}'.encode()
+        await send({"type": "http.response.start", "status": 413, "headers": [
+            (b"content-type", JSON.encode()), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
 def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: ServiceRuntime | None = None,
                clock: Clock = time.monotonic_ns) -> FastAPI:  # fmt: skip
     """The app for `config`. `sensors` or a whole `runtime` replace the factory's (tests)."""
@@ -104,6 +150,7 @@ def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: Se
     )  # fmt: skip
     render = Renderer(service.max_age_ms)
     app.add_middleware(EstimateFastPath, render=render, clock=clock)  # added first: inside CORS
+    app.add_middleware(BodyLimit)
     if service.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=list(service.cors_origins), allow_methods=["GET"])
 
@@ -187,8 +234,9 @@ def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: Se
     @app.get("/api/v1/recordings", tags=["recordings"])
     async def list_recordings(request: Request) -> dict[str, Any]:
         recorder = rt_of(request).recorder
-        current = recorder.current
-        return {"current": current.describe() if current else None, "files": recorder.list()}
+        current, last = recorder.current, recorder.last
+        return {"current": current.describe() if current else None, "last": last.describe() if last else None,
+                "files": recorder.list()}
 
     @app.post("/api/v1/recordings", status_code=201, tags=["recordings"], dependencies=[Depends(require_token)])
     async def start_recording(request: Request, body: RecordingRequest | None = None) -> dict[str, Any]:

@@ -8,12 +8,14 @@ to `offer()`, which only queues them, so compression never delays the loop. The 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import re
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from stat import S_ISREG
 from typing import Any
 
 from drivers.threads import join_bounded
@@ -26,6 +28,7 @@ log = logging.getLogger(__name__)
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
 _QUEUE_ITEMS = 90  # ~2 s at 45 fps
 _JOIN_S = 10.0
+_CHECK_S = 1.0  # how often the writer checks that its file is still there
 
 
 class RecordingRequestError(ValueError):
@@ -93,14 +96,21 @@ class Recorder:
         with self._lock:
             if self._active is not None:
                 raise RecordingRequestError(f"recording {self._active.name!r} is already running; stop it first", 409)
-            if path.exists():
-                raise RecordingRequestError(f"recording {path.name!r} exists already; pick another name", 409)
-            self.directory.mkdir(parents=True, exist_ok=True)
+            try:
+                self.directory.mkdir(parents=True, exist_ok=True)
+                # O_EXCL | O_NOFOLLOW: never onto an existing file, nor through a symlink (even a
+                # dangling one) planted in the directory to point elsewhere.
+                os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644))
+            except FileExistsError:
+                raise RecordingRequestError(f"recording {path.name!r} exists already; pick another name", 409) from None
+            except OSError as exc:
+                raise RecordingRequestError(f"cannot write {path.name}: {exc.strerror}", 500) from None
             writer = RecordingWriter(path, sensors=self._sensors, config=self._config, source=self._source)
             try:
                 writer.open()
             except OSError as exc:
-                raise RecordingRequestError(f"cannot write {path.name}: {exc.strerror}", 500) from exc
+                path.unlink(missing_ok=True)
+                raise RecordingRequestError(f"cannot write {path.name}: {exc.strerror}", 500) from None
             active = ActiveRecording(path.stem, path, time.time(), duration_s)
             self._queue = queue.Queue(maxsize=_QUEUE_ITEMS)
             self._thread = threading.Thread(target=self._write, args=(writer, active, self._queue),
@@ -134,7 +144,8 @@ class Recorder:
             active.dropped += 1
 
     def _expire(self, active: ActiveRecording) -> bool:
-        """On the writer thread: end a recording whose duration is up (True if it was this one)."""
+        """On the writer thread: end a recording whose duration is up or that cannot go on (True if
+        it was the current one)."""
         with self._lock:
             if self._active is not active:
                 return False
@@ -148,22 +159,34 @@ class Recorder:
             self.stop()
 
     def list(self) -> list[dict[str, Any]]:
-        if not self.directory.is_dir():
+        if not self.directory.is_dir() or self.directory.is_symlink():
             return []
         out = []
         for path in sorted(self.directory.glob("*.mcap")):
-            stat = path.stat()
+            try:
+                stat = path.lstat()  # a symlink planted here is listed by nothing it points to
+            except OSError:
+                continue  # removed meanwhile
+            if not S_ISREG(stat.st_mode):
+                continue
             out.append({"name": path.stem, "bytes": stat.st_size, "modified_unix": round(stat.st_mtime, 3)})
         return out
 
     def _write(self, writer: RecordingWriter, active: ActiveRecording,
                q: queue.Queue[tuple[DepthFrame, tuple[ImuSample, ...], EstimateMessage] | None]) -> None:  # fmt: skip
         deadline = None if active.duration_s is None else time.monotonic() + active.duration_s
+        next_check = time.monotonic() + _CHECK_S
         expired = False
         try:
             while True:
-                if deadline is not None and time.monotonic() >= deadline and self._expire(active):
-                    deadline, expired = None, True  # write what was queued before the end, then stop
+                now = time.monotonic()
+                if not expired and deadline is not None and now >= deadline and self._expire(active):
+                    expired = True  # write what was queued before the end, then stop
+                if not expired and now >= next_check:
+                    next_check = now + _CHECK_S
+                    if not active.path.exists():  # the directory or the file was removed under us
+                        self._fail(active, f"{active.path} was removed while recording; what was written is lost")
+                        expired = True
                 try:
                     item = q.get(timeout=0.1)
                 except queue.Empty:
@@ -172,21 +195,35 @@ class Recorder:
                     continue
                 if item is None:
                     break
-                frame, imu, message = item
                 if active.error is not None:
                     active.dropped += 1
                     continue
                 try:
-                    for sample in imu:
-                        writer.write_imu(sample)
-                        active.imu_samples += 1
-                    writer.write_depth(frame)
-                    active.frames += 1
-                    writer.write_estimate({**message.model_dump(mode="json", by_alias=True),
-                                           "frame_host_time_ns": frame.host_time_ns, "sequence": message.seq})
-                    active.estimates += 1
-                except Exception as exc:  # a full disk must not take the service down; say so instead
-                    active.error = str(exc)
-                    log.error("recording %s: %s", active.path, exc)
+                    self._write_one(writer, active, *item)
+                except Exception as exc:  # a full disk must not take the service down; stop and say so
+                    self._fail(active, f"writing {active.path.name} failed: {exc}")
+                    expired = True
         finally:
-            writer.close()
+            try:
+                writer.close()
+            except Exception as exc:  # the footer could not be written either (disk full): say so
+                if active.error is None:
+                    active.error = f"closing {active.path.name} failed: {exc}"
+                log.error("recording %s: closing failed: %s", active.path, exc)
+
+    def _fail(self, active: ActiveRecording, error: str) -> None:
+        active.error = error
+        log.error("recording %s stopped: %s", active.path, error)
+        self._expire(active)
+
+    @staticmethod
+    def _write_one(writer: RecordingWriter, active: ActiveRecording, frame: DepthFrame, imu: tuple[ImuSample, ...],
+                   message: EstimateMessage) -> None:  # fmt: skip
+        for sample in imu:
+            writer.write_imu(sample)
+            active.imu_samples += 1
+        writer.write_depth(frame)
+        active.frames += 1
+        writer.write_estimate({**message.model_dump(mode="json", by_alias=True),
+                               "frame_host_time_ns": frame.host_time_ns, "sequence": message.seq})  # fmt: skip
+        active.estimates += 1

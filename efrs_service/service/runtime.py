@@ -78,7 +78,8 @@ class ServiceRuntime:
         self.hub = Hub()
         self.recorder = Recorder(
             config.service.recordings_dir, config.service.max_recording_s, self.sensors.description,
-            config.model_dump(mode="json"), f"efrs serve ({self.sensors.kind})",
+            # a recording carries the config it was made with, never the API token
+            config.model_dump(mode="json", exclude={"service": {"api_token"}}), f"efrs serve ({self.sensors.kind})",
         )  # fmt: skip
         self.loop = ProcessingLoop(self.sensors, self.step, config.service, self.hub.publish, clock=clock,
                                    on_frame=self.recorder.offer)  # fmt: skip

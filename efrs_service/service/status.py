@@ -45,7 +45,7 @@ def status_report(rt: ServiceRuntime) -> dict[str, Any]:
     imu_ns = None if health.imu.age_ms is None else now - int(health.imu.age_ms * 1e6)
     loop_ms = np.asarray(stats.loop_ms) if stats.loop_ms else None
     clock = rt.sensors.clock
-    recording = rt.recorder.current
+    recording, last_recording = rt.recorder.current, rt.recorder.last
     return {
         "service": {"version": rt.version(), "source": rt.sensors.kind, "uptime_s": round(time.time() - rt.started_unix, 1),
                     "description": rt.sensors.description, "max_rate_hz": rt.config.service.max_rate_hz,
@@ -70,6 +70,7 @@ def status_report(rt: ServiceRuntime) -> dict[str, Any]:
         "clients": {"websocket": len(rt.hub.clients), "connected_total": rt.hub.connected_total,
                     "conflated": rt.hub.conflated_total, "rejected": rt.hub.rejected_total},
         "recording": recording.describe() if recording is not None else None,
+        "last_recording": last_recording.describe() if last_recording is not None else None,
         "replay": None if clock is None else {"paused": clock.paused, "loop": clock.loop, "finished": clock.finished},
         # native ids let a profiler or /proc/PID/task tell the threads' CPU apart
         "threads": [{"name": t.name, "native_id": t.native_id, "daemon": t.daemon} for t in threading.enumerate()],
