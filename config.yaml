@@ -25,12 +25,17 @@ source:
 #   imu_request_timeout_s: 0.5    # per Xbus request
 #   imu_config_timeout_s: 3.0     # GoToConfig retried for this long at start-up
 #   imu_stall_timeout_s: 1.0      # no frame this long -> restart the IMU
-#   imu_reconnect_backoff_s: [0.1, 2.0]   # first and longest retry delay
+#   imu_stale_after_s: null       # no sample this long -> status stale; null: 3 sample periods (3 / imu_rate_hz)
+#   imu_reconnect_backoff_s: [0.1, 2.0]   # first and longest delay between failed start-ups
+#                                 # (a vanished port is polled every 50 ms, without growing the delay)
 #   imu_history_s: 2.0            # samples kept for interpolation at camera timestamps
 #   camera_id: null               # null: the first pico flexx found
-#   camera_use_case: null         # null: the camera's 45 fps mode
+#   camera_use_case: null         # null: the camera's 45 fps mode; with a roypy without numpy, the
+#                                 # fastest mode its per-point copy keeps up with (see docs/royale-driver.md)
 #   camera_exposure: auto         # auto | manual | exposure time in microseconds
 #   camera_watchdog_s: 1.0        # no frame this long -> reopen the camera
+#   camera_reconnect_backoff_s: [0.2, 1.0]  # first and longest delay between failed opens of a listed
+#                                 # camera (an absent one is looked for every min(first, 0.1) s)
 
 pipeline:
   frame_rate_hz: 25.0

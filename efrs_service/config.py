@@ -189,12 +189,24 @@ class LiveSource(_Strict):
     imu_request_timeout_s: float = Field(0.5, gt=0.0, le=10.0, description="per Xbus request")
     imu_config_timeout_s: float = Field(3.0, gt=0.0, le=30.0, description="GoToConfig retries for this long")
     imu_stall_timeout_s: float = Field(1.0, gt=0.0, le=30.0, description="no frame this long -> restart the IMU")
-    imu_reconnect_backoff_s: tuple[float, float] = Field((0.1, 2.0), description="first and longest retry delay")
+    imu_stale_after_s: float | None = Field(
+        None, gt=0.0, le=30.0, description="no sample this long -> status stale; null: 3 sample periods (3 / rate)"
+    )
+    imu_reconnect_backoff_s: tuple[float, float] = Field(
+        (0.1, 2.0), description="first and longest delay between failed start-ups; a missing port is polled every 50 ms"
+    )
     imu_history_s: float = Field(2.0, gt=0.0, le=60.0, description="IMU samples kept for interpolation")
     camera_id: str | None = None
-    camera_use_case: str | None = Field(None, description="Royale use case; default: the camera's 45 fps mode")
+    camera_use_case: str | None = Field(
+        None, description="Royale use case; default: 45 fps, or what a roypy without numpy can copy in time"
+    )
     camera_exposure: Literal["auto", "manual"] | int = Field("auto", description="auto, manual, or a time in us")
     camera_watchdog_s: float = Field(1.0, gt=0.0, le=30.0, description="no frame this long -> reopen the camera")
+    camera_reconnect_backoff_s: tuple[float, float] = Field(
+        (0.2, 1.0),
+        description="first and longest delay between failed opens of a listed camera; an absent one is looked for "
+        "every min(first, 0.1) s",
+    )
 
     @field_validator("imu_outputs")
     @classmethod
@@ -203,12 +215,22 @@ class LiveSource(_Strict):
             raise ValueError("needs one of quaternion, rotation_matrix, euler_angles")
         return value
 
-    @field_validator("imu_reconnect_backoff_s")
+    @field_validator("imu_reconnect_backoff_s", "camera_reconnect_backoff_s")
     @classmethod
     def _backoff_order(cls, value: tuple[float, float]) -> tuple[float, float]:
         if not 0.0 < value[0] <= value[1] <= 60.0:
             raise ValueError("must be (first, longest) with 0 < first <= longest <= 60 s")
         return value
+
+    @model_validator(mode="after")
+    def _stale_before_stall(self) -> LiveSource:
+        stale_s = self.imu_stale_after_s if self.imu_stale_after_s is not None else 3 / self.imu_rate_hz
+        if stale_s >= self.imu_stall_timeout_s:
+            raise ValueError(
+                f"imu_stale_after_s ({stale_s:g} s; null means 3 sample periods) must be shorter than "
+                f"imu_stall_timeout_s ({self.imu_stall_timeout_s:g} s)"
+            )
+        return self
 
 
 Source = Annotated[SimulatedSource | ReplaySource | LiveSource, Field(discriminator="kind")]

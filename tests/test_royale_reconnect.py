@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -49,9 +50,11 @@ def test_unplug_then_replug(camera, roypy):
     assert "unplugged" in cam.status.last_error or "SDK event" in cam.status.last_error
     with pytest.raises(TimeoutError):
         cam.read_latest()  # nothing from before the unplug is handed out as current
+    created = hw.devices_created
     time.sleep(0.3)
     assert cam.status.state is SensorState.RECONNECTING
-    assert "reopen attempt" in cam.status.last_error
+    assert "waiting for the camera to be listed" in cam.status.last_error
+    assert hw.devices_created == created  # no open is tried while the camera is not listed
     cam.connect()  # while the watchdog is reconnecting: no second session, no second watchdog
     assert len([t for t in threading.enumerate() if t.name.startswith("royale-watchdog")]) == 1
     hw.replug()
@@ -92,13 +95,25 @@ def test_set_use_case_survives_reconnect(camera):
 
 def test_backoff_is_bounded(camera, roypy):
     cam, hw = camera
+    bus = roypy.fake_bus
     hw.unplug()
     assert wait_for(lambda: cam.status.state is SensorState.RECONNECTING, 1.0)
-    before = roypy.fake_bus.managers_created
+    lists, created = bus.camera_list_calls, hw.devices_created
     time.sleep(1.0)
-    attempts = roypy.fake_bus.managers_created - before
-    # 0.05, 0.1, 0.2, 0.2, ... s: about 6 in a second; not a busy loop, not given up
-    assert 3 <= attempts <= 12
+    probes = bus.camera_list_calls - lists
+    # the camera list every min(0.1, 0.05) s: about 20 in a second; not a busy loop, not given up
+    assert 10 <= probes <= 25
+    assert hw.devices_created == created  # and nothing expensive while the camera is absent
+    # Listed but failing to start: opens 0.05, 0.1, 0.2 and 0.2 s (the cap) apart, then streaming.
+    hw.fail_next_starts(4)
+    hw.replug()
+    cam.wait_next(3.0)
+    gaps = [b - a for a, b in itertools.pairwise(hw.device_created_at[created:])]
+    assert len(gaps) == 4
+    for gap, expected in zip(gaps, (0.05, 0.1, 0.2, 0.2), strict=True):
+        assert expected * 0.9 <= gap <= expected + 0.1, gaps
+    hw.unplug()
+    assert wait_for(lambda: cam.status.state is SensorState.RECONNECTING, 1.0)
     t0 = time.monotonic()
     cam.close()
     assert time.monotonic() - t0 < 1.0  # prompt even while reconnecting

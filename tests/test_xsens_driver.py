@@ -51,10 +51,14 @@ def counters(imu: XsensImu) -> set[int]:
 
 def test_startup_sequence_then_100hz_for_3s_without_gaps(emulator):
     with XsensImu(emulator.port, history_s=5.0) as imu:
-        mids = [f.mid for f in emulator.received]
+        received = list(emulator.received)
+        mids = [f.mid for f in received]
         # WakeUpAck is absent: pyserial's open flushed the WakeUp, so GoToConfig claimed the device.
-        assert mids[-7:] == [m.GOTO_CONFIG, m.REQ_DID, m.REQ_PRODUCT_CODE, m.REQ_FW_REV, m.REQ_CONFIGURATION,
-                             m.OUTPUT_CONFIGURATION, m.GOTO_MEASUREMENT]  # fmt: skip
+        assert mids[-8:] == [m.GOTO_CONFIG, m.REQ_DID, m.REQ_PRODUCT_CODE, m.REQ_FW_REV, m.REQ_CONFIGURATION,
+                             m.OUTPUT_CONFIGURATION, m.OUTPUT_CONFIGURATION, m.GOTO_MEASUREMENT]  # fmt: skip
+        # The stored configuration is read (no data) before the factory default is replaced (data).
+        assert received[-3].data == b"" and received[-2].data != b""
+        assert emulator.output_configuration_writes == 1 and imu.device.output_configuration_written
         assert imu.device.product_code == "MTi-3-8A7G6" and imu.device.device_id == 0x03880001
         assert imu.device.configuration.device_id == 0x03880001
         assert dict(imu.device.output_configuration)[0x2010] == 100

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import statistics
 import threading
 import time
 from collections import deque
@@ -18,7 +19,7 @@ from drivers.royale.convert import DepthConverter
 from drivers.royale.errors import RoyaleError
 from drivers.royale.loader import load_roypy
 from drivers.royale.session import Session, open_session
-from drivers.royale.usecase import Exposure, validate_exposure
+from drivers.royale.usecase import PER_POINT_SHARE, Exposure, fastest_keeping_up, parse_fps, validate_exposure
 from drivers.sensor import SensorClosedError
 from drivers.threads import join_bounded
 from drivers.types import DepthFrame, SensorState, SensorStatus
@@ -30,6 +31,7 @@ _ERROR = 2
 _EVENT_CAPTURE_STREAM = 0
 _EVENT_DEVICE_DISCONNECTED = 1
 _JOIN_S = 3.0
+_COPY_SAMPLES = 3  # per-point copies timed before the use case is judged (the first one also probes)
 
 
 class PicoFlexxCamera:
@@ -44,7 +46,7 @@ class PicoFlexxCamera:
         watchdog_s: float = 1.0,
         roypy_module: ModuleType | None = None,
         reconnect_backoff_s: float = 0.2,
-        max_reconnect_backoff_s: float = 5.0,
+        max_reconnect_backoff_s: float = 1.0,
     ) -> None:
         if not watchdog_s > 0:
             raise ValueError(f"watchdog_s must be > 0, got {watchdog_s!r}")
@@ -55,10 +57,14 @@ class PicoFlexxCamera:
             )
         self._camera_id = camera_id
         self._use_case = use_case
+        self._use_case_explicit = use_case is not None
         self._exposure = validate_exposure(exposure)
         self._watchdog_s = float(watchdog_s)
         self._poll_s = min(0.1, self._watchdog_s / 5)
         self._backoff = (float(reconnect_backoff_s), float(max_reconnect_backoff_s))
+        # Listing cameras is cheap next to an open, so an absent camera is looked for often and
+        # the growing delay only spaces out opens that fail while the camera is listed.
+        self._probe_s = min(0.1, self._backoff[0])
         self._roypy = roypy_module
         self._converter = DepthConverter()
 
@@ -78,6 +84,10 @@ class PicoFlexxCamera:
         self._frame_times: deque[int] = deque(maxlen=64)
         self._info: dict[str, object] = {}
         self._last_event: str | None = None
+        self._copy_times: deque[float] = deque(maxlen=16)
+        self._per_point_frames = 0  # this session's, up to _COPY_SAMPLES; then the use case is judged once
+        self._judge_due = False
+        self._judged_copy_s: float | None = None
 
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -174,11 +184,15 @@ class PicoFlexxCamera:
 
     def set_use_case(self, name: str) -> None:
         """Switch use case (validated against the camera's list), then re-apply the exposure setting."""
+        self._switch_use_case(name, explicit=True)
+
+    def _switch_use_case(self, name: str, *, explicit: bool) -> None:
         with self._dev_lock:
             session = self._require_session()
             try:
                 session.set_use_case(name, self._exposure)
                 self._use_case = name
+                self._use_case_explicit |= explicit
             finally:
                 with self._cond:
                     self._last_frame_ns = time.monotonic_ns()  # the SDK pauses for eye safety on a switch
@@ -198,6 +212,8 @@ class PicoFlexxCamera:
                 dropped=self._dropped,
                 last_event=self._last_event,
                 copy_path={None: "unknown", True: "npoints", False: "per-point"}[self._converter.uses_numpy],
+                copy_ms=round(statistics.median(self._copy_times) * 1e3, 2) if self._copy_times else None,
+                per_point_copy_ms=None if self._judged_copy_s is None else round(self._judged_copy_s * 1e3, 2),
             )
             return SensorStatus(
                 source=self._source(),
@@ -213,8 +229,10 @@ class PicoFlexxCamera:
         host_ns = time.monotonic_ns()
         if generation != self._generation:
             return  # a late frame from a torn-down session
+        t0 = time.perf_counter()
         try:
             frame = self._converter.convert(data, sequence=self._sequence + 1, host_time_ns=host_ns)
+            copy_s = time.perf_counter() - t0
         except Exception as exc:
             with self._cond:
                 self._dropped += 1
@@ -230,9 +248,15 @@ class PicoFlexxCamera:
             self._frames += 1
             self._last_frame_ns = host_ns
             self._frame_times.append(host_ns)
+            self._copy_times.append(copy_s)
             if self._state is not SensorState.STREAMING:
                 self._state = SensorState.STREAMING
             self._cond.notify_all()
+            if self._converter.uses_numpy is False and self._per_point_frames < _COPY_SAMPLES:
+                self._per_point_frames += 1
+                self._judge_due = self._per_point_frames == _COPY_SAMPLES
+                if self._judge_due:
+                    self._wake.set()  # the watchdog, not this SDK thread, may change the use case
 
     def _on_event(self, generation: int, severity: int, description: str, event_type: int) -> None:
         lost = event_type == _EVENT_DEVICE_DISCONNECTED or severity >= _FATAL
@@ -253,9 +277,72 @@ class PicoFlexxCamera:
             self._wake.clear()
             if self._stop.is_set():
                 return
+            with self._cond:
+                judge, self._judge_due = self._judge_due, False
+            if judge and not self._fit_use_case_to_copy():
+                return
             reason = self._health_problem()
             if reason is not None:
                 self._recover(reason)
+
+    def _fit_use_case_to_copy(self) -> bool:
+        """With per-point copying, move to a use case the copy keeps up with; False if none can (refused)."""
+        with self._cond:
+            copy_s = statistics.median(list(self._copy_times)[-_COPY_SAMPLES:])
+            self._judged_copy_s = copy_s
+        with self._dev_lock:
+            session = self._session
+            if session is None:
+                return True
+            current = session.info.use_case
+            fps = session.info.fps_nominal or parse_fps(current)
+            if fps is not None and copy_s <= PER_POINT_SHARE / fps:
+                log.info("%s: per-point copy %.1f ms a frame; %s keeps up", self._label(), copy_s * 1e3, current)
+                return True
+            if self._use_case_explicit:
+                log.warning(
+                    "%s: per-point copy takes %.1f ms a frame, more than %d%% of %s's period: frames will drop "
+                    "(camera_use_case is set, so it stays)", self._label(), copy_s * 1e3, PER_POINT_SHARE * 100,
+                    current,
+                )  # fmt: skip
+                return True
+            offered = session.info.offered_use_cases
+            choice = fastest_keeping_up(copy_s, offered, session._streams_of)
+            share = PER_POINT_SHARE
+            if choice is None:  # a slow machine or a busy moment: a tight fit beats no camera at all
+                choice, share = fastest_keeping_up(copy_s, offered, session._streams_of, share=1.0), 1.0
+            if choice is None:
+                self._refuse(
+                    f"this roypy has no numpy support (DepthData.npoints()), and copying a frame point by point "
+                    f"takes {copy_s * 1e3:.0f} ms here: longer than the frame period of every single-stream use "
+                    "case of this camera, so frames would drop and Royale's thread would stall. Set "
+                    "camera_use_case explicitly to accept that, or use a Royale >= 4 roypy built with numpy"
+                )
+                return False
+            log.warning(
+                "%s: this roypy copies per point (%.1f ms a frame): using %s instead of %s, the fastest use case "
+                "whose frame period is at least %gx the copy%s; set camera_use_case to override",
+                self._label(), copy_s * 1e3, choice, current, 1 / share,
+                "" if share == PER_POINT_SHARE else " (none leaves half of it for the processing loop)",
+            )  # fmt: skip
+            try:
+                self._switch_use_case(choice, explicit=False)
+            except RoyaleError as exc:  # the watchdog must live on; a lost camera is its job anyway
+                log.warning("%s: switching to %s failed: %s", self._label(), choice, exc)
+                with self._cond:
+                    self._last_error = f"switching to {choice} (per-point copy) failed: {exc}"
+        return True
+
+    def _refuse(self, message: str) -> None:
+        log.error("%s: %s", self._label(), message)
+        with self._dev_lock:
+            self._teardown()
+        with self._cond:
+            self._state = SensorState.FAILED
+            self._last_error = message
+            self._latest = None
+            self._watchdog = None  # nothing will reopen it: waiters learn that the camera is gone
+            self._cond.notify_all()
 
     def _health_problem(self) -> str | None:
         with self._cond:
@@ -283,17 +370,29 @@ class PicoFlexxCamera:
             self._teardown()
         delay, cap = self._backoff
         attempts = 0
-        while not self._stop.wait(delay):
+        while not self._stop.is_set():
+            manager = self._manager_listing_camera()
+            if manager is None:
+                with self._cond:
+                    self._last_error = (
+                        f"{reason}; waiting for the camera to be listed (checking every {self._probe_s:g} s)"
+                    )
+                if self._stop.wait(self._probe_s):
+                    return
+                continue
             attempts += 1
             try:
                 with self._dev_lock:
                     if self._stop.is_set():
                         return
-                    self._open()
+                    self._open(manager)
             except Exception as exc:
                 with self._cond:
                     self._last_error = f"{reason}; reopen attempt {attempts} failed: {exc}"
                 log.log(logging.INFO if attempts == 1 else logging.DEBUG, "%s: reopen failed: %s", self._label(), exc)
+                del manager  # Royale wants one CameraManager at a time
+                if self._stop.wait(delay):
+                    return
                 delay = min(delay * 2, cap)
                 continue
             with self._cond:
@@ -301,12 +400,25 @@ class PicoFlexxCamera:
             log.info("%s: reopened after %d attempt(s)", self._label(), attempts)
             return
 
+    def _manager_listing_camera(self) -> Any:
+        """A fresh CameraManager if it lists the wanted camera, else None."""
+        try:
+            manager = self._roypy.CameraManager()  # type: ignore[union-attr]
+            listed = [str(c) for c in manager.getConnectedCameraList()]
+        except Exception as exc:  # the SDK's RuntimeError while the bus settles: just look again
+            log.debug("%s: listing cameras failed: %s", self._label(), exc)
+            return None
+        wanted = listed if self._camera_id is None else [c for c in listed if c == self._camera_id]
+        return manager if wanted else None
+
     # --- helpers (call with _dev_lock held) --------------------------------------------------------
-    def _open(self) -> None:
+    def _open(self, manager: Any = None) -> None:
         with self._cond:
             self._generation += 1
             generation = self._generation
             self._lost_reason = None
+            self._per_point_frames = 0
+            self._judge_due = False
         session = open_session(
             self._roypy,
             camera_id=self._camera_id,
@@ -314,6 +426,7 @@ class PicoFlexxCamera:
             exposure=self._exposure,
             on_data=functools.partial(self._on_data, generation),
             on_event=functools.partial(self._on_event, generation),
+            manager=manager,
         )
         with self._cond:
             self._session = session

@@ -55,7 +55,7 @@ class DepthConverter:
 
     def _note_fallback(self, why: str) -> None:
         if self._numpy is None:
-            log.warning("%s; copying per point, which is too slow for the 45 fps use cases", why)
+            log.warning("%s; copying per point, which is too slow for the fast use cases", why)
         self._numpy = False
 
     def _device_time_ns(self, data: Any) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.machinery
 import logging
 import os
 import platform
@@ -18,11 +19,13 @@ ENV_VAR = "EFRS_ROYPY_DIR"
 DOWNLOAD_URL = "https://pmdtec.com/picofamily/software/"
 
 
-def _guidance(attempts: list[str]) -> str:
+def _guidance(attempts: list[str], searched: list[str]) -> str:
     major, minor = sys.version_info[:2]
     tried = "; ".join(attempts) if attempts else "nothing"
     lines = [
         f"pmd Royale's Python wrapper 'roypy' could not be imported (tried: {tried}).",
+        "Searched:",
+        *(f"  - {place}" for place in searched),
         f"This is CPython {major}.{minor} on {sys.platform}/{platform.machine()}.",
         f"roypy is not on PyPI and may not be bundled (pmd licence): install the Royale SDK from {DOWNLOAD_URL}, then",
         "  Royale 5: pip install <SDK>/python/packages/roypypack-<version>-<tag>.whl"
@@ -41,35 +44,82 @@ def _guidance(attempts: list[str]) -> str:
     return "\n".join(lines)
 
 
-def _extend_path(env: Mapping[str, str], attempts: list[str]) -> None:
-    folder = env.get(ENV_VAR)
-    if not folder:
-        return
-    path = Path(folder).expanduser()
-    if not path.is_dir():
-        attempts.append(f"{ENV_VAR}={folder}: not a directory")
-        return
-    if str(path) not in sys.path:
-        sys.path.insert(0, str(path))
+# (how it is imported, as the log and errors say it; the top-level name it is found under)
+_IMPORTS = (
+    ("from roypypack import roypy", "roypypack"),  # Royale 5 wheel
+    ("import roypy", "roypy"),  # Royale 3/4 folder
+)
 
 
 def load_roypy(env: Mapping[str, str] | None = None) -> ModuleType:
-    """The roypy module: from $EFRS_ROYPY_DIR or the path, as `roypypack.roypy` (Royale 5) or `roypy`."""
+    """The roypy module: only from $EFRS_ROYPY_DIR when that is set, else whatever is installed; in either
+    place Royale 5's `roypypack.roypy` comes before a plain `roypy`."""
     env = os.environ if env is None else env
+    folder = env.get(ENV_VAR)
+    if folder:
+        return _from_folder(folder)
     attempts: list[str] = []
-    _extend_path(env, attempts)
     causes: list[BaseException] = []
-    for name, importer in (("from roypypack import roypy", _from_roypypack), ("import roypy", _plain)):
+    for name, top in _IMPORTS:
         try:
-            module = importer()
+            return _import(name, top)
         except ImportError as exc:
             # A wrong Python minor version or a missing libpythonX.Y also surfaces as ImportError.
             attempts.append(f"{name}: {exc}")
             causes.append(exc)
+    searched = [f"{ENV_VAR}: not set", "installed packages, for roypypack and roypy, in: " + ", ".join(_path_entries())]
+    raise RoyaleUnavailableError(_guidance(attempts, searched)) from (causes[-1] if causes else None)
+
+
+def _from_folder(folder: str) -> ModuleType:
+    # An explicit folder is the user's choice: an installed roypy elsewhere must not win over it, nor
+    # stand in for it when it fails.
+    path = Path(folder).expanduser()
+    where = f"{ENV_VAR}={folder}"
+    if not path.is_dir():
+        raise RoyaleUnavailableError(_guidance([f"{where}: not a directory"], [f"{where}: not a directory"]))
+    if str(path) in sys.path:
+        sys.path.remove(str(path))
+    sys.path.insert(0, str(path))  # first, and _roypy.* next to roypy.py must be importable too
+    attempts: list[str] = []
+    searched: list[str] = []
+    causes: list[BaseException] = []
+    for name, top in _IMPORTS:
+        if importlib.machinery.PathFinder.find_spec(top, [str(path)]) is None:
+            searched.append(f"{path / top}(.py, /, .so): not there")
             continue
-        log.info("using %s (Royale %s) from %s", name, _version(module), getattr(module, "__file__", "?"))
-        return module
-    raise RoyaleUnavailableError(_guidance(attempts)) from (causes[-1] if causes else None)
+        searched.append(f"{path / top}: found")
+        try:
+            return _import(name, top)
+        except ImportError as exc:
+            attempts.append(f"{name} from {path}: {exc}")
+            causes.append(exc)
+    elsewhere = [f"{top} in {spec.origin}" for _, top in _IMPORTS if (spec := _installed_spec(top, path)) is not None]
+    if elsewhere:
+        searched.append(f"not used, as {ENV_VAR} is set (unset it to use them): " + ", ".join(elsewhere))
+    if not attempts:
+        attempts.append(f"{where}: holds neither roypypack nor roypy")
+    raise RoyaleUnavailableError(_guidance(attempts, [f"{where}, and only there:", *searched])) from (
+        causes[-1] if causes else None
+    )
+
+
+def _installed_spec(top: str, exclude: Path) -> importlib.machinery.ModuleSpec | None:
+    entries = [e for e in sys.path if Path(e or ".").resolve() != exclude.resolve()]
+    try:
+        return importlib.machinery.PathFinder.find_spec(top, entries)
+    except (ImportError, ValueError):
+        return None
+
+
+def _path_entries() -> list[str]:
+    return [entry or os.getcwd() for entry in sys.path]
+
+
+def _import(name: str, top: str) -> ModuleType:
+    module = _from_roypypack() if top == "roypypack" else _plain()
+    log.info("using %s (Royale %s) from %s", name, _version(module), getattr(module, "__file__", "?"))
+    return module
 
 
 def _from_roypypack() -> ModuleType:

@@ -205,9 +205,12 @@ def open_session(
     exposure: Exposure,
     on_data: DataSink,
     on_event: EventSink,
+    manager: Any = None,
 ) -> Session:
-    """Manager -> camera -> initialize -> use case -> exposure -> listeners -> startCapture."""
-    manager = roypy.CameraManager()
+    """Manager -> camera -> initialize -> use case -> exposure -> listeners -> startCapture.
+
+    `manager`: a CameraManager that has just listed the camera (Royale wants one manager at a time)."""
+    manager = roypy.CameraManager() if manager is None else manager
     connected = [str(c) for c in manager.getConnectedCameraList()]
     if camera_id is None:
         if not connected:

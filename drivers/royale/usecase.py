@@ -9,6 +9,9 @@ from typing import Any, Literal
 from drivers.royale.errors import ExposureError, UseCaseError
 
 PREFERRED_FPS = 45  # the fastest single-stream pico flexx mode; the paper ran 25 indoor and 15 outdoor
+# Per-point copying runs Python for every pixel while holding the GIL, so it may take at most this share
+# of a frame period: the rest is left for the processing loop, which needs the GIL too.
+PER_POINT_SHARE = 0.5
 _FPS = re.compile(r"(\d+)\s*FPS", re.IGNORECASE)
 
 Exposure = Literal["auto", "manual"] | int
@@ -38,6 +41,21 @@ def choose_use_case(
         if parse_fps(name) == PREFERRED_FPS and streams_of(name) == 1:
             return name
     return current
+
+
+def fastest_keeping_up(
+    copy_s: float, offered: Sequence[str], streams_of: Callable[[str], int], share: float = PER_POINT_SHARE
+) -> str | None:
+    """The fastest single-stream use case whose frame period leaves `copy_s` at most `share` of it; None if
+    none does. Names that do not state a frame rate are skipped (their rate is unknown until selected)."""
+    best: tuple[int, str] | None = None
+    for name in offered:
+        fps = parse_fps(name)
+        if fps is None or copy_s > share / fps or streams_of(name) != 1:
+            continue
+        if best is None or fps > best[0]:
+            best = (fps, name)
+    return best[1] if best else None
 
 
 def validate_exposure(exposure: object) -> Exposure:

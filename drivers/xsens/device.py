@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -30,6 +31,10 @@ SELECTABLE_OUTPUTS = (
 )  # fmt: skip
 _INTEGER_OUTPUTS = ("utc_time", "status_byte", "status_word")
 TICKS_NS = 100_000  # SampleTimeFine counts at 10 kHz
+STALE_PERIODS = 3  # default stale_after_s, in sample periods
+# A vanished device node is checked for this often: a stat is cheap, and growing the retry delay while
+# the cable is out would only make the recovery after a replug later.
+PORT_PROBE_S = 0.05
 
 
 def output_entries(outputs: Sequence[str], rate_hz: int, precision: str, frame: str) -> list[tuple[int, int]]:
@@ -63,6 +68,9 @@ def orientation_enu(packet: MTData2Packet) -> tuple[float, float, float, float] 
     return None
 
 
+_SPLITTER_COUNTERS = ("checksum_errors", "garbage_bytes", "length_errors", "header_errors", "malformed", "superseded")
+
+
 class _TickUnwrapper:
     """SampleTimeFine is a 32-bit counter (wraps after ~5 days); keep it monotonic."""
 
@@ -94,11 +102,18 @@ class XsensImu:
         config_timeout_s: float = 3.0,
         stall_timeout_s: float = 1.0,
         reconnect_backoff_s: tuple[float, float] = (0.1, 2.0),
+        stale_after_s: float | None = None,
     ) -> None:
         if not 1 <= rate_hz <= 0xFFFE:
             raise ValueError(f"rate_hz {rate_hz} must be 1..65534")
         if not 0 < reconnect_backoff_s[0] <= reconnect_backoff_s[1]:
             raise ValueError(f"reconnect_backoff_s {reconnect_backoff_s} must be (first > 0, max >= first)")
+        stale_s = STALE_PERIODS / rate_hz if stale_after_s is None else stale_after_s
+        if not 0 < stale_s < stall_timeout_s:
+            raise ValueError(
+                f"stale_after_s {stale_s:g} s (default: {STALE_PERIODS} sample periods) must be > 0 and shorter "
+                f"than stall_timeout_s {stall_timeout_s:g} s"
+            )
         self.port_url = port_url
         self.baudrate = baudrate
         self.rate_hz = rate_hz
@@ -106,6 +121,7 @@ class XsensImu:
         self._request_timeout_s = request_timeout_s
         self._config_timeout_s = config_timeout_s
         self._stall_ns = int(stall_timeout_s * 1e9)
+        self._stale_ns = int(stale_s * 1e9)
         self._backoff = reconnect_backoff_s
         self._cond = threading.Condition()
         self._latest: ImuSample | None = None
@@ -116,11 +132,10 @@ class XsensImu:
         self._session: XbusSession | None = None
         self._status = SensorStatus(source=f"xsens:{port_url}")
         self._counts = dict.fromkeys(
-            ("gaps", "lost_packets", "decode_errors", "incomplete_packets", "device_errors", "internal_errors"), 0
-        )
-        self._base_errors = dict.fromkeys(
-            ("checksum_errors", "garbage_bytes", "length_errors", "header_errors", "malformed"), 0
-        )
+            ("gaps", "lost_packets", "decode_errors", "incomplete_packets", "device_errors", "internal_errors",
+             "stale_events"), 0,
+        )  # fmt: skip
+        self._base_errors = dict.fromkeys(_SPLITTER_COUNTERS, 0)
         self._device: DeviceInfo | None = None
         self._reset_stream_state()
 
@@ -216,13 +231,7 @@ class XsensImu:
             extra: dict[str, object] = dict(self._counts)
             if self._session is not None:
                 c = self._session.splitter.counters
-                extra.update(
-                    checksum_errors=self._base_errors["checksum_errors"] + c.checksum_errors,
-                    garbage_bytes=self._base_errors["garbage_bytes"] + c.garbage_bytes,
-                    length_errors=self._base_errors["length_errors"] + c.length_errors,
-                    header_errors=self._base_errors["header_errors"] + c.header_errors,
-                    malformed=self._base_errors["malformed"] + c.malformed,
-                )
+                extra.update({k: self._base_errors[k] + getattr(c, k) for k in _SPLITTER_COUNTERS})
             else:
                 extra.update(self._base_errors)
             if self._device is not None:
@@ -249,31 +258,44 @@ class XsensImu:
         self._unwrap = _TickUnwrapper()
         self._last_counter: int | None = None
         self._last_rx_ns = time.monotonic_ns()
+        self._last_sample_ns = self._last_rx_ns
 
     def _retire_session(self, reason: str, state: SensorState) -> None:
         session, self._session = self._session, None
         if session is not None:
             c = session.splitter.counters
             with self._cond:
-                self._base_errors["checksum_errors"] += c.checksum_errors
-                self._base_errors["garbage_bytes"] += c.garbage_bytes
-                self._base_errors["length_errors"] += c.length_errors
-                self._base_errors["header_errors"] += c.header_errors
-                self._base_errors["malformed"] += c.malformed
+                for k in _SPLITTER_COUNTERS:
+                    self._base_errors[k] += getattr(c, k)
             session.close()
         self._set_state(state, reason)
+
+    def _port_missing(self) -> bool:
+        """True if the port is a device path that does not exist; a URL (socket://...) never is."""
+        return os.path.isabs(self.port_url) and not os.path.exists(self.port_url)
 
     def _run(self) -> None:
         try:
             delay = self._backoff[0]
             while not self._stop.is_set():
                 if self._session is None:
+                    if self._port_missing():
+                        self._set_state(
+                            SensorState.RECONNECTING,
+                            f"cannot open IMU port {self.port_url!r}: it does not exist (unplugged?); "
+                            f"checking for it every {PORT_PROBE_S:g} s",
+                        )
+                        delay = self._backoff[0]
+                        if self._stop.wait(PORT_PROBE_S):
+                            break
+                        continue
                     if self._stop.wait(delay):
                         break
                     try:
                         session = self._start_session()
                     except XsensError as exc:
-                        delay = min(delay * 2, self._backoff[1])
+                        if not self._port_missing():  # it vanished again meanwhile: that is no reason to wait longer
+                            delay = min(delay * 2, self._backoff[1])
                         self._set_state(SensorState.RECONNECTING, str(exc))
                         log.debug("%s: reconnect failed: %s", self.port_url, exc)
                         continue
@@ -300,22 +322,34 @@ class XsensImu:
             return
         now = time.monotonic_ns()
         frames = session.splitter.feed(chunk) if chunk else []
-        if not frames:
-            # Noise alone (wrong baud rate, a hung device echoing junk) counts as silence.
-            if now - self._last_rx_ns > self._stall_ns:
-                msg = f"no frame from the IMU for {(now - self._last_rx_ns) / 1e9:.2f} s; restarting it"
-                log.warning("%s: %s", self.port_url, msg)
-                self._set_state(SensorState.STALE, msg)
-                self._retire_session(msg, SensorState.RECONNECTING)
+        if frames:
+            self._last_rx_ns = now
+            try:
+                for frame in frames:
+                    self._handle(frame, now)
+            except Exception as exc:  # a bug here must not kill acquisition; count it and keep reading
+                with self._cond:
+                    self._counts["internal_errors"] += 1
+                log.exception("%s: unexpected error handling IMU data: %s", self.port_url, exc)
+        # Noise alone (wrong baud rate, a hung device echoing junk) counts as silence.
+        if now - self._last_rx_ns > self._stall_ns:
+            msg = f"no frame from the IMU for {(now - self._last_rx_ns) / 1e9:.2f} s; restarting it"
+            log.warning("%s: %s", self.port_url, msg)
+            self._retire_session(msg, SensorState.RECONNECTING)
             return
-        self._last_rx_ns = now
-        try:
-            for frame in frames:
-                self._handle(frame, now)
-        except Exception as exc:  # a bug here must not kill acquisition; count it and keep reading
-            with self._cond:
-                self._counts["internal_errors"] += 1
-            log.exception("%s: unexpected error handling IMU data: %s", self.port_url, exc)
+        # Consumers are told within a few sample periods; restarting the device waits for the stall timeout.
+        if now - self._last_sample_ns > self._stale_ns:
+            self._mark_stale(now)
+
+    def _mark_stale(self, now: int) -> None:
+        with self._cond:
+            if self._status.state is not SensorState.STREAMING:
+                return
+            age = (now - self._last_sample_ns) / 1e9
+            self._status.state = SensorState.STALE
+            self._status.last_error = f"no IMU sample for {age:.3f} s (stale after {self._stale_ns / 1e9:g} s)"
+            self._counts["stale_events"] += 1
+        log.debug("%s: IMU stale: no sample for %.3f s", self.port_url, age)
 
     def _handle(self, frame: XbusFrame, host_ns: int) -> None:
         if frame.mid == m.MTDATA2:
@@ -370,6 +404,7 @@ class XsensImu:
         )
 
     def _publish(self, sample: ImuSample) -> None:
+        self._last_sample_ns = sample.host_time_ns
         with self._cond:
             self._latest = sample
             self._history.append(sample)

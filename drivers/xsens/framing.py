@@ -83,6 +83,10 @@ class SplitterCounters:
     length_errors: int = 0  # extended length outside 255..2048
     checksum_errors: int = 0
     malformed: int = 0  # checksum fine but an MTData2 payload that does not tile into packets
+    superseded: int = 0  # given up because a complete frame that starts inside it ended first
+
+
+_VALID, _INCOMPLETE, _BAD_HEADER, _BAD_LENGTH, _BAD_CHECKSUM, _MALFORMED = range(6)
 
 
 class FrameSplitter:
@@ -90,6 +94,9 @@ class FrameSplitter:
 
     Any rejected candidate (bad bus id, impossible length, bad checksum, MTData2 that does not
     tile) costs only its preamble byte, so a real frame that starts inside it is still found.
+    Of overlapping candidates the one that completes first wins: a stray header claiming a long
+    length is given up as soon as a valid frame inside its claimed span is complete, so it delays
+    nothing. That rule depends only on the bytes, never on how they were chunked.
     The buffer never holds more than one incomplete candidate frame plus the newest chunk.
     """
 
@@ -111,9 +118,9 @@ class FrameSplitter:
         buf += chunk
         out: list[XbusFrame] = []
         c = self.counters
-        bids = self._bids
         n = len(buf)
         pos = 0
+        skip_until = -1  # candidates before this lost to a frame that completes earlier
         while True:
             start = buf.find(PREAMBLE, pos)
             if start < 0:
@@ -122,38 +129,65 @@ class FrameSplitter:
                 break
             c.garbage_bytes += start - pos
             pos = start
-            if n - pos < 4:
-                break
-            if buf[pos + 1] not in bids:
+            verdict, header, end = self._judge(buf, pos, n)
+            if verdict == _BAD_HEADER:
                 c.header_errors += 1
-                pos += 1
-                continue
-            length = buf[pos + 3]
-            header = 4
-            if length == EXTENDED_LENGTH_MARK:
-                if n - pos < 6:
-                    break
-                length = buf[pos + 4] << 8 | buf[pos + 5]
-                header = 6
-                if not MIN_EXTENDED_LENGTH <= length <= MAX_EXTENDED_LENGTH:
-                    c.length_errors += 1
-                    pos += 1
-                    continue
-            end = pos + header + length + 1
-            if end > n:
-                break
-            if sum(buf[pos + 1 : end]) & 0xFF:
+            elif verdict == _BAD_LENGTH:
+                c.length_errors += 1
+            elif verdict == _BAD_CHECKSUM:
                 c.checksum_errors += 1
-                pos += 1
-                continue
-            mid = buf[pos + 2]
-            data = bytes(buf[pos + header : end - 1])
-            if mid == MID_MTDATA2 and not mtdata2_tiles(data):
+            elif verdict == _MALFORMED:
                 c.malformed += 1
-                pos += 1
-                continue
-            out.append(XbusFrame(mid, data, buf[pos + 1]))
-            c.frames += 1
-            pos = end
+            elif pos < skip_until:
+                c.superseded += 1
+            else:
+                earlier = self._earliest_inside(buf, pos + 1, end if verdict == _VALID else n + 1, n)
+                if earlier >= 0:
+                    skip_until = earlier
+                    c.superseded += 1
+                elif verdict == _INCOMPLETE:
+                    break
+                else:
+                    out.append(XbusFrame(buf[pos + 2], bytes(buf[pos + header : end - 1]), buf[pos + 1]))
+                    c.frames += 1
+                    pos = end
+                    continue
+            pos += 1
         del buf[:pos]
         return out
+
+    def _judge(self, buf: bytearray, pos: int, n: int) -> tuple[int, int, int]:
+        """(verdict, header size, end) of the candidate whose preamble is at `pos`."""
+        if n - pos < 4:
+            return _INCOMPLETE, 0, 0
+        if buf[pos + 1] not in self._bids:
+            return _BAD_HEADER, 0, 0
+        length = buf[pos + 3]
+        header = 4
+        if length == EXTENDED_LENGTH_MARK:
+            if n - pos < 6:
+                return _INCOMPLETE, 0, 0
+            length = buf[pos + 4] << 8 | buf[pos + 5]
+            header = 6
+            if not MIN_EXTENDED_LENGTH <= length <= MAX_EXTENDED_LENGTH:
+                return _BAD_LENGTH, 0, 0
+        end = pos + header + length + 1
+        if end > n:
+            return _INCOMPLETE, header, end
+        if sum(buf[pos + 1 : end]) & 0xFF:
+            return _BAD_CHECKSUM, header, end
+        if buf[pos + 2] == MID_MTDATA2 and not mtdata2_tiles(buf[pos + header : end - 1]):
+            return _MALFORMED, header, end
+        return _VALID, header, end
+
+    def _earliest_inside(self, buf: bytearray, lo: int, bound: int, n: int) -> int:
+        """Start of the valid frame at or after `lo` that ends first, if it ends before `bound`; else -1.
+        Ties go to the earlier start, as they do for the candidate that asked."""
+        best, best_end = -1, bound
+        q = buf.find(PREAMBLE, lo)
+        while q >= 0 and q + 5 < best_end:  # the shortest frame is 5 bytes
+            verdict, _, end = self._judge(buf, q, n)
+            if verdict == _VALID and end < best_end:
+                best, best_end = q, end
+            q = buf.find(PREAMBLE, q + 1)
+        return best

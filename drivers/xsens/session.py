@@ -34,6 +34,7 @@ class DeviceInfo:
     configuration: m.DeviceConfiguration | None = None
     output_configuration: tuple[tuple[int, int], ...] = ()
     was_measuring: bool = False  # MTData2 seen before GoToConfig took effect
+    output_configuration_written: bool = False  # False: the device already had it stored
 
     def describe(self) -> str:
         return f"{self.product_code} id {self.device_id:08X} firmware {self.firmware}"
@@ -171,31 +172,57 @@ class XbusSession:
         timeout_s: float = 0.5,
         config_timeout_s: float = 3.0,
     ) -> DeviceInfo:
-        """GoToConfig, identify, read Configuration, SetOutputConfiguration (checked), GoToMeasurement."""
+        """GoToConfig, identify, read Configuration and the output configuration, SetOutputConfiguration
+        (checked) only if the stored one differs, GoToMeasurement."""
         was_measuring = self.goto_config(timeout_s=config_timeout_s)
         did, code, fw = self.identify(timeout_s=timeout_s)
         conf = m.DeviceConfiguration.decode(
             self.transact("ReqConfiguration", m.REQ_CONFIGURATION, timeout_s=timeout_s).data
         )
-        ack = self.transact(
-            "SetOutputConfiguration",
-            m.OUTPUT_CONFIGURATION,
-            m.encode_output_configuration(outputs),
-            timeout_s=timeout_s,
+        # Every Set is a write to the MT's non-volatile memory, and reconnects would repeat it for life.
+        stored = m.decode_output_configuration(
+            self.transact("ReqOutputConfiguration", m.OUTPUT_CONFIGURATION, timeout_s=timeout_s).data
         )
-        effective = m.decode_output_configuration(ack.data)
-        check_output_configuration(outputs, effective, self.url)
+        written = not output_configuration_matches(outputs, stored)
+        effective = stored
+        if written:
+            ack = self.transact(
+                "SetOutputConfiguration",
+                m.OUTPUT_CONFIGURATION,
+                m.encode_output_configuration(outputs),
+                timeout_s=timeout_s,
+            )
+            effective = m.decode_output_configuration(ack.data)
+            check_output_configuration(outputs, effective, self.url)
         self.transact("GoToMeasurement", m.GOTO_MEASUREMENT, timeout_s=timeout_s)
-        info = DeviceInfo(did, code, fw, conf, tuple(effective), was_measuring)
-        log.info("%s: %s measuring with %d outputs", self.url, info.describe(), len(effective))
+        info = DeviceInfo(did, code, fw, conf, tuple(effective), was_measuring, written)
+        log.info(
+            "%s: %s measuring with %d outputs (%s)", self.url, info.describe(), len(effective),
+            "output configuration written" if written else "output configuration already stored",
+        )  # fmt: skip
         return info
+
+
+def output_configuration_matches(asked: Sequence[tuple[int, int]], stored: Sequence[tuple[int, int]]) -> bool:
+    """True if the device's configuration delivers exactly the asked items at the asked rates."""
+    return (
+        len(stored) == len(asked)
+        and {x for x, _ in stored} == {x for x, _ in asked}
+        and not _output_problems(asked, stored)
+    )
 
 
 def check_output_configuration(
     asked: Sequence[tuple[int, int]], acked: Sequence[tuple[int, int]], url: str
 ) -> None:
     """The ack carries the rates the device will actually use; any difference is an error."""
-    got = dict(acked)
+    problems = _output_problems(asked, acked)
+    if problems:
+        raise XsensConfigurationError(f"{url}: SetOutputConfiguration acknowledged with " + "; ".join(problems))
+
+
+def _output_problems(asked: Sequence[tuple[int, int]], got_list: Sequence[tuple[int, int]]) -> list[str]:
+    got = dict(got_list)
     problems = []
     for xdi, hz in asked:
         if xdi not in got:
@@ -204,5 +231,4 @@ def check_output_configuration(
         want = EVERY_PACKET_HZ if is_every_packet_item(xdi) else hz
         if got[xdi] != want and not (is_every_packet_item(xdi) and got[xdi] == 0):
             problems.append(f"{item_name(xdi)} at {got[xdi]} Hz (asked {hz} Hz)")
-    if problems:
-        raise XsensConfigurationError(f"{url}: SetOutputConfiguration acknowledged with " + "; ".join(problems))
+    return problems

@@ -45,6 +45,8 @@ def open_live(source: LiveSource) -> SensorPair:
             use_case=source.camera_use_case,
             exposure=source.camera_exposure,
             watchdog_s=source.camera_watchdog_s,
+            reconnect_backoff_s=source.camera_reconnect_backoff_s[0],
+            max_reconnect_backoff_s=source.camera_reconnect_backoff_s[1],
         )
         imu = XsensImu(
             source.imu_port,
@@ -57,6 +59,7 @@ def open_live(source: LiveSource) -> SensorPair:
             request_timeout_s=source.imu_request_timeout_s,
             config_timeout_s=source.imu_config_timeout_s,
             stall_timeout_s=source.imu_stall_timeout_s,
+            stale_after_s=source.imu_stale_after_s,
             reconnect_backoff_s=source.imu_reconnect_backoff_s,
         )
     except ValueError as exc:

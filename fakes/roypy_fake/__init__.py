@@ -4,9 +4,9 @@
 IDepthDataListener, DepthData, RuntimeError texts, SWIG constants) for one of the wrapper builds the
 reference describes. Frames come from a supplied source or a synthetic tilted ground plane, on the
 fake's own capture thread at the use case's frame rate. The module's `fake_bus` (not part of the
-real API) holds the cameras and their test hooks: `unplug()`, `replug()`, `stall()`, `resume()`, `raise_event()`, and
-`violations`, the API misuse the fake saw (calls from inside callbacks, a listener that was
-garbage-collected while registered, a DepthData kept past its callback, exceptions out of onNewData).
+real API) holds the cameras and their test hooks: `unplug()`, `replug()`, `stall()`, `resume()`, `raise_event()`,
+`fail_next_starts()`, and `violations`, the API misuse the fake saw (calls from inside callbacks, a listener that
+was garbage-collected while registered, a DepthData kept past its callback, exceptions out of onNewData).
 """
 
 from __future__ import annotations

@@ -243,6 +243,8 @@ class FakeCameraDevice:
 
     def startCapture(self) -> int:
         self._enter("startCapture")
+        if self._hw._take_start_failure():
+            raise st.error(st.DISCONNECTED)
         with self._lock:
             if self._listener is None:
                 raise st.error(st.LOGIC_ERROR)
@@ -374,6 +376,7 @@ class CameraManagerBase:
         self._activation = activationCode
 
     def getConnectedCameraList(self) -> list[str]:
+        self._bus.camera_list_calls += 1
         return self._bus.plugged_ids()
 
     def createCamera(self, camera_id: str) -> FakeCameraDevice | None:

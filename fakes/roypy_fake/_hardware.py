@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -71,6 +72,8 @@ class FakeCameraHardware:
         self._devices: weakref.WeakSet[FakeCameraDevice] = weakref.WeakSet()
         self.frames_delivered = 0
         self.devices_created = 0
+        self.device_created_at: list[float] = []  # time.monotonic() of each createCamera
+        self.start_failures = 0  # the next this many startCapture calls fail
 
     @property
     def plugged(self) -> bool:
@@ -99,6 +102,19 @@ class FakeCameraHardware:
         for device in self.live_devices():
             device._stalled = False
 
+    def fail_next_starts(self, count: int) -> None:
+        """The next `count` startCapture calls raise 'Camera device is disconnected' although the camera is
+        plugged in, as Royale sporadically does right after a (re)connect (reference 2.6)."""
+        with self._lock:
+            self.start_failures = count
+
+    def _take_start_failure(self) -> bool:
+        with self._lock:
+            if self.start_failures <= 0:
+                return False
+            self.start_failures -= 1
+            return True
+
     def raise_event(self, severity: int, description: str, event_type: int) -> None:
         """Have Royale's thread report an event to the open devices' event listeners."""
         for device in self.live_devices():
@@ -121,6 +137,7 @@ class FakeCameraHardware:
         with self._lock:
             self._devices.add(device)
             self.devices_created += 1
+            self.device_created_at.append(time.monotonic())
 
     def live_devices(self) -> list[FakeCameraDevice]:
         with self._lock:
@@ -135,6 +152,7 @@ class FakeBus:
         self.cameras: dict[str, FakeCameraHardware] = {}
         self._violations: list[str] = []
         self.managers_created = 0
+        self.camera_list_calls = 0
 
     def add_camera(
         self,

@@ -117,6 +117,8 @@ class MtiEmulator:
         self.sent: deque[SentPacket] = deque(maxlen=200_000)
         self.received: deque[XbusFrame] = deque(maxlen=10_000)
         self.dropped_bytes = 0
+        # Accepted SetOutputConfiguration requests: each one is a write to the MT's non-volatile memory.
+        self.output_configuration_writes = 0
         self._garbage: list[bytes] = []
         self._corrupt = 0
         self._truncate = 0
@@ -184,9 +186,19 @@ class MtiEmulator:
         """USB cable out: the pty and the port path disappear; the host's reads fail."""
         self._call(self._power_off)
 
-    def replug(self) -> None:
-        """Cable back in: a new pty behind the same port path, and a fresh power-up (WakeUp)."""
-        self._call(self._power_on)
+    def replug(self, *, factory_settings: bool = False) -> None:
+        """Cable back in: a new pty behind the same port path, and a fresh power-up (WakeUp).
+
+        `factory_settings`: what comes back is another unit (or one reset meanwhile), holding the
+        factory defaults rather than the settings stored before the unplug.
+        """
+
+        def plug_in() -> None:
+            if factory_settings:
+                self._restore_factory_settings()
+            self._power_on()
+
+        self._call(plug_in)
 
     def intact_counters(self, since_ns: int = 0, until_ns: int | None = None) -> list[int]:
         """Packet counters of the MTData2 messages that went out intact in [since_ns, until_ns]."""
@@ -408,6 +420,7 @@ class MtiEmulator:
                 return
             effective.append((xdi, self._effective_rate(xdi, hz)))
         self._outputs = effective
+        self.output_configuration_writes += 1
         self._reply(frame, m.OUTPUT_CONFIGURATION_ACK, m.encode_output_configuration(effective))
 
     def _on_baudrate(self, frame: XbusFrame) -> None:
@@ -432,10 +445,13 @@ class MtiEmulator:
             self._reply(frame, m.OPTION_FLAGS_ACK)
 
     def _on_restore_factory(self, frame: XbusFrame) -> None:
+        self._restore_factory_settings()
+        self._reply(frame, m.RESTORE_FACTORY_DEF_ACK)
+
+    def _restore_factory_settings(self) -> None:
         self._outputs = list(self._factory_outputs)
         self._pending_baud = 115200
         self._option_flags = 0
-        self._reply(frame, m.RESTORE_FACTORY_DEF_ACK)
 
     _HANDLERS: ClassVar[dict[int, Callable[[MtiEmulator, XbusFrame], None]]] = {
         m.REQ_DID: _on_did,
