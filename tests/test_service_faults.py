@@ -158,7 +158,8 @@ def test_both_sensors_down_at_once_then_back(rig: Rig) -> None:
     expect_recovery(rig, t1)
 
 
-def test_a_start_with_both_sensors_absent_serves_and_picks_them_up_later() -> None:
+@pytest.mark.parametrize("absent_s", [1.0, pytest.param(12.0, marks=pytest.mark.skipif(not LONG, reason="EFRS_LONG_TESTS"))])
+def test_a_start_with_both_sensors_absent_serves_and_picks_them_up_later(absent_s: float) -> None:
     with live_service(camera_present=False, imu_present=False) as rig:
         assert "EFRS" in rig.get("/").text
         body = rig.watcher.first_after(0, lambda m: m.get("reason") == "camera_disconnected", 5)[1]
@@ -166,7 +167,7 @@ def test_a_start_with_both_sensors_absent_serves_and_picks_them_up_later() -> No
         both_named(rig)
         status = rig.status()["sensors"]
         assert status["camera"]["last_error"] and status["imu"]["last_error"]
-        time.sleep(1.0)
+        time.sleep(absent_s)
         t1 = time.monotonic_ns()
         rig.camera_hw.replug()
         rig.emulator.replug()

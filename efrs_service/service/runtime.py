@@ -27,7 +27,9 @@ from efrs_service.service.recorder import Recorder
 log = logging.getLogger(__name__)
 
 TOKEN_ENV = "EFRS_API_TOKEN"
-_BACKOFF_S = (0.5, 5.0)
+# A sensor absent at start-up fails to connect cheaply (no port, no camera listed): keep trying
+# often enough that one plugged in later streams within 2 s, as after any replug.
+_BACKOFF_S = (0.1, 0.5)
 
 
 class SensorConnector:
