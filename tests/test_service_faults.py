@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from tests.service_rig import INVALID, LEVEL, Rig, live_service
+from fakes.service_rig import INVALID, LEVEL, Rig, live_service
 
 pytestmark = pytest.mark.timeout(120)
 LONG = bool(os.environ.get("EFRS_LONG_TESTS"))
@@ -140,6 +140,8 @@ def test_camera_frames_with_every_pixel_invalid(rig: Rig) -> None:
     rig.camera_hw.frames["source"] = INVALID
     latency_ms, message = rig.watcher.first_after(t0, lambda m: not m.get("valid"), 3)
     assert message["reason"] == "no_points" and latency_ms <= FAULT_MS
+    reasons = rig.wait_not_ready(2.0)  # after half a second of frames without an estimate
+    assert any("no valid estimate" in r and "no_points" in r for r in reasons), reasons
     rig.camera_hw.frames["source"] = LEVEL
     expect_recovery(rig, time.monotonic_ns())
     assert rig.status()["loop"]["invalid"].get("no_points", 0) >= 1

@@ -112,6 +112,6 @@ def open_sensors(source: LiveSource | ReplaySource | SimulatedSource, timing: st
 
 def driver_benchmarks() -> dict[str, ModuleType]:
     """The driver benchmarks that run against the hardware stand-ins, by name (for `efrs bench`)."""
-    from fakes.benchmarks import royale, xsens
+    from fakes.benchmarks import faults, royale, xsens
 
-    return {"royale": royale, "xsens": xsens}
+    return {"faults": faults, "royale": royale, "xsens": xsens}

@@ -133,6 +133,7 @@ class ProcessingLoop:
         self.observe_duration: Callable[[float], None] | None = None  # a metrics histogram, in seconds
         self.view: LiveView | None = None
         self.last_message: EstimateMessage | None = None
+        self.last_valid_ns: int | None = None  # when the last valid message went out (loop clock)
         self._bucket = TokenBucket(config.max_rate_hz)
         self._max_age_ns = int(config.max_age_ms * 1e6)
         # Say why before the REST side's own max_age check would have to: one wait early, so the
@@ -320,6 +321,8 @@ class ProcessingLoop:
 
     def _emit(self, message: EstimateMessage) -> None:
         self.last_message = message
+        if message.valid:
+            self.last_valid_ns = message.publish_host_ns
         self.stats.published += 1
         if not message.valid and message.reason is not None:
             self.stats.invalid[message.reason.value] += 1

@@ -77,6 +77,9 @@ def status_report(rt: ServiceRuntime) -> dict[str, Any]:
     }  # fmt: skip
 
 
+NO_ESTIMATE_NS = 500_000_000
+
+
 def readiness(rt: ServiceRuntime, message: EstimateMessage) -> list[str]:
     """Why the service is not ready, or [] when it is: both sensors stream, data is fresh, the model loaded."""
     problems = []
@@ -90,4 +93,10 @@ def readiness(rt: ServiceRuntime, message: EstimateMessage) -> list[str]:
         problems.append(f"data: no frame ({message.reason.value if message.reason else 'none yet'})")
     elif message.age_ms > rt.config.service.max_age_ms:
         problems.append(f"data: stale ({message.age_ms:.0f} ms old)")
+    # Fresh frames that give no estimate (every pixel invalid, a bad orientation) are not service
+    # either; a moment of them (a glance at the sky) is normal, so only a stretch counts.
+    last_valid = rt.loop.last_valid_ns
+    if last_valid is None or rt.clock() - last_valid > NO_ESTIMATE_NS:
+        why = f", now {message.reason.value}" if message.reason is not None else ""
+        problems.append(f"data: no valid estimate for over {NO_ESTIMATE_NS // 1_000_000} ms{why}")
     return problems
