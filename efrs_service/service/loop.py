@@ -188,6 +188,8 @@ class ProcessingLoop:
         """Process the newest new frame (waiting up to `wait_s` for one), or publish why there is
         none once that is due. Returns what was published, if anything."""
         self._drain_imu()
+        # Wake for the invalid notice when it is due, not a wait later.
+        wait_s = min(wait_s, max(0.0, (self._notice_due_ns() - self._clock()) / 1e9))
         frame = self._newest_new_frame(wait_s)
         if frame is not None:
             self._drain_imu()  # samples that came while waiting
@@ -305,15 +307,20 @@ class ProcessingLoop:
 
     def _maybe_publish_invalid(self) -> EstimateMessage | None:
         now = self._clock()
-        since = self._last_frame.host_time_ns if self._last_frame is not None else self._started_ns
-        # The first notice just before max_age, then a heartbeat every half of it.
-        due = since + self._stale_ns if self._last_invalid_ns is None else self._last_invalid_ns + self._max_age_ns // 2
-        if now < due and not (self._finished and self._last_invalid_ns is None):
+        if now < self._notice_due_ns() and not (self._finished and self._last_invalid_ns is None):
             return None
         message = without_frame(self._next_seq(), now, self.health(now), self._camera_reason())
         self._last_invalid_ns = now
         self._emit(message)
         return message
+
+    def _notice_due_ns(self) -> int:
+        """When an invalid notice is due if no frame comes: just before the last frame is max_age old,
+        then a heartbeat every half of max_age."""
+        if self._last_invalid_ns is not None:
+            return self._last_invalid_ns + self._max_age_ns // 2
+        since = self._last_frame.host_time_ns if self._last_frame is not None else self._started_ns
+        return since + self._stale_ns
 
     def _next_seq(self) -> int:
         self._seq += 1
