@@ -33,7 +33,7 @@ def _readyz(rig: Any, status: int, t0: int, timeout_s: float) -> float:
 
 
 def _measure(rig: Any, fault: Callable[[], None], repair: Callable[[], None], outage_s: float,
-             invalid: Callable[[dict], bool]) -> dict[str, float]:  # fmt: skip
+             invalid: Callable[[dict], bool]) -> dict[str, Any]:  # fmt: skip
     rig.wait_ready(15)
     rig.watcher.first_after(time.monotonic_ns(), lambda m: m.get("valid") is True, 5)
     t0 = time.monotonic_ns()
@@ -45,8 +45,8 @@ def _measure(rig: Any, fault: Callable[[], None], repair: Callable[[], None], ou
     repair()
     valid_ms, _ = rig.watcher.first_after(t1, lambda m: m.get("valid") is True, 10)
     ready_ms = _readyz(rig, 200, t1, 10)
-    return {"detect_ms": seen_ms, "reason_ok": float(invalid(message)), "not_ready_ms": not_ready_ms,
-            "recover_ms": valid_ms, "ready_ms": ready_ms}  # fmt: skip
+    return {"detect_ms": seen_ms, "reason_ok": float(invalid(message)), "reason": message.get("reason"),
+            "not_ready_ms": not_ready_ms, "recover_ms": valid_ms, "ready_ms": ready_ms}  # fmt: skip
 
 
 def _faults(rig: Any) -> dict[str, tuple[Callable[[], None], Callable[[], None], float, set[str]]]:
@@ -71,7 +71,7 @@ def run(quick: bool) -> list[BenchResult]:
     from fakes.service_rig import live_service
 
     repeats = 1 if quick else 5
-    rows: dict[str, list[dict[str, float]]] = {}
+    rows: dict[str, list[dict[str, Any]]] = {}
     with live_service() as rig:
         for _ in range(repeats):
             for name, (fault, repair, outage_s, reasons) in _faults(rig).items():
@@ -84,6 +84,7 @@ def run(quick: bool) -> list[BenchResult]:
         ok = all(r["reason_ok"] for r in runs)
         extra: dict[str, float | str] = {
             "runs": len(runs), "reason_right": "yes" if ok else "NO",
+            "first_reasons": "/".join(sorted({str(r["reason"]) for r in runs})),
             "not_ready_ms_max": round(float(np.nanmax([r["not_ready_ms"] for r in runs])), 1),
             "recover_ms_median": round(float(np.median(recover)), 1), "recover_ms_max": round(float(recover.max()), 1),
             "ready_again_ms_max": round(float(np.nanmax([r["ready_ms"] for r in runs])), 1),
