@@ -79,7 +79,12 @@ pipeline:
     camera_latency_ms: 5.0
     imu_latency_ms: 1.0
   classifier:
-    model: models/efrs_cnn.onnx    # relative to the project root; metadata beside it (.json)
+    # fp32: the network as trained (models/efrs_cnn.onnx); int8: its static int8 quantization
+    # (models/efrs_cnn_int8.onnx, made by `efrs quantize`); figures for both in models/README.md.
+    # int8: 1.7x faster (0.31 vs 0.53 ms), the same accuracy on the evaluation walks and 100 % on the
+    # paper database.
+    precision: int8
+    # model: models/my_cnn.onnx    # instead of the shipped model of `precision`; metadata beside it (.json)
     intra_op_threads: 1
 
 service:

@@ -15,7 +15,8 @@ from setuptools.command.build_py import build_py
 
 ROOT = Path(__file__).resolve().parent
 BUNDLE = Path("efrs_service", "_bundled")
-FILES = ("config.yaml", "models/efrs_cnn.onnx", "models/efrs_cnn.json", "models/README.md")
+FILES = ("config.yaml", "models/efrs_cnn.onnx", "models/efrs_cnn.json", "models/efrs_cnn_int8.onnx",
+         "models/efrs_cnn_int8.json", "models/README.md")
 
 
 def bundled_files() -> list[str]:

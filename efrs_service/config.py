@@ -5,8 +5,11 @@ An unknown key or an out-of-range value is a `ConfigError` naming the key and wh
 
 from __future__ import annotations
 
+import os
+import reprlib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from types import UnionType
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 import numpy as np
 import yaml
@@ -122,10 +125,30 @@ class SyncConfig(_Strict):
     )
 
 
+SHIPPED_MODELS = {"fp32": Path("models/efrs_cnn.onnx"), "int8": Path("models/efrs_cnn_int8.onnx")}
+
+
 class ClassifierConfig(_Strict):
-    model: Path = Field(Path("models/efrs_cnn.onnx"), description="ONNX model; relative paths from the project root")
+    precision: Literal["fp32", "int8"] = Field(
+        "fp32", description="fp32: the network as trained; int8: its static int8 quantization (models/README.md)"
+    )
+    model: Path = Field(
+        SHIPPED_MODELS["fp32"], description="ONNX model, relative paths from the project root (default: the shipped "
+        "model of `precision`); its metadata must state the same precision"
+    )
     metadata: Path | None = Field(None, description="the model's JSON metadata (default: the model path with .json)")
     intra_op_threads: int = Field(1, ge=1, le=64, description="onnxruntime threads for one inference")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _shipped_model_of_precision(cls, data: Any) -> Any:
+        # One key switches precision; an explicit model is another file (a retrained one, say) instead.
+        # A string, as a file would give it: parse_config's strict JSON validation takes no Path.
+        if isinstance(data, dict) and data.get("model") is None:
+            precision = data.get("precision", "fp32")
+            if precision in SHIPPED_MODELS:
+                return {**data, "model": str(SHIPPED_MODELS[precision])}
+        return data
 
     @property
     def model_path(self) -> Path:
@@ -260,22 +283,81 @@ class Config(_Strict):
     service: ServiceConfig = ServiceConfig()
 
 
+_UNION = object()  # a plain union: pydantic names the member tried next in the location, not a key
+_MAX_VALUES = 100_000  # a YAML alias bomb expands to billions of values on the way to the models
+_MAX_DEPTH = 32
+
+
+def _node(field: Any) -> Any:
+    """What a field's value is, for walking an error location: a model, {tag: model} for a
+    tagged union, _UNION, or None (a leaf)."""
+    annotation = field.annotation
+    members = [a for a in get_args(annotation) if a is not type(None)] if get_origin(annotation) in (
+        Union, UnionType) else [annotation]  # fmt: skip
+    if field.discriminator is not None:
+        return {m.model_fields[field.discriminator].default: m for m in members}
+    if len(members) > 1:
+        return _UNION
+    return members[0] if isinstance(members[0], type) and issubclass(members[0], BaseModel) else None
+
+
+def _key(loc: tuple[Any, ...], model: type[BaseModel]) -> tuple[str, Any]:
+    """The dotted key as the file spells it, and what sits there. A tagged union's tag
+    (`source.live.imu_port`) and a union member's label are pydantic's, never the file's."""
+    parts: list[str] = []
+    node: Any = model
+    for part in loc:
+        if isinstance(node, type) and issubclass(node, BaseModel) and part in node.model_fields:
+            parts.append(str(part))
+            node = _node(node.model_fields[part])
+        elif isinstance(node, dict):
+            node = node.get(part)
+        elif node is _UNION:
+            node = None
+        else:
+            parts.append(str(part))
+            node = None
+    return ".".join(parts) or "(top level)", node
+
+
 def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:
-    key = ".".join(str(part) for part in error["loc"])
+    key, _ = _key(tuple(error["loc"]), model)
+    if error["type"] in ("union_tag_invalid", "union_tag_not_found"):  # the tag's own key is at fault
+        tag = str(error["ctx"]["discriminator"]).strip("'")
+        key = f"{key}.{tag}"
     if error["type"] == "extra_forbidden":
-        parent: Any = model
-        for part in error["loc"][:-1]:
-            field = parent.model_fields.get(str(part)) if isinstance(parent, type) else None
-            annotation = field.annotation if field is not None else None
-            parent = annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
-        allowed = ", ".join(parent.model_fields) if parent is not None else "see config.yaml"
+        _, parent = _key(tuple(error["loc"][:-1]), model)
+        if isinstance(parent, dict):
+            parent = None
+        allowed = ", ".join(parent.model_fields) if isinstance(parent, type) else "see config.yaml"
         return f"unknown key '{key}' (allowed here: {allowed})"
-    return f"{key}: {error['msg']} (got {error.get('input')!r})"
+    # reprlib: the offending value is shown, never all of a huge one
+    return f"{key}: {error['msg']} (got {reprlib.repr(error.get('input'))})"
+
+
+def _plain(value: Any, key: str, origin: str, seen: list[int], depth: int = 0) -> Any:
+    """The YAML data as JSON values, or a ConfigError naming the first value no key can hold (a
+    YAML date would otherwise pass as a string), or one that is nested or aliased out of bounds."""
+    seen[0] += 1
+    if seen[0] > _MAX_VALUES or depth > _MAX_DEPTH:
+        raise ConfigError(f"{origin}: {key or '(top level)'}: more than {_MAX_VALUES} values or {_MAX_DEPTH} levels "
+                          "of nesting; a configuration is far smaller (a YAML alias loop or bomb?)")  # fmt: skip
+    if isinstance(value, dict):
+        return {str(k): _plain(v, f"{key}.{k}" if key else str(k), origin, seen, depth + 1) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v, f"{key}.{i}", origin, seen, depth + 1) for i, v in enumerate(value)]
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    raise ConfigError(f"{origin}: {key or '(top level)'}: a {type(value).__name__} is no configuration value "
+                      f"(got {reprlib.repr(value)}); quote it if a string is meant")  # fmt: skip
 
 
 def parse_config(data: dict[str, Any] | None, origin: str = "config") -> Config:
+    plain = _plain(data or {}, "", origin, [0])
     try:
-        return Config.model_validate(data or {})
+        return Config.model_validate(plain)
     except ValidationError as exc:
         problems = "; ".join(_describe(e, Config) for e in exc.errors())
         raise ConfigError(f"{origin}: {problems}") from None
@@ -285,14 +367,18 @@ def load_config(path: Path | str | None = None) -> Config:
     given = path is not None
     path = Path(path) if given else DEFAULT_CONFIG_PATH
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         hint = "" if given else " - no config was given and this is the default location; pass --config PATH"
         raise ConfigError(f"{path}: cannot read configuration ({exc.strerror}){hint}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file in UTF-8 ({exc.reason} at byte {exc.start})") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    except RecursionError:  # PyYAML composes nested collections recursively
+        raise ConfigError(f"{path}: nested too deeply to be a configuration") from None
     if data is not None and not isinstance(data, dict):
         raise ConfigError(f"{path}: top level must be a mapping of keys, got {type(data).__name__}")
     return parse_config(data, origin=str(path))

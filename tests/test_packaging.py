@@ -17,7 +17,8 @@ from efrs_service import config as config_module
 from efrs_service.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
-BUNDLED = ("config.yaml", "models/efrs_cnn.onnx", "models/efrs_cnn.json", "models/README.md")
+BUNDLED = ("config.yaml", "models/efrs_cnn.onnx", "models/efrs_cnn.json", "models/efrs_cnn_int8.onnx",
+         "models/efrs_cnn_int8.json", "models/README.md")
 
 
 def _env() -> dict[str, str]:

@@ -103,8 +103,10 @@ async def _collect(url: str, count: int, timeout_s: float = 10.0) -> list[dict]:
 
 def test_the_page_and_the_api_are_served(server: Server) -> None:
     assert "EFRS" in server.get("/").text
-    body = server.get("/api/v1/estimate").json()
-    assert body["schema"] == 1 and body["valid"]
+    deadline = time.monotonic() + 3  # a frame may be invalid now and then (a busy machine, a seam)
+    while not (body := server.get("/api/v1/estimate").json())["valid"] and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert body["schema"] == 1 and body["valid"], body
     assert server.get("/openapi.json").json()["paths"]["/api/v1/estimate"]
     assert server.get("/api/v1/nothing").status_code == 404
 

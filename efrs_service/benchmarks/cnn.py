@@ -1,40 +1,75 @@
-"""The CNN alone (onnxruntime, one intra-op thread) and the whole pipeline with it."""
+"""The CNN alone (onnxruntime, one intra-op thread), fp32 and int8 interleaved, and the whole pipeline with it."""
 
 from __future__ import annotations
+
+import logging
 
 import numpy as np
 
 from efrs_service.benchmarks.pipeline import simulated_frames
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms, time_calls
-from efrs_service.config import load_config
-from efrs_service.perception.classifier import load_classifier
+from efrs_service.config import PROJECT_ROOT, SHIPPED_MODELS, PipelineConfig, load_config
+from efrs_service.perception.classifier import OnnxClassifier, load_classifier
 from efrs_service.perception.pipeline import Pipeline, SideView, side_view
+
+log = logging.getLogger(__name__)
+
+# Per image, one intra-op thread: fp32 the first model card's target, int8 the quantization's.
+MEDIAN_MAX_MS = {"fp32": 0.5, "int8": 0.15}
+
+
+def _with_precision(config: PipelineConfig, precision: str) -> PipelineConfig:
+    classifier = config.classifier.model_copy(update={"precision": precision, "model": SHIPPED_MODELS[precision],
+                                                      "metadata": None})  # fmt: skip
+    return config.model_copy(update={"classifier": classifier})
+
+
+def _classifiers(config: PipelineConfig) -> dict[str, OnnxClassifier]:
+    """The configured model, and the shipped model of the other precision when it is there."""
+    configured = config.classifier.precision
+    out = {configured: load_classifier(config)}
+    for precision in SHIPPED_MODELS:
+        if precision != configured:
+            if (PROJECT_ROOT / SHIPPED_MODELS[precision]).is_file():
+                out[precision] = load_classifier(_with_precision(config, precision))
+            else:
+                log.warning("no %s model at %s: timing %s only", precision, SHIPPED_MODELS[precision], configured)
+    return dict(sorted(out.items()))
 
 
 def run(quick: bool) -> list[BenchResult]:
     config = load_config().pipeline  # the shipped model and filter, as the service runs them
     pairs = simulated_frames(quick)
-    classifier = load_classifier(config)
-    pipeline = Pipeline(config, classifier=classifier)
+    classifiers = _classifiers(config)
+    pipeline = Pipeline(config, classifier=classifiers[config.classifier.precision])
     views = (side_view(frame, imu, config) for frame, imu, _ in pairs)
     images = [view.image for view in views if isinstance(view, SideView)]
     repeat = 2 if quick else 10
 
-    cnn = []
+    # Interleaved image by image, so a busy spell on this shared machine hits both models alike.
+    samples: dict[str, list[float]] = {precision: [] for precision in classifiers}
+    order = list(classifiers.items())
     for _ in range(repeat):
         for image in images:
-            cnn.extend(time_calls(lambda image=image: classifier(image), 1, warmup=0))
+            for precision, classifier in order:
+                samples[precision].extend(time_calls(lambda c=classifier, im=image: c(im), 1, warmup=0))
+            order.reverse()  # neither model always runs just after the other's cache traffic
     pipeline.filter.reset()
     whole = []
     for _ in range(max(1, repeat // 3)):
         for frame, imu, _ in pairs:
             whole.extend(time_calls(lambda f=frame, i=imu: pipeline.process(f, i), 1, warmup=0))
     results = [
-        summarize_ms("cnn: onnxruntime inference, 1 image", np.asarray(cnn), median_max=0.5),
-        summarize_ms("pipeline: whole, with CNN", np.asarray(whole), median_max=1.5, p99_max=4.0),
-    ]
+        summarize_ms(f"cnn {precision}: onnxruntime inference, 1 image", np.asarray(values),
+                     median_max=MEDIAN_MAX_MS[precision])
+        for precision, values in samples.items()
+    ]  # fmt: skip
+    results.append(summarize_ms("pipeline: whole, with CNN", np.asarray(whole), median_max=1.5, p99_max=4.0))
     for r in results:
         r.extra["frames"] = len(pairs)
         r.extra["intra_op_threads"] = config.classifier.intra_op_threads
-    results[1].extra["filter"] = getattr(pipeline.filter, "name", config.filter.kind)
+    for r, precision in zip(results, samples, strict=False):
+        r.extra["model"] = classifiers[precision].model_path.name
+    results[-1].extra["precision"] = config.classifier.precision
+    results[-1].extra["filter"] = getattr(pipeline.filter, "name", config.filter.kind)
     return results

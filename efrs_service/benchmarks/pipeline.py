@@ -1,15 +1,24 @@
-"""Per-stage and whole-pipeline timings on simulated 224 x 171 frames, single thread."""
+"""Per-stage and whole-pipeline timings on simulated 224 x 171 frames, single thread.
+
+Each stage is timed interleaved with its frozen pre-rewrite implementation (`reference`) on the
+same frames, call by call (see `interleaved_ms`), so both see the same machine load; the
+result's extra fields give the reference's median and p99 and the speed-up.
+"""
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable, Sequence
+
 import numpy as np
 
-from efrs_service.benchmarks.timing import BenchResult, summarize_ms, time_calls
+from efrs_service.benchmarks import reference
+from efrs_service.benchmarks.timing import BenchResult, summarize_ms
 from efrs_service.config import load_config
-from efrs_service.perception.alignment import ground_rotation, ground_slab
+from efrs_service.perception.alignment import ground_rotation, ground_slab, slab_columns
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
 from efrs_service.perception.pipeline import Pipeline
-from efrs_service.perception.projection import binary_image, crop_window
+from efrs_service.perception.projection import window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
 
@@ -34,54 +43,91 @@ def simulated_frames(quick: bool):
     return pairs
 
 
+def interleaved_ms(
+    items: Sequence, new: Callable[[object], object], old: Callable[[object], object], repeat: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Wall time in ms of `new` and of `old` on every item, `repeat` times, call by call.
+
+    At each step `new` takes item i and `old` item i + n/2 (which goes first alternates): both
+    then meet an item neither touched for half a pass, as cold in cache as in a stage-by-stage
+    run, and over a pass both see every item.
+    """
+    clock = time.perf_counter_ns
+    new_ns, old_ns = [], []
+    n = len(items)
+    for r in range(repeat):
+        for i in range(n):
+            calls = ((new, items[i], new_ns), (old, items[(i + n // 2) % n], old_ns))
+            for fn, item, out in calls if (r + i) % 2 == 0 else calls[::-1]:
+                t0 = clock()
+                fn(item)
+                out.append(clock() - t0)
+    return np.asarray(new_ns) / 1e6, np.asarray(old_ns) / 1e6
+
+
+def _versus_reference(
+    name: str, samples: tuple[np.ndarray, np.ndarray], median_max: float | None = None, p99_max: float | None = None
+) -> BenchResult:
+    new, old = samples
+    result = summarize_ms(name, new, median_max=median_max, p99_max=p99_max)
+    reference_median = float(np.median(old))
+    result.extra["reference_median_ms"] = round(reference_median, 4)
+    result.extra["reference_p99_ms"] = round(float(np.percentile(old, 99)), 4)
+    result.extra["speedup"] = round(reference_median / result.median, 2) if result.median > 0 else float("nan")
+    return result
+
+
 def run(quick: bool) -> list[BenchResult]:
     config = load_config().pipeline
     geometry = config.geometry
     pairs = simulated_frames(quick)
-    mount = np.asarray(config.mount.camera_to_imu)
+    mount = config.mount.camera_to_imu  # as the pipeline passes it
     repeat = 1 if quick else 3
-
-    def cycle(fn):
-        samples = []
-        for _ in range(repeat):
-            for item in pairs:
-                samples.extend(time_calls(lambda item=item: fn(item), 1, warmup=0))
-        return np.asarray(samples)
+    slab_args = (geometry.slab_half_width_m, geometry.max_range_m, geometry.flying_pixel_jump)
+    image_args = (geometry.window_m, geometry.pixel_m, geometry.image_size)
 
     # Warm caches and code paths once.
     pipeline = Pipeline(config, classifier=_constant_classifier)
+    old_pipeline = reference.ReferencePipeline(config, classifier=_constant_classifier)
     for frame, imu, _ in pairs[:10]:
         pipeline.process(frame, imu)
-
-    def whole(item):
-        return pipeline.process(item[0], item[1])
+        old_pipeline.process(frame, imu)
 
     def align(item):
         frame, imu, _ = item
-        rotation = ground_rotation(imu.quaternion, mount)
-        return ground_slab(frame.points, frame.confidence, rotation, geometry.slab_half_width_m,
-                           geometry.max_range_m, geometry.flying_pixel_jump)[0]  # fmt: skip
+        return ground_slab(frame.points, frame.confidence, ground_rotation(imu.quaternion, mount), *slab_args)[0]
 
-    slabs = [align(item) for item in pairs]
-    windows = [crop_window(s, geometry.window_m) for s in slabs]
+    def old_align(item):
+        frame, imu, _ = item
+        return reference.ground_slab(frame.points, frame.confidence, reference.ground_rotation(imu.quaternion, mount),
+                                     *slab_args)[0]  # fmt: skip
+
+    # The window stage as the pipeline runs it: from the slab's contiguous x and z, and the slab.
+    columns = []
+    for frame, imu, _ in pairs:
+        xz, _ = slab_columns(frame.points, frame.confidence, ground_rotation(imu.quaternion, mount), *slab_args)
+        columns.append((xz, np.ascontiguousarray(xz.T)))
+    slabs = [slab for _, slab in columns]
+    windows = [reference.crop_window(s, geometry.window_m) for s in slabs]
     stair_windows = [w for w, (_, _, t) in zip(windows, pairs, strict=True) if Terrain(t.label).is_stairs] or windows
     d, min_points = config.stairs.inlier_distance_m, config.stairs.min_line_points
 
-    def per_item(values, fn):
-        out = []
-        for _ in range(repeat):
-            for v in values:
-                out.extend(time_calls(lambda v=v: fn(v), 1, warmup=0))
-        return np.asarray(out)
-
     results = [
-        summarize_ms("pipeline: align + slab (stages 1-2)", cycle(align)),
-        summarize_ms("pipeline: window + image (stage 3)", per_item(slabs, lambda s: binary_image(
-            crop_window(s, geometry.window_m), geometry.pixel_m, geometry.image_size))),
-        summarize_ms("pipeline: slope (stage 5)", per_item(windows, lambda w: slope_deg(w.points))),
-        summarize_ms("pipeline: stairs (stage 6)", per_item(stair_windows, lambda w: estimate_stairs(
-            w.points, d, min_points)), median_max=0.2),
-        summarize_ms("pipeline: whole, without CNN", cycle(whole), median_max=1.0, p99_max=3.0),
+        _versus_reference("pipeline: align + slab (stages 1-2)", interleaved_ms(pairs, align, old_align, repeat),
+                          median_max=0.15),
+        _versus_reference("pipeline: window + image (stage 3)", interleaved_ms(
+            columns, lambda c: window_image(c[0], *image_args),
+            lambda c: reference.binary_image(reference.crop_window(c[1], geometry.window_m), *image_args[1:]), repeat,
+        ), median_max=0.05),
+        _versus_reference("pipeline: slope (stage 5)", interleaved_ms(
+            windows, lambda w: slope_deg(w.points), lambda w: reference.slope_deg(w.points), repeat)),
+        _versus_reference("pipeline: stairs (stage 6)", interleaved_ms(
+            stair_windows, lambda w: estimate_stairs(w.points, d, min_points),
+            lambda w: reference.estimate_stairs(w.points, d, min_points), repeat,
+        ), median_max=0.1),
+        _versus_reference("pipeline: whole, without CNN", interleaved_ms(
+            pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: old_pipeline.process(p[0], p[1]), repeat,
+        ), median_max=0.35, p99_max=3.0),
     ]  # fmt: skip
     for r in results:
         r.extra["frames"] = len(pairs)

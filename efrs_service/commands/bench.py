@@ -38,7 +38,7 @@ def _modules(only: str | None) -> list[ModuleType]:
     available = _available()
     names = list(available)
     if only:
-        wanted = {n.strip() for n in only.split(",")}
+        wanted = {n.strip().replace("-", "_") for n in only.split(",")}  # service-load is module service_load
         unknown = wanted - set(names)
         if unknown:
 

@@ -23,10 +23,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _stream(source, scenario_name: str):
-    from efrs_service.offline.inputs import SensorStream, merge_by_host_time, open_input
+    from efrs_service.offline.inputs import InputError, SensorStream, merge_by_host_time, open_input
 
     if isinstance(source, ReplaySource):
-        return open_input(source.resolved_path)
+        try:
+            return open_input(source.resolved_path)
+        except InputError as exc:
+            raise UsageError(str(exc)) from None
     from efrs_service.simulation.walk import scenario, simulate_walk
 
     sc = scenario(scenario_name, np.random.default_rng(source.seed))

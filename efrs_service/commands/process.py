@@ -34,6 +34,8 @@ def run(args: argparse.Namespace) -> int:
             out.write(json.dumps(estimate.to_dict()) + "\n")
             count += 1
             invalid += not estimate.valid
+    except InputError as exc:  # damage found part-way: what was written stays, and says how far it got
+        raise UsageError(f"{exc} (stopped after {count} frames)") from None
     finally:
         if args.out:
             out.close()

@@ -45,6 +45,17 @@ def _open_walk(path: Path) -> SensorStream:
     )
 
 
+def _read_through(path: Path, items: Iterator[DepthFrame | ImuSample]) -> Iterator[DepthFrame | ImuSample]:
+    from efrs_service.recording import RecordingError
+
+    # A recording is decoded as it is consumed, so damage past the first chunk shows up here,
+    # mid-stream: as an InputError like any other unreadable input, not as a reader's own error.
+    try:
+        yield from items
+    except RecordingError as exc:
+        raise InputError(str(exc)) from exc
+
+
 def _open_recording(path: Path) -> SensorStream:
     from efrs_service.recording import RecordingReader
     from efrs_service.simulation.walk import FrameTruth, Transition
@@ -52,11 +63,13 @@ def _open_recording(path: Path) -> SensorStream:
     reader = RecordingReader(path)
     truths = [FrameTruth.from_dict(t) for t in reader.truths()]
     transitions = [Transition.from_dict(t) for t in reader.transitions()]
-    return SensorStream(path, reader.sensor_stream(), truths, transitions, reader.metadata())
+    return SensorStream(path, _read_through(path, reader.sensor_stream()), truths, transitions, reader.metadata())
 
 
 def open_input(path: Path | str) -> SensorStream:
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, not a recording (.mcap) or a simulated walk (.npz)")
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     openers = {".npz": _open_walk, ".mcap": _open_recording}

@@ -7,6 +7,10 @@ projected onto the horizontal plane, and y to the left; the origin stays at the 
 
 from __future__ import annotations
 
+import functools
+import math
+
+import cv2
 import numpy as np
 
 
@@ -32,21 +36,50 @@ def quaternion_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> n
     )
 
 
+def _axes(camera_to_imu: np.ndarray | tuple) -> list[list[float]]:
+    """The mount's columns (the camera's axes in the IMU frame) as plain floats."""
+    return np.asarray(camera_to_imu, dtype=np.float64).T.tolist()
+
+
+# The configured mount is a tuple of tuples: converted once, not on every frame.
+_mount_axes = functools.lru_cache(maxsize=8)(_axes)
+
+
 def ground_rotation(imu_quaternion: tuple[float, float, float, float], camera_to_imu: np.ndarray) -> np.ndarray:
     """Ground <- camera rotation from the IMU's orientation (sensor -> ENU) and the mount.
 
     The yaw is removed by rotating ENU about its vertical so that the optical axis has no
     sideways component; roll and pitch, which gravity observes, are kept.
     """
-    r_enu_cam = quaternion_to_matrix(imu_quaternion) @ np.asarray(camera_to_imu, dtype=np.float64)
-    forward = r_enu_cam[:, 2]
-    if np.hypot(forward[0], forward[1]) < 1e-3:
+    try:
+        w, x, y, z = (float(v) for v in imu_quaternion)
+    except (TypeError, ValueError):
+        w = x = y = z = math.nan
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if not norm >= 1e-6 or not math.isfinite(norm):
+        quaternion_to_matrix(imu_quaternion)  # raises the OrientationError that says why
+    # Plain floats: for 3 x 3 matrices numpy's per-call cost is most of the time of this stage.
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    r_enu_imu = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    mount = _mount_axes(camera_to_imu) if isinstance(camera_to_imu, tuple) else _axes(camera_to_imu)
+    r = [[row[0] * m[0] + row[1] * m[1] + row[2] * m[2] for m in mount] for row in r_enu_imu]
+    forward_x, forward_y = r[0][2], r[1][2]
+    if math.hypot(forward_x, forward_y) < 1e-3:
         # Looking straight down: the camera's "up" (-y) is then the best forward direction.
-        forward = -r_enu_cam[:, 1]
-    heading = np.arctan2(forward[1], forward[0])
-    c, s = np.cos(heading), np.sin(heading)
-    r_ground_enu = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-    return r_ground_enu @ r_enu_cam
+        forward_x, forward_y = -r[0][1], -r[1][1]
+    heading = math.atan2(forward_y, forward_x)
+    c, s = math.cos(heading), math.sin(heading)
+    return np.array(
+        [
+            [c * a + s * b for a, b in zip(r[0], r[1], strict=True)],
+            [c * b - s * a for a, b in zip(r[0], r[1], strict=True)],
+            r[2],
+        ]
+    )
 
 
 def valid_points(points: np.ndarray, confidence: np.ndarray, max_range_m: float) -> np.ndarray:
@@ -90,6 +123,118 @@ def flying_pixels(depth: np.ndarray, index: np.ndarray, width: int, jump: float)
     return horizontal | vertical
 
 
+def flying_mask(depth: np.ndarray, jump: float) -> np.ndarray:
+    """`flying_pixels` of every pixel of an (H, W) depth image at once, as an (H, W) bool image.
+
+    On a patch cut from a larger image, the patch's border stands for the image's edge. The
+    image is walked in raster order, so each neighbour is a shifted slice: every pass runs over
+    contiguous memory. A pixel's left and right differences are the same pair differences
+    shifted by one, so one pass (cv2.absdiff: |a - b|, rounded as numpy rounds it) serves both,
+    likewise up and down.
+    """
+    h, w = depth.shape
+    flat = np.ascontiguousarray(depth).reshape(-1)
+    limit = np.abs(flat)
+    limit *= jump
+    # Invalid pixels carry xyz = 0 (the DepthFrame contract): depth 0 is no evidence.
+    valid = flat != 0
+    flags = np.zeros(flat.shape, dtype=bool)
+    if w >= 3:
+        step = cv2.absdiff(flat[1:], flat[:-1]).reshape(-1)
+        # minimum propagates NaN, so a NaN on either side is no evidence, as in flying_pixels.
+        horizontal = flags[1:-1]
+        np.greater(np.minimum(step[:-1], step[1:]), limit[1:-1], out=horizontal)
+        horizontal &= valid[:-2]
+        horizontal &= valid[2:]
+        # Raster neighbours across a row's end are no neighbours.
+        edges = flags.reshape(h, w)
+        edges[:, 0] = False
+        edges[:, -1] = False
+    if h >= 3:
+        step = cv2.absdiff(flat[w:], flat[:-w]).reshape(-1)
+        vertical = np.minimum(step[:-w], step[w:]) > limit[w:-w]
+        vertical &= valid[: -2 * w]
+        vertical &= valid[2 * w :]
+        flags[w:-w] |= vertical
+    return flags.reshape(h, w)
+
+
+_ONES = np.ones((1, 3), dtype=np.float32)
+
+
+def slab_columns(
+    frame_points: np.ndarray,
+    confidence: np.ndarray,
+    rotation: np.ndarray,
+    half_width_m: float,
+    max_range_m: float,
+    flying_pixel_jump: float = 0.0,
+) -> tuple[np.ndarray, int]:
+    """`ground_slab` as a (2, M) float32 array, ground x in row 0 and ground z in row 1, and the
+    measured count.
+
+    One pass over the frame computes the ground y of every pixel (the only row of the
+    rotation the slab test needs); everything after works on the slab's pixels or on the
+    bounding box of the slab in the image.
+    """
+    h, w = confidence.shape
+    r = np.asarray(rotation, dtype=np.float32)
+    if h * w == 0:
+        return np.zeros((2, 0), dtype=np.float32), 0
+    points = np.ascontiguousarray(frame_points, dtype=np.float32)
+    # cv2.transform is a single SIMD pass over the interleaved xyz; numpy would take three.
+    distance = cv2.transform(points, r[1:2])
+    np.abs(distance, out=distance)
+    if distance.max() < np.inf:
+        # No NaN or inf anywhere (max propagates NaN): every confident pixel measured something.
+        measured = int(np.count_nonzero(confidence))
+    else:
+        measured = int(np.count_nonzero((confidence != 0) & np.isfinite(distance)))
+    # NaN fails the comparison, so non-finite points drop out here.
+    slab = np.less(distance, half_width_m)
+    np.logical_and(slab, confidence, out=slab)
+    if flying_pixel_jump > 0.0:
+        left, top, width, height = cv2.boundingRect(slab.view(np.uint8))
+        if width:
+            # The slab's bounding box and a pixel of context: the flags inside the box are
+            # then those of the whole image, at a fraction of its size.
+            bottom, right = min(top + height + 1, h), min(left + width + 1, w)
+            top, left = max(top - 1, 0), max(left - 1, 0)
+            flags = flying_mask(np.ascontiguousarray(points[top:bottom, left:right, 2]), flying_pixel_jump)
+            box = slab[top:bottom, left:right]
+            np.logical_and(box, np.logical_not(flags, out=flags), out=box)
+    # Whole 12-byte pixels in one boolean selection, several times faster than (N, 3) rows.
+    selected = points.reshape(-1).view(np.dtype((np.void, 12)))[slab.reshape(-1)]
+    selected = selected.view(np.float32).reshape(-1, 1, 3)
+    n = selected.shape[0]
+    columns = np.empty((2, n), dtype=np.float32)
+    if n == 0:
+        return columns, measured
+    cv2.transform(selected, r[0:1], dst=columns[0].reshape(-1, 1))
+    cv2.transform(selected, r[2:3], dst=columns[1].reshape(-1, 1))
+    # The range test without squaring every point when it cannot fail: a slab point's |p|^2 is
+    # x^2 + z^2 plus y^2 < half_width^2, so if every sqrt(x^2 + z^2) stays below `inner` (margins
+    # of 1e-5, far above float32 rounding) every 0 < |p| <= max_range holds, as computed below too.
+    inner = math.sqrt(max(max_range_m**2 * (1 - 1e-5) - (half_width_m * (1 + 1e-5)) ** 2, 0.0)) * (1 - 1e-5)
+    nearest, farthest = cv2.minMaxLoc(cv2.magnitude(columns[0], columns[1]))[:2]
+    if nearest > 1e-10 and farthest < inner:
+        return columns, measured
+    range_sq = cv2.transform(cv2.multiply(selected, selected), _ONES).reshape(-1)
+    keep = range_sq <= max_range_m * max_range_m
+    keep &= range_sq > 0.0
+    if not keep.all():
+        columns = np.ascontiguousarray(columns[:, keep])
+    return columns, measured
+
+
+def interleave(columns: np.ndarray) -> np.ndarray:
+    """A (2, N) array of x and z rows -> the (N, 2) array of (x, z) rows."""
+    rows = np.empty((columns.shape[1], 2), dtype=columns.dtype)
+    rows[:, 0] = columns[0]
+    rows[:, 1] = columns[1]
+    return rows
+
+
 def ground_slab(
     frame_points: np.ndarray,
     confidence: np.ndarray,
@@ -100,20 +245,9 @@ def ground_slab(
 ) -> tuple[np.ndarray, int]:
     """Stages 1 and 2 fused: (M, 2) ground (x, z) of the slab, and how many pixels measured anything.
 
-    The slab test needs only the ground y of each point, so the full rotation is applied to the
-    few slab points only. NaN coordinates fail every comparison and drop out on their own.
-    Mixed-depth pixels (see `flying_pixels`) are dropped when `flying_pixel_jump` > 0.
+    A pixel is in the slab when it is confident, its ground |y| < half_width, it is no mixed-depth
+    pixel (see `flying_pixels`; only when `flying_pixel_jump` > 0) and 0 < |p| <= max_range.
+    NaN coordinates fail every comparison and drop out on their own.
     """
-    flat = frame_points.reshape(-1, 3)
-    flat_confidence = confidence.reshape(-1)
-    y = flat @ rotation[1].astype(np.float32)
-    measured = (flat_confidence > 0) & np.isfinite(y)
-    index = np.flatnonzero(measured & (np.abs(y) < half_width_m))
-    if flying_pixel_jump > 0.0 and index.size:
-        index = index[~flying_pixels(flat[:, 2], index, confidence.shape[1], flying_pixel_jump)]
-    # np.take / np.compress: row selection on (N, 3) arrays is several times faster than [] here.
-    selected = np.take(flat, index, axis=0)
-    range_sq = np.einsum("ij,ij->i", selected, selected)
-    selected = np.compress((range_sq <= max_range_m * max_range_m) & (range_sq > 0.0), selected, axis=0)
-    xz = selected @ rotation[(0, 2), :].T.astype(np.float32)
-    return np.ascontiguousarray(xz), int(np.count_nonzero(measured))
+    columns, measured = slab_columns(frame_points, confidence, rotation, half_width_m, max_range_m, flying_pixel_jump)
+    return interleave(columns), measured

@@ -1,8 +1,9 @@
 """The terrain classifier: the paper's CNN (section II.E) run by onnxruntime.
 
 A binary window image in, five class probabilities out. The model file comes with a JSON
-metadata file written by `efrs train`; the service refuses a model whose metadata does not
-match its own configuration (classes, image geometry) or whose bytes do not match the hash.
+metadata file written by `efrs train` (fp32) or `efrs quantize` (int8); the service refuses a model
+whose metadata does not match its own configuration (classes, image geometry, precision) or whose
+bytes do not match the hash.
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ log = logging.getLogger(__name__)
 Classifier = Callable[[np.ndarray], np.ndarray]
 
 METADATA_FORMAT = "efrs-cnn/1"
+PRECISIONS = ("fp32", "int8")
+# onnxruntime ignores names it does not know, so a misspelt one would silently do nothing.
+KNOWN_DISABLED_OPTIMIZERS = frozenset({"QDQPropagationTransformer"})
 
 
 class ModelError(ConfigError):
@@ -63,6 +67,34 @@ def check_metadata(metadata: dict[str, Any], path: Path, config: PipelineConfig)
             raise ModelError(f"{path}: model was trained for {key} = {got!r}, but the configuration has {want!r}")
     if not isinstance(metadata.get("sha256"), str):
         raise ModelError(f"{path}: model metadata lacks the model file's 'sha256'")
+    precision = metadata_precision(metadata, path)
+    if precision != config.classifier.precision:
+        raise ModelError(
+            f"{path}: the model is {precision}, but pipeline.classifier.precision is {config.classifier.precision!r} "
+            f"(set precision: {precision}, or point model at a {config.classifier.precision} model)"
+        )
+    disabled_optimizers(metadata, path)
+
+
+def metadata_precision(metadata: dict[str, Any], path: Path) -> str:
+    # `efrs train` writes no precision: its models are the fp32 network as trained.
+    precision = metadata.get("precision", "fp32")
+    if precision not in PRECISIONS:
+        raise ModelError(f"{path}: precision = {precision!r}, expected one of {', '.join(PRECISIONS)}")
+    return precision
+
+
+def disabled_optimizers(metadata: dict[str, Any], path: Path) -> list[str]:
+    """onnxruntime graph optimizers to leave out for this model (`efrs quantize` says why for its int8 graph)."""
+    session = metadata.get("session", {})
+    names = session.get("disabled_optimizers", []) if isinstance(session, dict) else None
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise ModelError(f"{path}: 'session' must be an object whose 'disabled_optimizers' is a list of names")
+    unknown = sorted(set(names) - KNOWN_DISABLED_OPTIMIZERS)
+    if unknown:
+        raise ModelError(f"{path}: unknown optimizer(s) {unknown} in session.disabled_optimizers "
+                         f"(known: {sorted(KNOWN_DISABLED_OPTIMIZERS)})")  # fmt: skip
+    return names
 
 
 class OnnxClassifier:
@@ -92,8 +124,11 @@ class OnnxClassifier:
         # The service feeds one image at a time; fixing the exported free batch dimension lets
         # onnxruntime plan static shapes (about 5 % faster per image on this model).
         options.add_free_dimension_override_by_name("batch", 1)
+        self.precision = metadata_precision(self.metadata, self.metadata_path)
+        names = disabled_optimizers(self.metadata, self.metadata_path)
+        extra = {"disabled_optimizers": names} if names else {}
         try:
-            self.session = ort.InferenceSession(blob, options, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(blob, options, providers=["CPUExecutionProvider"], **extra)
         except Exception as exc:  # onnxruntime raises its own exception types for unreadable graphs
             raise ModelError(f"{self.model_path}: onnxruntime cannot load the model ({exc})") from None
         size = config.geometry.image_size
@@ -111,8 +146,8 @@ class OnnxClassifier:
         self._input_name, self._output_names = inputs[0].name, [outputs[0].name]
         self._buffer = np.zeros((1, 1, size, size), dtype=np.float32)
         self._plane = self._buffer[0, 0]
-        log.info("CNN %s loaded (sha256 %s..., %d intra-op thread(s))", self.model_path.name, digest[:12],
-                 config.classifier.intra_op_threads)  # fmt: skip
+        log.info("CNN %s loaded (%s, sha256 %s..., %d intra-op thread(s))", self.model_path.name, self.precision,
+                 digest[:12], config.classifier.intra_op_threads)  # fmt: skip
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         if image.shape != (self.size, self.size):

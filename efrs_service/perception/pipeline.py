@@ -9,12 +9,12 @@ import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import ConfigError, FilterConfig, PipelineConfig
-from efrs_service.perception.alignment import OrientationError, ground_rotation, ground_slab
+from efrs_service.perception.alignment import OrientationError, ground_rotation, interleave, slab_columns
 from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.classifier import Classifier, load_classifier
 from efrs_service.perception.estimate import Estimate, InvalidReason
 from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
-from efrs_service.perception.projection import Window, binary_image, crop_window
+from efrs_service.perception.projection import Window, window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
 
@@ -84,22 +84,24 @@ def side_view(
     if imu is None:
         return InvalidReason.STALE_IMU, 0
     try:
-        rotation = ground_rotation(imu.quaternion, np.asarray(config.mount.camera_to_imu, dtype=np.float64))
+        rotation = ground_rotation(imu.quaternion, config.mount.camera_to_imu)
     except OrientationError:
         return InvalidReason.BAD_ORIENTATION, 0
-    slab, measured = ground_slab(
+    # The slab's x and z as contiguous rows as well as (N, 2) points: the window and image
+    # passes below run several times faster on them.
+    columns, measured = slab_columns(
         frame.points, frame.confidence, rotation, geometry.slab_half_width_m, geometry.max_range_m,
         geometry.flying_pixel_jump,
     )  # fmt: skip
     if measured == 0:
         return InvalidReason.NO_POINTS, 0
+    slab = interleave(columns)
     t1 = clock()
     if timings is not None:
         timings["align_slab"] = (t1 - t0) / 1e6
     if slab.shape[0] < geometry.min_slab_points:
         return InvalidReason.TOO_FEW_SLAB_POINTS, int(slab.shape[0])
-    window = crop_window(slab, geometry.window_m)
-    image = binary_image(window, geometry.pixel_m, geometry.image_size)
+    window, image = window_image(columns, geometry.window_m, geometry.pixel_m, geometry.image_size)
     if timings is not None:
         timings["window_image"] = (clock() - t1) / 1e6
     return SideView(slab, window, image)
@@ -140,9 +142,9 @@ class Pipeline:
         window = view.window
         t2 = clock()
         probabilities = np.asarray(self.classifier(view.image), dtype=np.float32).reshape(-1)
-        if probabilities.shape != (NUM_CLASSES,) or not np.all(np.isfinite(probabilities)):
+        if probabilities.shape != (NUM_CLASSES,) or not np.isfinite(probabilities).all():
             raise RuntimeError(f"classifier returned {probabilities.tolist()}, expected {NUM_CLASSES} probabilities")
-        raw = int(np.argmax(probabilities))
+        raw = int(probabilities.argmax())
         t3 = clock()
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = float(window.points[:, 0].max())
@@ -169,7 +171,7 @@ class Pipeline:
             valid=True,
             raw_class=CLASS_NAMES[raw],
             filtered_class=CLASS_NAMES[filtered],
-            probabilities=tuple(float(p) for p in probabilities),
+            probabilities=tuple(probabilities.tolist()),
             slope_deg=slope,
             stair_width_m=width,
             stair_height_m=height,

@@ -22,30 +22,87 @@ class Window:
     z_min: float
 
 
-def crop_window(slab_xz: np.ndarray, window_m: float) -> Window:
-    """The first `window_m` ahead in x, then in z from the lowest point of that part.
+def select_rows(rows: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """rows[keep] for an (N, C) array, contiguous.
+
+    A C-contiguous array is viewed as one opaque item per row: boolean selection then copies
+    whole rows at once, several times faster than selecting (N, C) elements.
+    """
+    if rows.flags.c_contiguous and rows.ndim == 2 and rows.shape[1]:
+        items = rows.view(np.dtype((np.void, rows.itemsize * rows.shape[1]))).reshape(-1)
+        return items[keep].view(rows.dtype).reshape(-1, rows.shape[1])
+    return np.compress(keep, rows, axis=0)
+
+
+def window_mask(x: np.ndarray, z: np.ndarray, window_m: float) -> tuple[np.ndarray, float, float]:
+    """Which points lie in the window, and its corner: the first `window_m` ahead in x, then in z
+    from the lowest point of that part. `x` and `z` are non-empty; contiguous is fastest.
 
     Cropping x before taking z_min matters: far points (a flight of stairs going down, a wall)
     would otherwise set z_min and push the near terrain out of the image.
     """
+    x_min = float(x.min())
+    near = x < x_min + window_m
+    z_min = float(np.min(z, where=near, initial=np.inf))
+    inside = np.less(z, z_min + window_m)
+    np.logical_and(inside, near, out=inside)
+    return inside, x_min, z_min
+
+
+def crop_window(slab_xz: np.ndarray, window_m: float) -> Window:
+    """The window (see `window_mask`) of an (N, 2) slab."""
     if slab_xz.shape[0] == 0:
         return Window(slab_xz, 0.0, 0.0)
-    x = slab_xz[:, 0]
-    x_min = float(x.min())
-    # np.compress: boolean row selection of an (N, 2) array is several times faster than [].
-    near = np.compress(x < x_min + window_m, slab_xz, axis=0)
-    z_min = float(near[:, 1].min())
-    inside = np.compress(near[:, 1] < z_min + window_m, near, axis=0)
-    return Window(inside, x_min, z_min)
+    inside, x_min, z_min = window_mask(np.ascontiguousarray(slab_xz[:, 0]), np.ascontiguousarray(slab_xz[:, 1]),
+                                       window_m)  # fmt: skip
+    return Window(select_rows(slab_xz, inside), x_min, z_min)
+
+
+def occupancy(x: np.ndarray, z: np.ndarray, x_min: float, z_min: float, pixel_m: float, size: int) -> np.ndarray:
+    """uint8 (size, size) occupancy image; row r holds z in [z_min + r*pixel, ...), column c x (eq. 3)."""
+    image = np.zeros((size, size), dtype=np.uint8)
+    if x.shape[0] == 0:
+        return image
+    cols = ((x - x_min) / pixel_m).astype(np.intp)
+    rows = ((z - z_min) / pixel_m).astype(np.intp)
+    flat = rows * size
+    flat += cols
+    # One test for both axes: an index is inside when it lies in [0, size), i.e. when its
+    # unsigned view is below size (a negative index wraps to a huge one).
+    inside = np.maximum(cols.view(np.uintp), rows.view(np.uintp)) < size
+    if not inside.all():
+        flat = flat[inside]
+    image.reshape(-1)[flat] = 1
+    return image
 
 
 def binary_image(window: Window, pixel_m: float, size: int) -> np.ndarray:
-    """uint8 (size, size) occupancy image; row r holds z in [z_min + r*pixel, ...), column c x (eq. 3)."""
+    """The occupancy image (eq. 3) of a window's points."""
+    points = window.points
+    return occupancy(points[:, 0], points[:, 1], window.x_min, window.z_min, pixel_m, size)
+
+
+def window_image(columns: np.ndarray, window_m: float, pixel_m: float, size: int) -> tuple[Window, np.ndarray]:
+    """`crop_window` and `binary_image` of a slab at once, from its finite x and z as the rows of
+    a (2, N) float32 array."""
     image = np.zeros((size, size), dtype=np.uint8)
-    if window.points.shape[0] == 0:
-        return image
-    cols = ((window.points[:, 0] - window.x_min) / pixel_m).astype(np.intp)
-    rows = ((window.points[:, 1] - window.z_min) / pixel_m).astype(np.intp)
-    inside = (cols >= 0) & (cols < size) & (rows >= 0) & (rows < size)
-    image[rows[inside], cols[inside]] = 1
-    return image
+    if columns.shape[1] == 0:
+        return Window(np.zeros((0, 2), dtype=columns.dtype), 0.0, 0.0), image
+    x, z = columns[0], columns[1]
+    inside, x_min, z_min = window_mask(x, z, window_m)
+    if not inside.all():
+        # Row by row: boolean selection along the second axis of a 2D array is many times slower.
+        x, z = x[inside], z[inside]
+    cols = ((x - x_min) / pixel_m).astype(np.intp)
+    rows = ((z - z_min) / pixel_m).astype(np.intp)
+    flat = rows * size
+    flat += cols
+    # Every window point lies at or beyond the corner (x_min and z_min are minima over it), so
+    # no index is negative; only the far edges can round onto pixel `size`.
+    if cols.max() >= size or rows.max() >= size:
+        flat = flat[(cols < size) & (rows < size)]
+    image.reshape(-1)[flat] = 1
+    points = np.empty((x.shape[0], 2), dtype=x.dtype)
+    points[:, 0] = x
+    points[:, 1] = z
+    return Window(points, x_min, z_min), image

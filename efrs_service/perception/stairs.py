@@ -8,8 +8,11 @@ O(n log n), deterministically, where RANSAC samples candidates at random.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
+from functools import cached_property
 
+import cv2
 import numpy as np
 
 
@@ -65,7 +68,7 @@ class _Grid:
     """The window's points on a z-row by x-column occupancy grid (no sorting of the points).
 
     Rows are 2d / rows_per_band tall, columns `column_m` wide. Per row it keeps the farthest
-    occupied column, with running maxima from below and from above for the tread-end tests.
+    occupied column, for the tread-end tests.
     """
 
     def __init__(self, points_xz: np.ndarray, d: float, column_m: float, rows_per_band: int) -> None:
@@ -81,19 +84,32 @@ class _Grid:
         self.rows = ((self.z - self.z0) / self.step).astype(np.intp)
         self.cols = ((self.x - self.x0) / column_m).astype(np.intp)
         n_rows = int(self.rows.max()) + rows_per_band + 1
-        self.occupied = np.zeros((n_rows, int(self.cols.max()) + 1), dtype=np.int32)
-        self.occupied[self.rows, self.cols] = 1
-        any_col = self.occupied.any(axis=1)
-        last_col = self.occupied.shape[1] - 1 - np.argmax(self.occupied[:, ::-1], axis=1)
-        row_max_col = np.where(any_col, last_col, -1)
-        self.max_col_up_to = np.maximum.accumulate(row_max_col)
-        self.max_col_from = np.maximum.accumulate(row_max_col[::-1])[::-1]
+        n_cols = int(self.cols.max()) + 1
+        # Flat indices into bool cells: a 2D fancy assignment into int32 costs several times more.
+        self.occupied = np.zeros((n_rows, n_cols), dtype=bool)
+        self.occupied.reshape(-1)[self.rows * n_cols + self.cols] = True
+
+    @cached_property
+    def _farthest(self) -> np.ndarray:
+        """Per row, 1 + its farthest occupied column; 0 for an empty row."""
+        n_cols = self.occupied.shape[1]
+        column = np.arange(1, n_cols + 1, dtype=np.int16 if n_cols < 2**15 else np.intp)
+        return (self.occupied * column).max(axis=1)
+
+    def farthest_col_from(self, row: int) -> int:
+        """The farthest occupied column in rows >= row (-1 if none); only a few rows are asked
+        about, so a maximum over the rows each time beats running maxima of every row."""
+        return int(self._farthest[row:].max()) - 1
+
+    def farthest_col_up_to(self, row: int) -> int:
+        """The farthest occupied column in rows <= row (-1 if none)."""
+        return int(self._farthest[: row + 1].max()) - 1
 
     def row_of(self, z: float) -> int:
-        return int(np.floor((z - self.z0) / self.step))
+        return math.floor((z - self.z0) / self.step)
 
     def col_of(self, x: float) -> int:
-        return int(np.floor((x - self.x0) / self.column_m))
+        return math.floor((x - self.x0) / self.column_m)
 
 
 def tread_lines(
@@ -105,19 +121,69 @@ def tread_lines(
     grazing angle, so counting raw points picks slices of risers. Counting each centimetre of
     x once makes the support the horizontal extent, which is what a tread has and a riser
     lacks. The search stays exact: every band start on a z grid of 2d / rows_per_band is
-    scored at once from column-wise cumulative sums.
+    scored at once from running ORs of the grid rows.
     """
     if points_xz.shape[0] == 0:
         return []
-    return _tread_lines(_Grid(points_xz, d, column_m, rows_per_band), count)
+    grid = _Grid(points_xz, d, column_m, rows_per_band)
+    return _line_statistics(grid, *_bands(grid, count))
 
 
-def _count_in_windows(cumulative: np.ndarray, height: int) -> np.ndarray:
-    """Occupied columns of every run of `height` rows, indexed by the run's first row.
+def _occupied_in_runs(occupied: np.ndarray, heights: tuple[int, ...]) -> list[np.ndarray]:
+    """Per height h, the occupied columns of every run of h rows, indexed by the run's first row.
 
-    `cumulative` is the column-wise running sum with a leading row of zeros.
+    Runs are ORed together by doubling (1, 2, 4, ... rows); a height between two powers of two
+    ORs two overlapping runs of the lower one. About log2(h) passes over the grid in all.
     """
-    return np.count_nonzero(cumulative[height:] - cumulative[:-height], axis=1)
+    runs = {1: occupied}
+    span = 1
+    while 2 * span <= max(heights):
+        runs[2 * span] = runs[span][:-span] | runs[span][span:]
+        span *= 2
+    out = []
+    for height in heights:
+        power = 1 << (height.bit_length() - 1)
+        run = runs[power] if power == height else runs[power][: power - height] | runs[power][height - power :]
+        # cv2's row sums of bytes are several times faster than numpy's bool reductions.
+        out.append(cv2.reduce(run.view(np.uint8), 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).reshape(-1))
+    return out
+
+
+def _bands(grid: _Grid, count: int) -> tuple[list[float], list[int]]:
+    """Centre height and occupied columns of up to `count` bands, greedily from the strongest."""
+    k = grid.rows_per_band
+    half = k // 2
+    scores, half_scores = _occupied_in_runs(grid.occupied, (k, half))
+    centres: list[float] = []
+    columns: list[int] = []
+    for _ in range(count):
+        start = int(scores.argmax())
+        best = int(scores[start])
+        if best <= 0:
+            break
+        # The band is as tall as the noise allows; the tread's own height is where its columns
+        # crowd within half of it, and the median is taken within +-d of there.
+        core = start + int(half_scores[start : start + k - half + 1].argmax())
+        centres.append(grid.z0 + (core + 0.5 * half) * grid.step)
+        columns.append(best)
+        # A tread thicker than the band (noise, a slight tilt) would be found again just above
+        # or below: bands within a band's height of this one are out. Risers are far taller.
+        scores[max(0, start - 2 * k + 1) : start + 2 * k] = -1
+    return centres, columns
+
+
+def _line_statistics(grid: _Grid, centres: list[float], columns: list[int]) -> list[TreadLine]:
+    """The TreadLine of each band: its points within +-d of the centre, x extent, weighted median z."""
+    d = grid.d
+    resolution = d / 40.0
+    lines = []
+    for centre, n_columns in zip(centres, columns, strict=True):
+        members = np.abs(grid.z - centre) <= d
+        band_x = grid.x[members]
+        low = centre - d
+        z_median = _weighted_median_z(grid.z[members], grid.cols[members], low, resolution)
+        lines.append(TreadLine(z_median, float(band_x.max()), int(band_x.size), float(band_x.min()), n_columns))
+    return lines
 
 
 def _weighted_median_z(z: np.ndarray, cols: np.ndarray, lo: float, resolution: float) -> float:
@@ -125,33 +191,7 @@ def _weighted_median_z(z: np.ndarray, cols: np.ndarray, lo: float, resolution: f
     weights = 1.0 / np.bincount(cols)[cols]
     bins = ((z - lo) / resolution).astype(np.intp)
     cumulative = np.cumsum(np.bincount(bins, weights=weights))
-    return lo + (int(np.searchsorted(cumulative, 0.5 * cumulative[-1])) + 0.5) * resolution
-
-
-def _tread_lines(grid: _Grid, count: int) -> list[TreadLine]:
-    k, d = grid.rows_per_band, grid.d
-    cumulative = np.zeros((grid.occupied.shape[0] + 1, grid.occupied.shape[1]), dtype=np.int32)
-    np.cumsum(grid.occupied, axis=0, out=cumulative[1:])
-    scores = _count_in_windows(cumulative, k)
-    half = k // 2
-    half_scores = _count_in_windows(cumulative, half)
-    lines: list[TreadLine] = []
-    for _ in range(count):
-        start = int(np.argmax(scores))
-        if scores[start] <= 0:
-            break
-        # The band is as tall as the noise allows; the tread's own height is where its columns
-        # crowd within half of it, and the median is taken within +-d of there.
-        core = start + int(np.argmax(half_scores[start : start + k - half + 1]))
-        centre = grid.z0 + (core + 0.5 * half) * grid.step
-        members = np.abs(grid.z - centre) <= d
-        band_x = grid.x[members]
-        z_median = _weighted_median_z(grid.z[members], grid.cols[members], centre - d, d / 40.0)
-        lines.append(TreadLine(z_median, float(band_x.max()), int(band_x.size), float(band_x.min()), int(scores[start])))
-        # A tread thicker than the band (noise, a slight tilt) would be found again just above
-        # or below: bands within a band's height of this one are out. Risers are far taller.
-        scores[max(0, start - 2 * k + 1) : start + 2 * k] = -1
-    return lines
+    return lo + (int(cumulative.searchsorted(0.5 * cumulative[-1])) + 0.5) * resolution
 
 
 def tread_end_in_view(line: TreadLine, grid: _Grid, margin_m: float) -> bool:
@@ -163,9 +203,10 @@ def tread_end_in_view(line: TreadLine, grid: _Grid, margin_m: float) -> bool:
     """
     above = grid.row_of(line.z_median + grid.d) + 1
     below = grid.row_of(line.z_median - grid.d) - 1
-    riser_up = above < grid.max_col_from.shape[0] and grid.max_col_from[max(above, 0)] >= grid.col_of(line.x_max - margin_m)
-    drop_down = below >= 0 and grid.max_col_up_to[min(below, grid.max_col_up_to.shape[0] - 1)] > grid.col_of(line.x_max)
-    return bool(riser_up or drop_down)
+    n_rows = grid.occupied.shape[0]
+    if above < n_rows and grid.farthest_col_from(max(above, 0)) >= grid.col_of(line.x_max - margin_m):
+        return True  # a riser going up
+    return below >= 0 and grid.farthest_col_up_to(min(below, n_rows - 1)) > grid.col_of(line.x_max)
 
 
 def estimate_stairs(
@@ -195,10 +236,16 @@ def estimate_stairs(
         # even stride over the raster order thins them uniformly and keeps the stage fast.
         points_xz = points_xz[:: -(-points_xz.shape[0] // max_points)]
     grid = _Grid(points_xz, d, column_m, rows_per_band=8)
+    centres, columns = _bands(grid, max_lines)
+    # A band's columns are known before its points are looked at: bands too short for a tread
+    # (and, below, too few of them for a pair) cost nothing more.
+    wide = [i for i, n in enumerate(columns) if n * column_m >= min_tread_m]
+    if len(wide) < 2:
+        return None
     lines = [
         line
-        for line in _tread_lines(grid, max_lines)
-        if line.inliers >= min_line_points and line.columns * column_m >= min_tread_m
+        for line in _line_statistics(grid, [centres[i] for i in wide], [columns[i] for i in wide])
+        if line.inliers >= min_line_points
     ]
     lines.sort(key=lambda line: line.z_median)
     pairs = [

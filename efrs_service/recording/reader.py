@@ -26,8 +26,10 @@ from efrs_service.recording import codec, schemas
 log = logging.getLogger(__name__)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+# OverflowError: a damaged length field that no longer fits a seek or a read. MemoryError: a damaged
+# zstd frame header that declares terabytes, which zstandard tries to allocate before it decodes.
 _READ_ERRORS = (McapError, CRCValidationError, EOFError, struct.error, zstandard.ZstdError, ValueError,
-                KeyError, OSError)
+                KeyError, OSError, OverflowError, MemoryError)
 
 
 class RecordingError(Exception):
@@ -54,6 +56,20 @@ _KINDS = {
     schemas.TOPIC_TRUTH: "truth",
 }
 KIND_TOPICS = {kind: topic for topic, kind in _KINDS.items()}
+
+
+def _checked_imu(sample: ImuSample) -> ImuSample:
+    """The sample if its vectors have the lengths IMU_SCHEMA demands: the synchroniser and the
+    pipeline unpack them, so a three-component quaternion would fail there, far from the file."""
+    vectors = (("quaternion", sample.quaternion, 4), ("acceleration", sample.acceleration, 3),
+               ("rate_of_turn", sample.rate_of_turn, 3))  # fmt: skip
+    for name, value, size in vectors:
+        if value is None and name != "quaternion":
+            continue
+        numbers = value is not None and all(isinstance(c, int | float) and not isinstance(c, bool) for c in value)
+        if not numbers or len(value) != size:  # type: ignore[arg-type]
+            raise codec.CodecError(f"IMU {name} must be {size} numbers, got {value!r}")
+    return sample
 
 
 class RecordingReader:
@@ -127,7 +143,12 @@ class RecordingReader:
             raise self._reject(f"MCAP file (profile {self.profile!r}) without EFRS channels")
         if schemas.META_RECORDING not in self._metadata:
             raise self._reject(f"MCAP file has no {schemas.META_RECORDING} metadata")
-        self.unix_offset_ns = int(self._metadata[schemas.META_RECORDING]["monotonic_to_unix_ns"])
+        offset = self._metadata[schemas.META_RECORDING].get("monotonic_to_unix_ns")
+        try:
+            self.unix_offset_ns = int(offset)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise self._reject(f"its {schemas.META_RECORDING} metadata has no integer monotonic_to_unix_ns "
+                               f"(got {offset!r})") from None
 
     def _set_header(self, header: Header) -> None:
         self.profile, self.library = header.profile, header.library
@@ -185,7 +206,8 @@ class RecordingReader:
         if self._healthy:
             try:
                 with open(self.path, "rb") as f:
-                    for _schema, channel, message in SeekingReader(f).iter_messages(
+                    # CRCs checked: a flipped bit in a chunk would otherwise decode as a wrong frame
+                    for _schema, channel, message in SeekingReader(f, validate_crcs=True).iter_messages(
                         topics=None if wanted is None else sorted(wanted),
                         starting_at=start_log, ending_before=end_log, log_time_order=True,
                     ):
@@ -208,12 +230,12 @@ class RecordingReader:
                     raise codec.CodecError(f"depth frame refers to missing ray table {rays_id}")
                 return codec.decode_depth(data, self._rays[rays_id])
             if topic == schemas.TOPIC_IMU:
-                return codec.decode_imu(data)
+                return _checked_imu(codec.decode_imu(data))
             value = json.loads(data)
             if topic == schemas.TOPIC_TRUTH:
                 return value["truth"]
             return value
-        except (codec.CodecError, ValueError, KeyError, TypeError) as exc:
+        except (codec.CodecError, ValueError, KeyError, TypeError, MemoryError) as exc:
             raise RecordingError(f"{self.path}: bad {topic} message: {exc!r}") from None
 
     def messages(

@@ -17,6 +17,7 @@ from __future__ import annotations
 import bisect
 import collections
 import logging
+import math
 import threading
 from dataclasses import dataclass
 
@@ -32,6 +33,7 @@ log = logging.getLogger(__name__)
 # resumed), and a receipt this much later than the fastest one means the device clock fell behind.
 # Either way the old history and offset would misplace every new sample; start them afresh.
 _BACKWARDS_NS = 50_000_000
+_UNUSABLE = (math.nan, math.nan, math.nan, math.nan)
 _OFFSET_JUMP_NS = 100_000_000
 
 
@@ -230,6 +232,7 @@ class SyncStats:
     frames: int = 0
     paired: int = 0
     stale: int = 0
+    unusable: int = 0  # frames whose IMU samples held an orientation that cannot be interpolated
 
 
 class Synchroniser:
@@ -255,10 +258,17 @@ class Synchroniser:
         if self.config.method == "latest":
             sample = pair_latest(frame, self.history, self._max_age_ns)
         else:
-            sample = pair_interpolated(
-                frame, self.history, self._max_age_ns, self.camera_clock, self.imu_clock,
-                self._camera_latency_ns, self._imu_latency_ns,
-            )
+            try:
+                sample = pair_interpolated(
+                    frame, self.history, self._max_age_ns, self.camera_clock, self.imu_clock,
+                    self._camera_latency_ns, self._imu_latency_ns,
+                )
+            except (ValueError, TypeError, IndexError, OverflowError):
+                # A sample's quaternion cannot be interpolated (zero, non-finite, not four numbers):
+                # the frame is paired with an orientation that says so, and the pipeline answers
+                # bad_orientation for it, as for such a sample paired directly.
+                sample = ImuSample(frame.device_time_ns, frame.host_time_ns, _UNUSABLE)
+                self.stats.unusable += 1
         self.stats.frames += 1
         if sample is None:
             self.stats.stale += 1

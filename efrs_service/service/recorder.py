@@ -96,6 +96,12 @@ class Recorder:
         with self._lock:
             if self._active is not None:
                 raise RecordingRequestError(f"recording {self._active.name!r} is already running; stop it first", 409)
+            # The directory itself must be a real one: a file there is a configuration mistake, and a
+            # symlink would take recordings where list() (which follows no links) never shows them.
+            if self.directory.is_symlink():
+                raise RecordingRequestError(f"service.recordings_dir {self.directory} is a symlink; give the real path", 400)
+            if self.directory.exists() and not self.directory.is_dir():
+                raise RecordingRequestError(f"service.recordings_dir {self.directory} is not a directory", 409)
             try:
                 self.directory.mkdir(parents=True, exist_ok=True)
                 # O_EXCL | O_NOFOLLOW: never onto an existing file, nor through a symlink (even a

@@ -6,8 +6,10 @@ import ipaddress
 import logging
 import socket
 import sys
+from typing import Any
 
 import uvicorn
+from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 
 from efrs_service.config import Config
 from efrs_service.service.app import create_app
@@ -15,6 +17,35 @@ from efrs_service.service.app import create_app
 log = logging.getLogger(__name__)
 
 WS_MAX_BYTES = 64 * 1024  # clients only ever send pings
+CLOSE_TIMEOUT_S = 2.0
+
+
+class BoundedCloseProtocol(WebSocketsSansIOProtocol):
+    """uvicorn's WebSocket protocol, but a connection the service closed is gone within
+    CLOSE_TIMEOUT_S even if the peer never reads: uvicorn's own close timer calls
+    transport.close(), which waits for the unsent buffer of such a peer for ever."""
+
+    close_timeout = CLOSE_TIMEOUT_S
+
+    async def send(self, message: Any) -> None:
+        if message.get("type") == "websocket.close" and not self.writable.is_set():
+            # The peer takes nothing: a close frame would queue behind what it never read.
+            self.transport.abort()
+            return
+        await super().send(message)
+        if message.get("type") == "websocket.close" and self.close_timer is not None:
+            self.close_timer.cancel()
+            self.close_timer = self.loop.call_later(self.close_timeout, self.transport.abort)
+
+
+class _NoTraceback(logging.Filter):
+    """A client's invalid UTF-8 is its fault, answered with 1007: one line, not a traceback each."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and "Invalid UTF-8" in record.getMessage():
+            record.exc_info = None
+            record.exc_text = None
+        return True
 
 
 def _is_loopback(host: str) -> bool:
@@ -62,8 +93,9 @@ def serve(config: Config) -> None:
     else:
         log.warning("listening on %s:%d: REACHABLE FROM OTHER HOSTS (service.host / --host)", shown, port)
     app = create_app(config)
+    logging.getLogger("uvicorn.error").addFilter(_NoTraceback())
     server = uvicorn.Server(uvicorn.Config(
-        app, log_level="warning", access_log=False, lifespan="on", ws="websockets-sansio",
+        app, log_level="warning", access_log=False, lifespan="on", ws=BoundedCloseProtocol,
         ws_ping_interval=service.ws_ping_s, ws_ping_timeout=service.ws_ping_s, ws_max_size=WS_MAX_BYTES,
         timeout_graceful_shutdown=3,
     ))  # fmt: skip

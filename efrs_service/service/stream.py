@@ -24,6 +24,7 @@ log = logging.getLogger(__name__)
 SEND_TIMEOUT_S = 2.0
 PONG = json.dumps({"type": "pong"})
 MAX_CLIENT_MESSAGE = 256
+MAX_CLIENT_MESSAGES_PER_S = 50
 
 
 class ProtocolViolation(Exception):
@@ -43,8 +44,18 @@ async def _send(websocket: WebSocket, client: Client, render: Callable[[Estimate
 
 
 async def _receive(websocket: WebSocket, client: Client) -> None:
+    window_start, in_window = 0.0, 0
+    loop = asyncio.get_running_loop()
     while True:
         event = await websocket.receive()
+        # A ping now and then keeps a link alive; a flood of them is an attack on the other clients.
+        now = loop.time()
+        if now - window_start >= 1.0:
+            window_start, in_window = now, 0
+        in_window += 1
+        if in_window > MAX_CLIENT_MESSAGES_PER_S:
+            raise ProtocolViolation(f"more than {MAX_CLIENT_MESSAGES_PER_S} messages in a second")
+        await asyncio.sleep(0)  # let the senders run between a flooding client's frames
         if event["type"] == "websocket.disconnect":
             return
         text = event.get("text")
@@ -86,5 +97,6 @@ async def serve_stream(websocket: WebSocket, hub: Hub, render: Callable[[Estimat
         if close is not None:
             hub.rejected_total += 1
             if websocket.client_state is WebSocketState.CONNECTED:
-                with contextlib.suppress(RuntimeError, OSError, WebSocketDisconnect):  # gone already
-                    await websocket.close(code=close[0], reason=close[1][:120])
+                with contextlib.suppress(RuntimeError, OSError, WebSocketDisconnect, TimeoutError):  # gone already
+                    async with asyncio.timeout(SEND_TIMEOUT_S):  # never held up by a peer that reads nothing
+                        await websocket.close(code=close[0], reason=close[1][:120])
