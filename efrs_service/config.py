@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import os
 import reprlib
+import types
+import typing
 from pathlib import Path
 from types import UnionType
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
@@ -146,7 +148,7 @@ class ClassifierConfig(_Strict):
         # A string, as a file would give it: parse_config's strict JSON validation takes no Path.
         if isinstance(data, dict) and data.get("model") is None:
             precision = data.get("precision", "fp32")
-            if precision in SHIPPED_MODELS:
+            if isinstance(precision, str) and precision in SHIPPED_MODELS:
                 return {**data, "model": str(SHIPPED_MODELS[precision])}
         return data
 
@@ -223,7 +225,9 @@ class LiveSource(_Strict):
     camera_use_case: str | None = Field(
         None, description="Royale use case; default: 45 fps, or what a roypy without numpy can copy in time"
     )
-    camera_exposure: Literal["auto", "manual"] | int = Field("auto", description="auto, manual, or a time in us")
+    camera_exposure: Literal["auto", "manual"] | Annotated[int, Field(gt=0, le=1_000_000)] = Field(
+        "auto", description="auto, manual, or an exposure time in us (> 0)"
+    )
     camera_watchdog_s: float = Field(1.0, gt=0.0, le=30.0, description="no frame this long -> reopen the camera")
     camera_reconnect_backoff_s: tuple[float, float] = Field(
         (0.2, 1.0),
@@ -354,8 +358,48 @@ def _plain(value: Any, key: str, origin: str, seen: list[int], depth: int = 0) -
                       f"(got {reprlib.repr(value)}); quote it if a string is meant")  # fmt: skip
 
 
+def _members(annotation: Any) -> tuple[Any, ...]:
+    if typing.get_origin(annotation) is typing.Annotated:
+        return _members(typing.get_args(annotation)[0])
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        return tuple(m for arg in typing.get_args(annotation) for m in _members(arg))
+    return (annotation,)
+
+
+def _submodel(annotation: Any, value: Any) -> type[BaseModel] | None:
+    models = [m for m in _members(annotation) if isinstance(m, type) and issubclass(m, BaseModel)]
+    if len(models) > 1 and isinstance(value, dict):  # a discriminated union: the member its kind names
+        models = [m for m in models if m.model_fields.get("kind") and m.model_fields["kind"].default == value.get("kind")]
+    return models[0] if len(models) == 1 else None
+
+
+def _numbers_written_otherwise(data: Any, model: type[BaseModel], prefix: str = "") -> list[str]:
+    """Numbers given as booleans or text. YAML 1.1 reads `on`/`yes` as True and a quoted '8000' is
+    text; lax validation would take them as 1 and 8000. A number must be written as one."""
+    if not isinstance(data, dict):
+        return []
+    problems = []
+    for key, value in data.items():
+        field = model.model_fields.get(key) if isinstance(key, str) else None
+        if field is None:
+            continue
+        sub = _submodel(field.annotation, value)
+        members = _members(field.annotation)
+        if sub is not None:
+            problems += _numbers_written_otherwise(value, sub, f"{prefix}{key}.")
+        elif bool not in members and any(m in (int, float) for m in members) and (
+            isinstance(value, bool)
+            or (isinstance(value, str) and not any(m is str or typing.get_origin(m) is Literal for m in members))
+        ):
+            problems.append(f"{prefix}{key}: must be a number, not {type(value).__name__} {reprlib.repr(value)}")
+    return problems
+
+
 def parse_config(data: dict[str, Any] | None, origin: str = "config") -> Config:
     plain = _plain(data or {}, "", origin, [0])
+    written_otherwise = _numbers_written_otherwise(plain, Config)
+    if written_otherwise:
+        raise ConfigError(f"{origin}: " + "; ".join(written_otherwise))
     try:
         return Config.model_validate(plain)
     except ValidationError as exc:

@@ -78,11 +78,7 @@ LEAVES = list(leaves())
 # Keys the source variants share (timing, loop) appear once per variant: the index tells them apart.
 IDS = [f"{leaf.key}[{i}]" for i, leaf in enumerate(LEAVES)]
 # Defects found here in code this file's author may not change, reported; strict: a fix shows up.
-REPORTED = {
-    ("wrong_type", "pipeline.classifier.precision"): "config.py ClassifierConfig._shipped_model_of_precision: "
-    "`precision in SHIPPED_MODELS` raises TypeError (unhashable) for a list or mapping, a traceback instead of a "
-    "ConfigError",
-}
+REPORTED: dict[tuple[str, str], str] = {}  # all fixed
 
 
 def params(test: str, chosen: list[Leaf]) -> list[Any]:
@@ -189,8 +185,6 @@ def test_a_value_of_a_type_yaml_has_but_json_has_not_is_refused_by_name(tmp_path
         load_config(path)
 
 
-@pytest.mark.xfail(strict=True, reason="config.py models validate laxly: YAML 1.1 `on`/`yes` (True) pass as 1 for "
-                   "numbers (window_m 1.0 m, camera_exposure 1 us) and '8000' as a port — reported")
 def test_yaml_booleans_are_not_numbers(tmp_path: Path) -> None:
     # YAML 1.1: `on` is True, which lax validation took as exposure 1 us or window 1.0 m
     path = tmp_path / "on.yaml"
@@ -279,9 +273,6 @@ def test_the_real_command_exits_2_without_a_traceback(tmp_path: Path, bad: str) 
     assert ("source.duration_s" if bad == "field" else "Is a directory") in result.stderr, result.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="config.py LiveSource.camera_exposure: an int exposure has no range in the "
-                   "config (the driver's validate_exposure wants > 0, found only when the camera is built) "
-                   "— reported")
 @pytest.mark.parametrize("exposure", [0, -5])
 def test_a_non_positive_exposure_time_is_a_config_error(exposure: int) -> None:
     assert_config_error({"source": {"kind": "live", "camera_exposure": exposure}}, "source.camera_exposure")
