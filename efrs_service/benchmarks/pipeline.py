@@ -102,7 +102,8 @@ def run(quick: bool) -> list[BenchResult]:
         return reference.ground_slab(frame.points, frame.confidence, reference.ground_rotation(imu.quaternion, mount),
                                      *slab_args)[0]  # fmt: skip
 
-    # The window stage as the pipeline runs it: from the slab's contiguous x and z, and the slab.
+    # The window stage as each pipeline runs it: the new one from the slab's (2, N) x and z rows,
+    # the reference from the (N, 2) slab.
     columns = []
     for frame, imu, _ in pairs:
         xz, _ = slab_columns(frame.points, frame.confidence, ground_rotation(imu.quaternion, mount), *slab_args)

@@ -68,6 +68,8 @@ class SideView:
     slab: np.ndarray  # (N, 2) x ahead, z up, metres
     window: Window
     image: np.ndarray  # uint8 (size, size)
+    # The window's farthest x when stage 3 had it at hand (a pass over the window's points less).
+    window_far_m: float | None = None
 
 
 def side_view(
@@ -101,10 +103,10 @@ def side_view(
         timings["align_slab"] = (t1 - t0) / 1e6
     if slab.shape[0] < geometry.min_slab_points:
         return InvalidReason.TOO_FEW_SLAB_POINTS, int(slab.shape[0])
-    window, image = window_image(columns, geometry.window_m, geometry.pixel_m, geometry.image_size)
+    window, image, window_far_m = window_image(columns, geometry.window_m, geometry.pixel_m, geometry.image_size)
     if timings is not None:
         timings["window_image"] = (clock() - t1) / 1e6
-    return SideView(slab, window, image)
+    return SideView(slab, window, image, window_far_m)
 
 
 class Pipeline:
@@ -147,7 +149,7 @@ class Pipeline:
         raw = int(probabilities.argmax())
         t3 = clock()
         timings["classify"] = (t3 - t2) / 1e6
-        window_far_m = float(window.points[:, 0].max())
+        window_far_m = view.window_far_m if view.window_far_m is not None else float(window.points[:, 0].max())
         filtered = self.filter.update(probabilities, window_far_m)
         t4 = clock()
         timings["filter"] = (t4 - t3) / 1e6

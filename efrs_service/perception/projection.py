@@ -53,8 +53,8 @@ def crop_window(slab_xz: np.ndarray, window_m: float) -> Window:
     """The window (see `window_mask`) of an (N, 2) slab."""
     if slab_xz.shape[0] == 0:
         return Window(slab_xz, 0.0, 0.0)
-    inside, x_min, z_min = window_mask(np.ascontiguousarray(slab_xz[:, 0]), np.ascontiguousarray(slab_xz[:, 1]),
-                                       window_m)  # fmt: skip
+    x, z = np.ascontiguousarray(slab_xz[:, 0]), np.ascontiguousarray(slab_xz[:, 1])
+    inside, x_min, z_min = window_mask(x, z, window_m)
     return Window(select_rows(slab_xz, inside), x_min, z_min)
 
 
@@ -82,12 +82,14 @@ def binary_image(window: Window, pixel_m: float, size: int) -> np.ndarray:
     return occupancy(points[:, 0], points[:, 1], window.x_min, window.z_min, pixel_m, size)
 
 
-def window_image(columns: np.ndarray, window_m: float, pixel_m: float, size: int) -> tuple[Window, np.ndarray]:
+def window_image(
+    columns: np.ndarray, window_m: float, pixel_m: float, size: int
+) -> tuple[Window, np.ndarray, float | None]:
     """`crop_window` and `binary_image` of a slab at once, from its finite x and z as the rows of
-    a (2, N) float32 array."""
+    a (2, N) float32 array; and the window's farthest x (None for no points)."""
     image = np.zeros((size, size), dtype=np.uint8)
     if columns.shape[1] == 0:
-        return Window(np.zeros((0, 2), dtype=columns.dtype), 0.0, 0.0), image
+        return Window(np.zeros((0, 2), dtype=columns.dtype), 0.0, 0.0), image, None
     x, z = columns[0], columns[1]
     inside, x_min, z_min = window_mask(x, z, window_m)
     if not inside.all():
@@ -105,4 +107,4 @@ def window_image(columns: np.ndarray, window_m: float, pixel_m: float, size: int
     points = np.empty((x.shape[0], 2), dtype=x.dtype)
     points[:, 0] = x
     points[:, 1] = z
-    return Window(points, x_min, z_min), image
+    return Window(points, x_min, z_min), image, float(x.max())
