@@ -351,10 +351,11 @@ class ReplayClock:
 class _ReplaySource(Generic[T]):
     kind = ""
     noun = ""
+    history_default = 1024
 
     def __init__(
         self, source: str | Path | Playback, timing: Timing | None = None, *, clock: ReplayClock | None = None,
-        speed: float = 1.0, history_size: int = 1024, loop: bool = False,
+        speed: float = 1.0, history_size: int | None = None, loop: bool = False,
     ) -> None:
         path = Path(source.name) if not isinstance(source, str | Path) else Path(source)
         if clock is None:
@@ -371,7 +372,8 @@ class _ReplaySource(Generic[T]):
         self._latest: T | None = None
         self._delivered = 0
         self._skipped = 0
-        self._history: collections.deque[T] = collections.deque(maxlen=history_size)
+        self._history: collections.deque[T] = collections.deque(
+            maxlen=history_size if history_size is not None else self.history_default)
         self._times: collections.deque[int] = collections.deque(maxlen=64)
         self._state = SensorState.CLOSED
         self._last_error: str | None = None
@@ -568,6 +570,7 @@ class ReplayCamera(_ReplaySource[DepthFrame]):
 
     kind = "depth"
     noun = "frame"
+    history_default = 32  # a frame is ~0.5 MB: a long history would be most of a served replay's memory
 
     def _items(self, start: int) -> Any:
         return self.clock.playback.frames(start)
@@ -594,8 +597,9 @@ class ReplayImu(_ReplaySource[ImuSample]):
 
 
 def open_replay(
-    source: str | Path | Playback, timing: Timing = "realtime", speed: float = 1.0, loop: bool = False
+    source: str | Path | Playback, timing: Timing = "realtime", speed: float = 1.0, loop: bool = False,
+    frame_history: int | None = None,
 ) -> tuple[ReplayCamera, ReplayImu]:
     """A camera and an IMU replaying one recording on a shared clock (not yet connected)."""
     clock = ReplayClock(source, timing, speed=speed, loop=loop)
-    return ReplayCamera(source, clock=clock), ReplayImu(source, clock=clock)
+    return ReplayCamera(source, clock=clock, history_size=frame_history), ReplayImu(source, clock=clock)

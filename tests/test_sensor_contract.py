@@ -16,6 +16,7 @@ from drivers.types import DepthFrame, ImuSample, SensorState
 from drivers.xsens import XsensImu
 from efrs_service.config import ReplaySource, SimulatedSource
 from efrs_service.sensing.factory import SensorPair, SensorSetupError, open_sensors
+from fakes.replay import open_replay
 from fakes.roypy_fake import make_roypy
 from fakes.xsens import MtiEmulator
 
@@ -134,7 +135,8 @@ def test_a_finite_source_says_it_finished() -> None:
 
 
 def test_a_looping_replay_stays_monotonic_and_marks_each_lap() -> None:
-    pair = open_sensors(ReplaySource(path=BUNDLED, timing="fast", loop=True))
+    camera, imu = open_replay(BUNDLED, timing="fast", loop=True, frame_history=1024)  # keep every frame to check
+    pair = SensorPair(camera, imu, "replay", clock=camera.clock)
     count = pair.clock.count("depth")
     with pair.camera, pair.imu:
         frames = []
