@@ -1,7 +1,7 @@
 """The single-pass geometry stages give what the frozen pre-rewrite stages (benchmarks/reference.py) gave.
 
 Frames: a simulated indoor walk, a noisier outdoor one (down stairs, 15 fps) and both bundled
-recordings, about 590 frames. Where the two differ at all it is float32 rounding: the new
+recordings, over 500 frames. Where the two differ at all it is float32 rounding: the new
 stages compute the ground coordinates with cv2.transform, the old ones with a BLAS matmul, and
 the two can round the last bit of x or z differently. Hence slab and window points are compared
 to 2 float32 ulps at 4 m (1e-6 m), and a window point that sits exactly on a pixel edge may land
@@ -26,10 +26,12 @@ from efrs_service.perception.alignment import (
     flying_pixels,
     ground_rotation,
     ground_slab,
+    interleave,
+    slab_columns,
 )
 from efrs_service.perception.classes import NUM_CLASSES
 from efrs_service.perception.pipeline import Pipeline, SideView, side_view
-from efrs_service.perception.projection import Window, binary_image, crop_window
+from efrs_service.perception.projection import Window, binary_image, crop_window, window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs, tread_lines
 from efrs_service.perception.step import paired_frames
@@ -264,3 +266,17 @@ def test_stairs_match_the_reference_on_synthetic_flights(dtype) -> None:
             new = tread_lines(points, d, 3, rows_per_band=rows_per_band)
             old = reference._tread_lines(reference._Grid(points, d, 0.01, rows_per_band), 3)
             assert new == old, (trial, rows_per_band)
+
+
+def test_window_image_is_crop_window_and_binary_image(frames) -> None:
+    # Training draws its images through crop_window + binary_image, the pipeline through
+    # window_image: the two must be the same function of the slab.
+    for frame, imu, _ in frames[::5]:
+        columns, _ = slab_columns(frame.points, frame.confidence, ground_rotation(imu.quaternion, MOUNT), *SLAB_ARGS)
+        slab = interleave(columns)
+        window, image, far = window_image(columns, GEOMETRY.window_m, GEOMETRY.pixel_m, GEOMETRY.image_size)
+        expected = crop_window(slab, GEOMETRY.window_m)
+        np.testing.assert_array_equal(window.points, expected.points)
+        assert (window.x_min, window.z_min) == (expected.x_min, expected.z_min)
+        np.testing.assert_array_equal(image, binary_image(expected, GEOMETRY.pixel_m, GEOMETRY.image_size))
+        assert far == float(expected.points[:, 0].max())

@@ -52,32 +52,35 @@ def ground_rotation(imu_quaternion: tuple[float, float, float, float], camera_to
     sideways component; roll and pitch, which gravity observes, are kept.
     """
     try:
-        w, x, y, z = (float(v) for v in imu_quaternion)
+        w, x, y, z = map(float, imu_quaternion)
     except (TypeError, ValueError):
         w = x = y = z = math.nan
     norm = math.sqrt(w * w + x * x + y * y + z * z)
     if not norm >= 1e-6 or not math.isfinite(norm):
         quaternion_to_matrix(imu_quaternion)  # raises the OrientationError that says why
-    # Plain floats: for 3 x 3 matrices numpy's per-call cost is most of the time of this stage.
+    # Plain floats, written out: for 3 x 3 matrices numpy's per-call cost (and even Python's
+    # loops) would be most of the time of this stage.
     w, x, y, z = w / norm, x / norm, y / norm, z / norm
-    r_enu_imu = (
-        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
-    )
+    a0, a1, a2 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    b0, b1, b2 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    c0, c1, c2 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
     mount = _mount_axes(camera_to_imu) if isinstance(camera_to_imu, tuple) else _axes(camera_to_imu)
-    r = [[row[0] * m[0] + row[1] * m[1] + row[2] * m[2] for m in mount] for row in r_enu_imu]
-    forward_x, forward_y = r[0][2], r[1][2]
+    (m00, m10, m20), (m01, m11, m21), (m02, m12, m22) = mount
+    # ENU <- camera = ENU <- IMU (the quaternion's matrix, rows a, b, c) times the mount.
+    r00, r01, r02 = a0 * m00 + a1 * m10 + a2 * m20, a0 * m01 + a1 * m11 + a2 * m21, a0 * m02 + a1 * m12 + a2 * m22
+    r10, r11, r12 = b0 * m00 + b1 * m10 + b2 * m20, b0 * m01 + b1 * m11 + b2 * m21, b0 * m02 + b1 * m12 + b2 * m22
+    r20, r21, r22 = c0 * m00 + c1 * m10 + c2 * m20, c0 * m01 + c1 * m11 + c2 * m21, c0 * m02 + c1 * m12 + c2 * m22
+    forward_x, forward_y = r02, r12
     if math.hypot(forward_x, forward_y) < 1e-3:
         # Looking straight down: the camera's "up" (-y) is then the best forward direction.
-        forward_x, forward_y = -r[0][1], -r[1][1]
+        forward_x, forward_y = -r01, -r11
     heading = math.atan2(forward_y, forward_x)
     c, s = math.cos(heading), math.sin(heading)
     return np.array(
         [
-            [c * a + s * b for a, b in zip(r[0], r[1], strict=True)],
-            [c * b - s * a for a, b in zip(r[0], r[1], strict=True)],
-            r[2],
+            [c * r00 + s * r10, c * r01 + s * r11, c * r02 + s * r12],
+            [c * r10 - s * r00, c * r11 - s * r01, c * r12 - s * r02],
+            [r20, r21, r22],
         ]
     )
 
