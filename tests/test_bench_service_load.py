@@ -27,7 +27,7 @@ def test_load_bench_measures_and_leaves_no_server_or_thread() -> None:
     for result in run.results:
         assert isinstance(result, BenchResult)
         assert result.target, result
-        reported_only = result.name.endswith("cpu_percent_of_one_core")
+        reported_only = result.name.endswith(("cpu_percent_of_one_core", "rss_slope_mb_per_h"))  # too short
         assert result.passed is None if reported_only else isinstance(result.passed, bool), result
     by = {r.name.removeprefix("service_load."): r for r in run.results}
     ws, rest = by["capture_to_ws_ms"], by["rest_estimate_ms"]

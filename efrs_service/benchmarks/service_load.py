@@ -71,6 +71,7 @@ LATENCY_P99_MS = 10.0
 MAX_GAP_S = 0.3
 RSS_GROWTH_MB = 10.0
 RSS_SLOPE_MB_PER_H = 10.0
+SLOPE_MIN_WINDOW_S = 600.0
 LOOP_RATE_HZ = 44.5
 REST_P99_MS = 10.0  # the stream's budget: the service bench's 2 ms is for 20 clients, not 100
 REST_RATE_SHARE = 0.95
@@ -255,7 +256,7 @@ def _proc_status(pid: int) -> dict[str, int]:
     out = {}
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         key, _, value = line.partition(":")
-        if key in ("VmRSS", "VmHWM", "Threads"):
+        if key in ("VmRSS", "VmHWM", "RssAnon", "RssFile", "Threads"):
             out[key] = int(value.split()[0])
     return out
 
@@ -271,6 +272,7 @@ async def _sample(control: Any, pid: int, t0: float) -> dict[str, Any]:
     return {
         "t_s": round((s0 + s1) / 2 - t0, 3),
         "rss_mb": round(proc["VmRSS"] / 1024, 2), "hwm_mb": round(proc["VmHWM"] / 1024, 2),
+        "anon_mb": round(proc["RssAnon"] / 1024, 2), "file_mb": round(proc["RssFile"] / 1024, 2),
         "threads": proc["Threads"], "threads_listed": len(status["threads"]),
         "thread_ids": {t["native_id"]: t["name"] for t in status["threads"]},
         "tids": [int(tid) for tid in os.listdir(f"/proc/{pid}/task")],
@@ -298,8 +300,8 @@ class _Load:
 
 
 async def _rss_steady(pid: int) -> None:
-    """Until the server's RSS stops climbing: the replay stand-in keeps its last 1024 decoded frames
-    (~0.5 GB, full after ~23 s at 45 fps), which the window's growth must not count as the load's."""
+    """Until the server's RSS stops climbing: the replay stand-in fills its history of decoded frames
+    first (it once held 1024 of them, ~0.5 GB after 23 s), which is not the load's growth."""
     deadline = time.monotonic() + RSS_SETTLE_MAX_S
     rss = _proc_status(pid)["VmRSS"]
     while time.monotonic() < deadline:
@@ -547,12 +549,16 @@ def _results(load: _Load, prefix: str, poll_hz: float) -> list[BenchResult]:
             f"<= {RSS_GROWTH_MB:g} MB from the start of the window to its end", bool(growth <= RSS_GROWTH_MB),
             {"rss_start_mb": first["rss_mb"], "rss_end_mb": last["rss_mb"], "rss_max_mb": max(rss),
              "rss_before_clients_mb": pre["rss_mb"], "rss_after_clients_mb": post["rss_mb"],
-             "hwm_mb": last["hwm_mb"], "rss_series_mb": "/".join(f"{v:.1f}" for v in rss)},
+             "hwm_mb": last["hwm_mb"], "anon_growth_mb": _r(last["anon_mb"] - first["anon_mb"], 2),
+             "file_growth_mb": _r(last["file_mb"] - first["file_mb"], 2),
+             "rss_series_mb": "/".join(f"{v:.1f}" for v in rss)},
         ),
         BenchResult(
             f"{prefix}.rss_slope_mb_per_h", "MB/h", slope, slope, len(window),
-            f"<= {RSS_SLOPE_MB_PER_H:g} MB/h (least squares over the window's second half)",
-            bool(slope <= RSS_SLOPE_MB_PER_H),
+            f"<= {RSS_SLOPE_MB_PER_H:g} MB/h (least squares over the window's second half; judged on soaks of "
+            f">= {SLOPE_MIN_WINDOW_S / 60:g} min)",
+            # Minutes of samples extrapolated to an hour say more about the allocator's warm-up than a leak.
+            bool(slope <= RSS_SLOPE_MB_PER_H) if load.window_s >= SLOPE_MIN_WINDOW_S else None,
             {"whole_window_mb_per_h": _r(_slope_per_h(window, "rss_mb"), 2),
              "sample_s": _r(span / max(1, len(window) - 1), 1), "window_s": _r(load.window_s, 1)},
         ),
@@ -630,9 +636,11 @@ def measure(load_s: float, *, warmup_s: float = 5.0, clients: int = CLIENTS, slo
                 try:
                     base = _wait_url(proc, stdout_path, stderr_path, START_TIMEOUT_S)
                     _wait_ready(httpx, proc, base, stderr_path, START_TIMEOUT_S)
-                    load = asyncio.run(asyncio.wait_for(
-                        _load(base, proc.pid, clients, slow, pollers, poll_hz, warmup_s, load_s, sample_s, settle_rss),
-                        warmup_s + RSS_SETTLE_MAX_S + load_s + SLOW_READ_TIMEOUT_S + SETTLE_S + 60.0))  # fmt: skip
+                    with asyncio.Runner(loop_factory=_loop_factory()) as runner:
+                        load = runner.run(asyncio.wait_for(
+                            _load(base, proc.pid, clients, slow, pollers, poll_hz, warmup_s, load_s, sample_s,
+                                  settle_rss),
+                            warmup_s + RSS_SETTLE_MAX_S + load_s + SLOW_READ_TIMEOUT_S + SETTLE_S + 60.0))  # fmt: skip
                 finally:
                     _stop(proc)
             server_log = stderr_path.read_text(errors="replace")
@@ -644,6 +652,16 @@ def measure(load_s: float, *, warmup_s: float = 5.0, clients: int = CLIENTS, slo
                "load_avg_after": os.getloadavg(), "server_warnings": [
                    line for line in server_log.splitlines() if " WARNING " in line or " ERROR " in line][:50]}  # fmt: skip
     return LoadRun(results, proc.pid, proc.returncode, load.samples, details)
+
+
+def _loop_factory() -> Any:
+    """uvloop when installed, as uvicorn serves on it: this process's own event-loop time is in every
+    receipt stamp, and uvloop takes ~10 % of a core off its ~75 % for 100 clients and 4 pollers."""
+    try:
+        import uvloop
+    except ImportError:
+        return None
+    return uvloop.new_event_loop
 
 
 def soak_seconds() -> float:
