@@ -224,6 +224,64 @@ def test_a_slow_client_gets_the_newest_message_and_a_count_not_a_backlog() -> No
     assert got_fast == list(range(1, 51)) and newest == [50] and conflated == 49
 
 
+def test_a_client_that_keeps_up_gets_one_shared_frame_written_straight_to_its_socket() -> None:
+    async def scenario() -> tuple[list[bytes], list[bytes], int]:
+        hub = Hub()
+        framed: list[int] = []
+
+        def frame_of(message: EstimateMessage) -> bytes:
+            framed.append(message.seq)
+            return f"frame {message.seq}".encode()
+
+        hub.bind(asyncio.get_running_loop(), frame_of)
+        a_wrote: list[bytes] = []
+        b_wrote: list[bytes] = []
+        hub.add(Client("a", lambda f: a_wrote.append(f) or True))
+        hub.add(Client("b", lambda f: b_wrote.append(f) or True))
+        for seq in range(1, 6):
+            hub._deliver(_message(seq))
+        return a_wrote, b_wrote, len(framed)
+
+    a_wrote, b_wrote, framings = asyncio.run(scenario())
+    assert a_wrote == b_wrote == [f"frame {seq}".encode() for seq in range(1, 6)]
+    assert framings == 5  # once per message, not once per client
+
+
+def test_a_client_that_falls_behind_is_conflated_and_never_overtaken_by_a_direct_write() -> None:
+    async def scenario() -> tuple[list[object], int]:
+        hub = Hub()
+        hub.bind(asyncio.get_running_loop(), lambda m: f"frame {m.seq}".encode())
+        order: list[object] = []
+        writable = True
+
+        def write(frame: bytes) -> bool:
+            if writable:
+                order.append(frame.decode())
+            return writable
+
+        client = Client("c", write)
+        hub.add(client)
+        hub._deliver(_message(1))  # written directly
+        writable = False
+        hub._deliver(_message(2))  # its buffer is full: into the slot
+        hub._deliver(_message(3))  # replaces 2 in the slot
+        writable = True
+        hub._deliver(_message(4))  # writable again, but 3 waits in the slot: 4 must not overtake it
+        _, held = await client.next()  # the sender task takes the slot...
+        hub._deliver(_message(5))  # ...and while it sends, nothing is written past it
+        order.append(f"task {held.seq}")
+        client.sending = False
+        _, held = await client.next()
+        order.append(f"task {held.seq}")
+        client.sending = False
+        hub._deliver(_message(6))  # caught up: direct again
+        return order, client.conflated
+
+    order, conflated = asyncio.run(scenario())
+    assert order == ["frame 1", "task 4", "task 5", "frame 6"]
+    assert conflated == 2  # 2 and 3 replaced unsent
+
+
 def test_the_loop_thread_hands_each_message_to_the_event_loop_once() -> None:
     async def scenario() -> tuple[int, int]:
         hub = Hub()

@@ -123,6 +123,8 @@ def test_fifty_websocket_clients_all_get_every_message_in_order(server: Server) 
     gaps = sum(b - a - 1 for messages in streams for a, b in itertools.pairwise(messages)
                for a, b in [(a["seq"], b["seq"])])  # fmt: skip
     assert gaps <= 50, f"{gaps} messages missed across 50 clients"
+    # Clients that keep up are written to by the hub's fan-out, one framing for all of them.
+    assert server.get("/api/v1/status").json()["clients"]["direct_writes"] >= 50 * 20
 
 
 def test_a_client_that_sends_garbage_is_closed_with_1008_and_others_go_on(server: Server) -> None:

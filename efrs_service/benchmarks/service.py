@@ -1,5 +1,6 @@
 """The live service end to end: `efrs serve` as a subprocess replaying a 45 fps walk in real time,
-loaded from this process by 20 WebSocket clients and one REST client polling at 200 Hz.
+loaded by 20 WebSocket clients (this process, uvloop) and one REST client polling at 200 Hz (a
+process of its own), all lean (`clients`), so what is measured is the service.
 
 Measured: frame capture -> message received on each WebSocket (the server stamps the frame's
 receipt on the host's CLOCK_MONOTONIC, which this process reads too), REST round trips, the
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from efrs_service.benchmarks.clients import poller_result, run_async, start_poller, ws_client
 from efrs_service.benchmarks.timing import BenchResult
 from efrs_service.config import load_config
 from efrs_service.errors import UsageError
@@ -48,7 +50,7 @@ class _Window:
 
 @dataclass
 class _Load:
-    ws_received: list[list[tuple[int, str]]]  # per client: (monotonic ns at receipt, raw text)
+    ws_received: list[list[tuple[int, bytes]]]  # per client: (monotonic ns at receipt, payload)
     rest_ms: list[float]
     rest_errors: int
     window_s: float
@@ -188,100 +190,57 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def _ws_client(url: str, window: _Window, sink: list[tuple[int, str]]) -> None:
-    """Receives until cancelled. No timeout around recv(): asyncio.wait_for would add a task and an
-    event-loop pass to every message, on this side of the measurement."""
-    from websockets.asyncio.client import connect
-
-    # No permessage-deflate, which this client offers by default and uvicorn accepts: the
-    # prosthesis's controller is taken not to inflate, so plain frames are what is measured.
-    # No keep-alive pings either: nothing but messages crosses the socket.
-    async with connect(url, compression=None, ping_interval=None, open_timeout=10, close_timeout=2) as ws:
-        while True:
-            raw = await ws.recv()
-            now = time.monotonic_ns()
-            # Parsed after the window, so twenty clients decoding JSON do not delay each other's stamps.
-            if window.open:
-                sink.append((now, raw))
-
-
-async def _poll(client: Any, hz: float, window: _Window, stop: asyncio.Event, sink: list[float],
-                errors: list[int]) -> None:  # fmt: skip
-    loop = asyncio.get_running_loop()
-    period = 1.0 / hz
-    due = loop.time()
-    while not stop.is_set():
-        counted = window.open
-        t0 = time.perf_counter_ns()
-        try:
-            response = await client.get("/api/v1/estimate")
-            ok = response.status_code == 200
-        except Exception:  # a failed request is counted, not fatal: the figures say how many
-            ok = False
-        elapsed_ms = (time.perf_counter_ns() - t0) / 1e6
-        if counted and ok:
-            sink.append(elapsed_ms)
-        elif counted:
-            errors.append(1)
-        due += period
-        delay = due - loop.time()
-        if delay > 0:
-            await asyncio.sleep(delay)
-        else:
-            due = loop.time()  # behind schedule: go on from now rather than burst to catch up
-
-
 async def _load(base: str, pid: int, clients: int, poll_hz: float, warmup_s: float, load_s: float) -> _Load:
     import httpx
 
     ws_url = base.replace("http://", "ws://", 1) + "/api/v1/stream"
-    window, stop = _Window(), asyncio.Event()
-    received: list[list[tuple[int, str]]] = [[] for _ in range(clients)]
-    rest_ms: list[float] = []
-    rest_errors: list[int] = []
-    limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
-    async with httpx.AsyncClient(base_url=base, timeout=2.0, limits=limits) as poller, \
-            httpx.AsyncClient(base_url=base, timeout=5.0) as control:  # fmt: skip
-        receivers = [asyncio.create_task(_ws_client(ws_url, window, sink)) for sink in received]
-        tasks = list(receivers)
-        if poll_hz > 0:
-            tasks.append(asyncio.create_task(_poll(poller, poll_hz, window, stop, rest_ms, rest_errors)))
-        try:
-            await asyncio.sleep(warmup_s)
-            for task in tasks:
-                if task.done():
-                    task.result()  # a client that could not connect: its error, now
-            s0 = time.monotonic()
-            before = (await control.get("/api/v1/status")).raise_for_status().json()
-            s1 = time.monotonic()
-            threads0 = thread_cpu_seconds(pid)
-            cpu0, bench0, t0 = cpu_seconds(pid), time.process_time(), time.monotonic()
-            window.open = True
-            await asyncio.sleep(load_s)
-            window.open = False
-            cpu1, bench1, t1 = cpu_seconds(pid), time.process_time(), time.monotonic()
-            threads1 = thread_cpu_seconds(pid)
-            s2 = time.monotonic()
-            after = (await control.get("/api/v1/status")).raise_for_status().json()
-            s3 = time.monotonic()
-        finally:
-            stop.set()
-            for task in receivers:
-                task.cancel()  # closes each socket with a close handshake, bounded by close_timeout
-            done, pending = await asyncio.wait(tasks, timeout=5.0) if tasks else (set(), set())
-            for task in pending:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-        for task in done:
-            if not task.cancelled() and task.exception() is not None:
-                raise task.exception()  # type: ignore[misc]
+    window = _Window()
+    received: list[list[tuple[int, bytes]]] = [[] for _ in range(clients)]
+    # The poller runs in its own process over the whole run; its requests inside the window count.
+    poller = start_poller(base, poll_hz, warmup_s + load_s + 1.0) if poll_hz > 0 else None
+    try:
+        async with httpx.AsyncClient(base_url=base, timeout=5.0) as control:
+            tasks = [asyncio.create_task(ws_client(ws_url, lambda: window.open, sink)) for sink in received]
+            try:
+                await asyncio.sleep(warmup_s)
+                for task in tasks:
+                    if task.done():
+                        task.result()  # a client that could not connect or was closed: its error, now
+                s0 = time.monotonic()
+                before = (await control.get("/api/v1/status")).raise_for_status().json()
+                s1 = time.monotonic()
+                threads0 = thread_cpu_seconds(pid)
+                cpu0, bench0, t0_ns = cpu_seconds(pid), time.process_time(), time.monotonic_ns()
+                window.open = True
+                await asyncio.sleep(load_s)
+                window.open = False
+                cpu1, bench1, t1_ns = cpu_seconds(pid), time.process_time(), time.monotonic_ns()
+                threads1 = thread_cpu_seconds(pid)
+                s2 = time.monotonic()
+                after = (await control.get("/api/v1/status")).raise_for_status().json()
+                s3 = time.monotonic()
+                closed_early = [task for task in tasks if task.done()]
+            finally:
+                for task in tasks:
+                    task.cancel()  # each sends a close frame and waits briefly for the server's end
+                await asyncio.gather(*tasks, return_exceptions=True)
+            for task in closed_early:
+                if not task.cancelled() and task.exception() is not None:
+                    raise task.exception()  # type: ignore[misc]
+        polls = await asyncio.to_thread(poller_result, poller, 30.0) if poller is not None else []
+    finally:
+        if poller is not None and poller.poll() is None:
+            poller.kill()
+            poller.wait()
+    in_window = [(elapsed / 1e6, status) for start, elapsed, status in polls if t0_ns <= start < t1_ns]
     names = {t["native_id"]: t["name"] for t in before.get("threads", [])}
     by_name: dict[str, float] = {}
     for tid, seconds in threads1.items():
         name = names.get(tid, "other")
         by_name[name] = by_name.get(name, 0.0) + seconds - threads0.get(tid, 0.0)
-    return _Load(received, rest_ms, len(rest_errors), t1 - t0, before, after, (s2 + s3 - s0 - s1) / 2,
-                 cpu1 - cpu0, bench1 - bench0, by_name)  # fmt: skip
+    return _Load(received, [ms for ms, status in in_window if status == 200],
+                 sum(1 for _, status in in_window if status != 200), (t1_ns - t0_ns) / 1e9, before, after,
+                 (s2 + s3 - s0 - s1) / 2, cpu1 - cpu0, bench1 - bench0, by_name)  # fmt: skip
 
 
 def _delta(load: _Load, *keys: str) -> int:
@@ -298,6 +257,13 @@ def _split(name: str, samples_ms: list[float]) -> dict[str, float]:
         return {}
     return {f"{name}_p50": round(float(np.median(samples_ms)), 3),
             f"{name}_p99": round(float(np.percentile(samples_ms, 99)), 3)}  # fmt: skip
+
+
+def _server_loop_ms(load: _Load) -> dict[str, float]:
+    """The server's own account of a frame's processing (the last 512 frames), to split
+    capture -> publish into waiting for the loop and working on the frame."""
+    loop_ms = load.status_after.get("loop", {}).get("loop_ms") or {}
+    return {f"server_loop_{k}": v for k, v in loop_ms.items()}
 
 
 def _results(load: _Load, clients: int, poll_hz: float) -> tuple[list[BenchResult], int]:
@@ -338,12 +304,12 @@ def _results(load: _Load, clients: int, poll_hz: float) -> tuple[list[BenchResul
             {"clients": clients, "messages": messages, "no_frame": no_frame, "per_client_min": min(per_client, default=0),
              "conflated": _delta(load, "clients", "conflated"), "poll_hz": poll_hz, "ws_compression": "none",
              "max_ms": round(float(np.max(ws)), 3), **_split("capture_to_publish", processing),
-             **_split("publish_to_ws", delivery)},
+             **_split("publish_to_ws", delivery), **_server_loop_ms(load)},
         ),
         BenchResult(
             "service.rest_estimate_ms", "ms", rest_p50, rest_p99, len(load.rest_ms), "p99 <= 2 ms at 200 Hz",
             bool(rest_p99 <= 2.0 and achieved_hz >= 0.95 * poll_hz and load.rest_errors == 0),
-            {"achieved_hz": round(achieved_hz, 1), "errors": load.rest_errors, "keep_alive": "yes"},
+            {"achieved_hz": round(achieved_hz, 1), "errors": load.rest_errors, "keep_alive": "yes", "client": "http.client in its own process"},
         ),
         BenchResult(
             "service.loop_rate_hz", "Hz", rate_hz, rate_hz, processed, ">= 44.5 Hz, no frame skipped by the loop",
@@ -401,7 +367,7 @@ def measure(walk_s: float, load_s: float, *, warmup_s: float = 1.0, clients: int
                     base = _wait_url(proc, stdout_path, stderr_path, START_TIMEOUT_S)
                     _wait_ready(httpx, proc, base, stderr_path, START_TIMEOUT_S)
                     start_s = time.monotonic() - t0
-                    load = asyncio.run(asyncio.wait_for(_load(base, proc.pid, clients, poll_hz, warmup_s, load_s),
+                    load = run_async(asyncio.wait_for(_load(base, proc.pid, clients, poll_hz, warmup_s, load_s),
                                                         warmup_s + load_s + 30.0))  # fmt: skip
                 finally:
                     _stop(proc)

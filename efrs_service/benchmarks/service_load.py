@@ -33,16 +33,15 @@ from typing import Any
 
 import numpy as np
 
+from efrs_service.benchmarks.clients import poller_result, run_async, start_poller, ws_client
 from efrs_service.benchmarks.service import (
     FPS,
     MAX_RATE_HZ,
     START_TIMEOUT_S,
-    _poll,
     _stop,
     _wait_ready,
     _wait_url,
     _Window,
-    _ws_client,
     cpu_seconds,
     render_walk,
     server_command,
@@ -112,7 +111,7 @@ def _head(raw: str | bytes) -> tuple[int, int | None, int]:
 
 class _Receipts:
     """One well-behaved client's window as numbers, not text: 90 clients for 30 minutes would hold
-    gigabytes of messages. `service._ws_client` appends to it as to its list."""
+    gigabytes of messages. `clients.ws_client` appends to it as to its list."""
 
     def __init__(self) -> None:
         self.count = 0
@@ -126,7 +125,7 @@ class _Receipts:
         self._last_ns: int | None = None
         self._last_seq: int | None = None
 
-    def append(self, item: tuple[int, str]) -> None:
+    def append(self, item: tuple[int, bytes]) -> None:
         now, raw = item
         seq, capture, publish = _head(raw)
         self.count += 1
@@ -145,13 +144,8 @@ class _Receipts:
 
 
 async def _steady(url: str, window: _Window, sink: _Receipts) -> None:
-    from websockets.exceptions import ConnectionClosed
-
-    try:
-        await _ws_client(url, window, sink)  # type: ignore[arg-type]
-    except ConnectionClosed as exc:
-        # Recorded, not raised: the figures say how many well-behaved clients the server dropped.
-        sink.closed = str(exc.rcvd.code if exc.rcvd is not None else 1006)
+    # A close is recorded, not raised: the figures say how many well-behaved clients the server dropped.
+    sink.closed = str(await ws_client(url, lambda: window.open, sink))
 
 
 @dataclass
@@ -324,8 +318,8 @@ async def _load(base: str, pid: int, clients: int, slow: int, pollers: int, poll
     window, stop = _Window(), asyncio.Event()
     steady = [_Receipts() for _ in range(clients - slow)]
     slows = [_Slow() for _ in range(slow)]
-    rest: list[tuple[array, list[int]]] = [(array("f"), []) for _ in range(pollers)]
-    limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
+    # Pollers in processes of their own, bounded by the longest the run can take; stopped at the end.
+    longest_s = warmup_s + (RSS_SETTLE_MAX_S if settle_rss else 0.0) + load_s + 60.0
     samples: list[dict[str, Any]] = []
     marks: list[list[int]] = []
     t_origin = time.monotonic()
@@ -334,13 +328,11 @@ async def _load(base: str, pid: int, clients: int, slow: int, pollers: int, poll
         # server's close of the idle connection fails.
         control = await stack.enter_async_context(httpx.AsyncClient(
             base_url=base, timeout=5.0, limits=httpx.Limits(max_keepalive_connections=0)))  # fmt: skip
-        polls = [await stack.enter_async_context(httpx.AsyncClient(base_url=base, timeout=2.0, limits=limits))
-                 for _ in range(pollers)]  # fmt: skip
         samples.append(await _sample(control, pid, t_origin))
+        poller_procs = [start_poller(base, poll_hz, longest_s) for _ in range(pollers)]
+        stack.callback(_kill, poller_procs)
         receivers = [asyncio.create_task(_steady(ws_url, window, sink)) for sink in steady]
         others = [asyncio.create_task(_slow_client(host, int(port), stop, s, warmup_s + load_s)) for s in slows]
-        others += [asyncio.create_task(_poll(c, poll_hz, window, stop, sink, errors))
-                   for c, (sink, errors) in zip(polls, rest, strict=True)]  # fmt: skip
         tasks = receivers + others
         try:
             await asyncio.sleep(warmup_s)
@@ -381,6 +373,8 @@ async def _load(base: str, pid: int, clients: int, slow: int, pollers: int, poll
         for task in done:
             if not task.cancelled() and task.exception() is not None:
                 raise task.exception()  # type: ignore[misc]
+        rest = [_window_polls(await asyncio.to_thread(poller_result, proc, 30.0, stop=True), t0, t1)
+                for proc in poller_procs]  # fmt: skip
         # What the server holds once everyone left: a leak shows as descriptors or threads above the first sample.
         deadline = time.monotonic() + SETTLE_S
         while True:
@@ -392,6 +386,21 @@ async def _load(base: str, pid: int, clients: int, slow: int, pollers: int, poll
     return _Load(steady, slows, rest, samples, marks, t1 - t0, cpu1 - cpu0, bench1 - bench0,
                  _by_name(threads0, threads1, samples[1]["thread_ids"]), warmed_s,
                  (load_avg0, load_avg1))  # fmt: skip
+
+
+def _kill(procs: list[Any]) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _window_polls(polls: list[tuple[int, int, int]], t0: float, t1: float) -> tuple[array, list[int]]:
+    """One poller's round trips (ms) and failures that started inside the window."""
+    start_ns, end_ns = t0 * 1e9, t1 * 1e9
+    inside = [(elapsed, status) for start, elapsed, status in polls if start_ns <= start < end_ns]
+    return array("f", [elapsed / 1e6 for elapsed, status in inside if status == 200]), \
+        [status for _, status in inside if status != 200]  # fmt: skip
 
 
 def _by_name(before: dict[int, float], after: dict[int, float], names: dict[int, str]) -> dict[str, float]:
@@ -636,11 +645,10 @@ def measure(load_s: float, *, warmup_s: float = 5.0, clients: int = CLIENTS, slo
                 try:
                     base = _wait_url(proc, stdout_path, stderr_path, START_TIMEOUT_S)
                     _wait_ready(httpx, proc, base, stderr_path, START_TIMEOUT_S)
-                    with asyncio.Runner(loop_factory=_loop_factory()) as runner:
-                        load = runner.run(asyncio.wait_for(
-                            _load(base, proc.pid, clients, slow, pollers, poll_hz, warmup_s, load_s, sample_s,
-                                  settle_rss),
-                            warmup_s + RSS_SETTLE_MAX_S + load_s + SLOW_READ_TIMEOUT_S + SETTLE_S + 60.0))  # fmt: skip
+                    # On uvloop, as uvicorn serves: this process's event-loop time is in every receipt stamp.
+                    load = run_async(asyncio.wait_for(
+                        _load(base, proc.pid, clients, slow, pollers, poll_hz, warmup_s, load_s, sample_s, settle_rss),
+                        warmup_s + RSS_SETTLE_MAX_S + load_s + SLOW_READ_TIMEOUT_S + SETTLE_S + 60.0))  # fmt: skip
                 finally:
                     _stop(proc)
             server_log = stderr_path.read_text(errors="replace")
@@ -652,16 +660,6 @@ def measure(load_s: float, *, warmup_s: float = 5.0, clients: int = CLIENTS, slo
                "load_avg_after": os.getloadavg(), "server_warnings": [
                    line for line in server_log.splitlines() if " WARNING " in line or " ERROR " in line][:50]}  # fmt: skip
     return LoadRun(results, proc.pid, proc.returncode, load.samples, details)
-
-
-def _loop_factory() -> Any:
-    """uvloop when installed, as uvicorn serves on it: this process's own event-loop time is in every
-    receipt stamp, and uvloop takes ~10 % of a core off its ~75 % for 100 clients and 4 pollers."""
-    try:
-        import uvloop
-    except ImportError:
-        return None
-    return uvloop.new_event_loop
 
 
 def soak_seconds() -> float:

@@ -34,7 +34,7 @@ from efrs_service.service.message import EstimateMessage, Reason, Renderer, as_s
 from efrs_service.service.recorder import RecordingRequestError
 from efrs_service.service.runtime import ServiceRuntime
 from efrs_service.service.status import readiness, status_report
-from efrs_service.service.stream import serve_stream
+from efrs_service.service.stream import serve_stream, text_frame
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +130,7 @@ def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: Se
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         rt = runtime if runtime is not None else ServiceRuntime(config, sensors=sensors, clock=clock)
-        rt.hub.bind(asyncio.get_running_loop())
+        rt.hub.bind(asyncio.get_running_loop(), lambda m: text_frame(render(m, clock())))
         app.state.runtime = rt
         rt.start()
         try:

@@ -1,31 +1,45 @@
 """From the loop thread to every client: one hand-over per message, conflation per client.
 
 The loop thread calls `publish()`, which schedules one callback on the event loop. That
-callback stores the message as the latest, wakes long-polls and puts it in each WebSocket
-client's one-message slot. A client that is still sending the previous message finds its slot
-overwritten (counted as conflated), so nobody builds a backlog and a stuck client slows no one.
+callback stores the message as the latest and wakes long-polls. To each WebSocket client it
+writes the message's frame, rendered and framed once for all of them, straight to the socket
+when the client is keeping up. A client that is not (its socket's buffer is full, or its own
+sender still holds an earlier message) gets the message in its one-message slot instead, which
+its sender task sends when it can; a newer message overwrites the slot (counted as conflated),
+so nobody builds a backlog and a stuck client slows no one.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Callable
 
 from efrs_service.service.message import EstimateMessage
 
 log = logging.getLogger(__name__)
 
 
-class Client:
-    """One WebSocket subscriber: the newest message it has not been sent yet, and replies owed."""
+WriteFrame = Callable[[bytes], bool]  # writes a framed message now, or says it cannot
 
-    def __init__(self, name: str) -> None:
+
+class Client:
+    """One WebSocket subscriber: the newest message it has not been sent yet, and replies owed.
+    With `write_frame`, messages go straight to its socket while it keeps up."""
+
+    def __init__(self, name: str, write_frame: WriteFrame | None = None) -> None:
         self.name = name
+        self.write_frame = write_frame
         self.conflated = 0
         self.sent = 0
+        self.sending = False  # its sender task holds a message: a direct write now would overtake it
         self._slot: EstimateMessage | None = None
         self._replies: list[str] = []
         self._ready = asyncio.Event()
+
+    @property
+    def keeps_up(self) -> bool:
+        return self.write_frame is not None and self._slot is None and not self.sending
 
     def offer(self, message: EstimateMessage) -> None:
         if self._slot is not None:
@@ -43,21 +57,26 @@ class Client:
         self._ready.clear()
         replies, self._replies = self._replies, []
         message, self._slot = self._slot, None
+        self.sending = message is not None
         return replies, message
 
 
 class Hub:
     def __init__(self) -> None:
         self.latest: EstimateMessage | None = None
+        self.direct_total = 0  # messages written straight to a socket by the fan-out
         self.clients: set[Client] = set()
         self.conflated_closed = 0  # conflation counts of clients already gone
         self.connected_total = 0
         self.rejected_total = 0  # clients closed for sending garbage or stalling
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._frame_of: Callable[[EstimateMessage], bytes] | None = None
         self._new = asyncio.Event()
 
-    def bind(self, loop: asyncio.AbstractEventLoop) -> None:
+    def bind(self, loop: asyncio.AbstractEventLoop, frame_of: Callable[[EstimateMessage], bytes] | None = None) -> None:
+        """`frame_of`: a message as sent now, as a complete WebSocket frame (for direct writes)."""
         self._loop = loop
+        self._frame_of = frame_of
 
     # -- the loop thread ----------------------------------------------------------------
 
@@ -78,7 +97,15 @@ class Hub:
         self.latest = message
         woken, self._new = self._new, asyncio.Event()
         woken.set()
+        frame: bytes | None = None
         for client in self.clients:
+            if client.keeps_up and self._frame_of is not None:
+                if frame is None:
+                    frame = self._frame_of(message)
+                if client.write_frame(frame):  # type: ignore[misc]  # keeps_up: it has one
+                    client.sent += 1
+                    self.direct_total += 1
+                    continue
             client.offer(message)
 
     async def wait_after(self, seq: int, timeout_s: float) -> EstimateMessage | None:

@@ -49,6 +49,7 @@ _MAX_WAIT_S = 0.02
 _TIMINGS_KEPT = 512
 _VIEW_POINTS = 2000
 _STATUS_EVERY_NS = 50_000_000
+_YIELD_S = 0.0001
 
 
 @dataclass
@@ -278,6 +279,9 @@ class ProcessingLoop:
         self._last_invalid_ns = None
         self._finished = False
         self._emit(message)
+        # Give the GIL up for a moment: the event loop, woken by the hand-over, sends the message
+        # now instead of after this thread's bookkeeping (up to a switch interval, 0.5 ms).
+        time.sleep(_YIELD_S)
         self._update_view(message, now)
         if self._on_frame is not None:
             imu = tuple(self._imu_pending)

@@ -10,9 +10,12 @@ from typing import Any
 
 import uvicorn
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+from websockets.http11 import Request
+from websockets.protocol import State
 
 from efrs_service.config import Config
 from efrs_service.service.app import create_app
+from efrs_service.service.stream import WRITE_FRAME
 
 log = logging.getLogger(__name__)
 
@@ -21,11 +24,34 @@ CLOSE_TIMEOUT_S = 2.0
 
 
 class BoundedCloseProtocol(WebSocketsSansIOProtocol):
-    """uvicorn's WebSocket protocol, but a connection the service closed is gone within
-    CLOSE_TIMEOUT_S even if the peer never reads: uvicorn's own close timer calls
-    transport.close(), which waits for the unsent buffer of such a peer for ever."""
+    """uvicorn's WebSocket protocol, with two changes:
+
+    - a connection the service closed is gone within CLOSE_TIMEOUT_S even if the peer never
+      reads: uvicorn's own close timer calls transport.close(), which waits for the unsent
+      buffer of such a peer for ever;
+    - the app may write a frame it serialised once for every client (`WRITE_FRAME` in the scope's
+      extensions) straight to the socket, instead of one ASGI send, one task wake-up and one
+      framing per client and message.
+    """
 
     close_timeout = CLOSE_TIMEOUT_S
+
+    def handle_connect(self, event: Request) -> None:
+        super().handle_connect(event)
+        scope = getattr(self, "scope", None)
+        if scope is not None:  # the ASGI task it created has not run yet: it sees the extension
+            scope["extensions"][WRITE_FRAME] = self.write_frame
+
+    def write_frame(self, frame: bytes) -> bool:
+        """Writes `frame` (a complete unmasked server frame) now, if the connection is open with no
+        extension that would change its bytes and the transport is below its high-water mark.
+        False: not written, and the caller keeps the message for the connection's own sender."""
+        if (not self.handshake_complete or self.close_sent or self.initial_response is not None
+                or self.conn.state is not State.OPEN or self.conn.extensions or not self.writable.is_set()
+                or self.transport.is_closing()):  # fmt: skip
+            return False
+        self.transport.write(frame)
+        return True
 
     async def send(self, message: Any) -> None:
         if message.get("type") == "websocket.close" and not self.writable.is_set():
@@ -95,7 +121,9 @@ def serve(config: Config) -> None:
     app = create_app(config)
     logging.getLogger("uvicorn.error").addFilter(_NoTraceback())
     server = uvicorn.Server(uvicorn.Config(
-        app, log_level="warning", access_log=False, lifespan="on", ws=BoundedCloseProtocol,
+        # No permessage-deflate: each client's compressor would cost CPU per message for ~600-byte
+        # messages, and make every client's bytes differ, where one framing now serves them all.
+        app, log_level="warning", access_log=False, lifespan="on", ws=BoundedCloseProtocol, ws_per_message_deflate=False,
         ws_ping_interval=service.ws_ping_s, ws_ping_timeout=service.ws_ping_s, ws_max_size=WS_MAX_BYTES,
         timeout_graceful_shutdown=3,
     ))  # fmt: skip

@@ -15,6 +15,7 @@ import logging
 from collections.abc import Callable
 
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
+from websockets.frames import Frame, Opcode
 
 from efrs_service.service.hub import Client, Hub
 from efrs_service.service.message import EstimateMessage
@@ -22,9 +23,16 @@ from efrs_service.service.message import EstimateMessage
 log = logging.getLogger(__name__)
 
 SEND_TIMEOUT_S = 2.0
+# The scope extension under which the server offers to write a prepared frame (service.server).
+WRITE_FRAME = "efrs.websocket.write_frame"
 PONG = json.dumps({"type": "pong"})
 MAX_CLIENT_MESSAGE = 256
 MAX_CLIENT_MESSAGES_PER_S = 50
+
+
+def text_frame(text: str) -> bytes:
+    """`text` as one unmasked WebSocket text frame, the bytes a server sends with no extension."""
+    return Frame(Opcode.TEXT, text.encode()).serialize(mask=False)
 
 
 class ProtocolViolation(Exception):
@@ -39,7 +47,10 @@ async def _send(websocket: WebSocket, client: Client, render: Callable[[Estimate
             for text in replies:
                 await websocket.send_text(text)
             if message is not None:
-                await websocket.send_text(render(message))
+                try:
+                    await websocket.send_text(render(message))
+                finally:
+                    client.sending = False
                 client.sent += 1
 
 
@@ -71,9 +82,11 @@ async def _receive(websocket: WebSocket, client: Client) -> None:
 
 
 async def serve_stream(websocket: WebSocket, hub: Hub, render: Callable[[EstimateMessage], str]) -> None:
-    """`render` turns a message into the JSON text sent, with its age at send time."""
+    """`render` turns a message into the JSON text sent, with its age at send time. Where the
+    server offers direct writes, the hub sends most messages itself; this task sends the rest."""
     await websocket.accept()
-    client = Client(f"{websocket.client.host}:{websocket.client.port}" if websocket.client else "?")
+    name = f"{websocket.client.host}:{websocket.client.port}" if websocket.client else "?"
+    client = Client(name, websocket.scope.get("extensions", {}).get(WRITE_FRAME))
     hub.add(client)
     sender = asyncio.create_task(_send(websocket, client, render), name=f"ws-send-{client.name}")
     receiver = asyncio.create_task(_receive(websocket, client), name=f"ws-recv-{client.name}")
