@@ -317,3 +317,20 @@ def test_an_old_valid_message_is_never_sent_as_valid() -> None:
     assert as_sent(fresh, 1_099 * 10**6, 100.0).valid
     old = as_sent(fresh, 1_101 * 10**6, 100.0)
     assert not old.valid and old.reason is Reason.STALE and old.mode is None and old.age_ms == 101.0
+
+
+def test_max_hz_sends_what_is_due_and_every_change_of_validity_at_once() -> None:
+    from efrs_service.service.message import SensorHealth, SensorsHealth
+
+    health = SensorHealth(state="streaming", rate_hz=45.0, age_ms=1.0)
+    sensors = SensorsHealth(camera=health, imu=health)
+
+    def message(seq: int, t_ms: int, reason: Reason = Reason.CAMERA_STALE) -> EstimateMessage:
+        return without_frame(seq, t_ms * 1_000_000, sensors, reason)
+
+    client = Client("capped", max_hz=10)  # one message in 100 ms
+    sent = [m.seq for m in (message(s, 22 * s) for s in range(1, 11)) if client.wants(m)]
+    assert sent == [1, 6]  # at 22 and 132 ms; the next is due at 232
+    assert client.rate_skipped == 8
+    assert client.wants(message(11, 225, Reason.IMU_STALE))  # a new reason goes out at once
+    assert Client("uncapped").wants(message(1, 0)) and Client("uncapped").wants(message(2, 1))

@@ -237,3 +237,85 @@ def test_a_port_in_use_is_a_clear_error(tmp_path: Path) -> None:
             timeout=60, cwd=tmp_path,
         )  # fmt: skip
     assert result.returncode == 2 and f"cannot listen on 127.0.0.1:{port}" in result.stderr
+
+
+async def _read_slowly(url: str, reads: int, every_s: float) -> list[float]:
+    """Age of each message when this client reads it (capture -> read, same host clock), reading
+    one message every `every_s`: what a controller that polls its socket slowly acts on."""
+    ages = []
+    async with connect(url, compression=None) as ws:
+        for _ in range(reads):
+            await asyncio.sleep(every_s)
+            message = json.loads(await asyncio.wait_for(ws.recv(), 5))
+            if message["capture_host_ns"] is not None:
+                ages.append((time.monotonic_ns() - message["capture_host_ns"]) / 1e9)
+    return ages
+
+
+def test_a_slow_reader_with_max_hz_reads_fresh_messages_and_one_without_reads_its_own_queue(server: Server) -> None:
+    async def run() -> tuple[list[float], list[float]]:
+        return await asyncio.gather(_read_slowly(server.ws_url + "?max_hz=2", 10, 0.4),
+                                    _read_slowly(server.ws_url, 10, 0.4))  # fmt: skip
+
+    capped, uncapped = asyncio.run(run())
+    # Sent at most every 0.5 s (a change of `valid` at once), read within 0.4 s: one at a time.
+    assert len(capped) >= 8 and max(capped) < 1.0, capped
+    # The hazard the cap is for: the server conflates, but what sits in the client's own buffers
+    # ages while it reads one message at a time. `age_ms` is the age at send, not at read.
+    assert max(uncapped) > 1.5, uncapped
+    assert server.get("/api/v1/status").json()["clients"]["rate_skipped"] > 0
+
+
+def test_max_hz_never_delays_bad_news(server: Server) -> None:
+    async def run() -> float:
+        async with connect(server.ws_url + "?max_hz=0.2", compression=None) as ws:
+            first = json.loads(await asyncio.wait_for(ws.recv(), 5))  # the latest, at once
+            assert first["seq"] >= 1
+            t0 = time.monotonic()
+            assert server.post("/api/v1/replay", json={"paused": True}, headers=AUTH).status_code == 200
+            try:
+                while True:  # a 5 s cap, yet the change of `valid` comes at once
+                    message = json.loads(await asyncio.wait_for(ws.recv(), 2))
+                    if not message["valid"]:
+                        return time.monotonic() - t0
+            finally:
+                assert server.post("/api/v1/replay", json={"paused": False}, headers=AUTH).status_code == 200
+
+    assert asyncio.run(run()) < 0.5
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "abc", "1e9"])
+def test_a_bad_max_hz_is_refused_with_1008_naming_it(server: Server, value: str) -> None:
+    async def run() -> websockets.ConnectionClosed:
+        async with connect(server.ws_url + f"?max_hz={value}") as ws:
+            with pytest.raises(websockets.ConnectionClosed) as closed:
+                await asyncio.wait_for(ws.recv(), 5)
+            return closed.value
+
+    closed = asyncio.run(run())
+    assert closed.rcvd is not None and closed.rcvd.code == 1008 and "max_hz" in closed.rcvd.reason
+
+
+def test_a_client_that_stops_reading_has_only_a_few_messages_queued_for_it(server: Server) -> None:
+    host, port = server.url.split("//")[1].strip("/").split(":")
+    stuck = socket.socket()
+    stuck.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a microcontroller-sized buffer
+    stuck.connect((host, int(port)))
+    stuck.sendall(b"GET /api/v1/stream HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  b"Sec-WebSocket-Key: " + base64.b64encode(os.urandom(16)) + b"\r\nSec-WebSocket-Version: 13\r\n\r\n")
+    try:
+        time.sleep(4.0)  # reads nothing: 100 messages are published meanwhile, and it is closed (1013)
+        stuck.settimeout(0.5)
+        received = b""
+        deadline = time.monotonic() + 3.0  # bounded: a server that never closes it fails on the count
+        try:
+            while time.monotonic() < deadline and (chunk := stuck.recv(65536)):
+                received += chunk
+        except (ConnectionResetError, TimeoutError):
+            pass
+    finally:
+        stuck.close()
+    queued = received.count(b'"seq":')
+    # Its own 4 KiB and the server's bound (2 KiB unsent in the kernel, 4 KiB in the transport):
+    # ~20 of the ~600-byte messages at most, where the kernel's defaults held ~200.
+    assert 1 <= queued <= 30, queued

@@ -27,15 +27,32 @@ class Client:
     """One WebSocket subscriber: the newest message it has not been sent yet, and replies owed.
     With `write_frame`, messages go straight to its socket while it keeps up."""
 
-    def __init__(self, name: str, write_frame: WriteFrame | None = None) -> None:
+    def __init__(self, name: str, write_frame: WriteFrame | None = None, max_hz: float | None = None) -> None:
         self.name = name
         self.write_frame = write_frame
         self.conflated = 0
+        self.rate_skipped = 0  # left out under the client's own max_hz
         self.sent = 0
+        self._interval_ns = 0 if max_hz is None else int(1e9 / max_hz)
+        self._next_due_ns = 0
+        self._last_key: tuple[object, ...] | None = None
         self.sending = False  # its sender task holds a message: a direct write now would overtake it
         self._slot: EstimateMessage | None = None
         self._replies: list[str] = []
         self._ready = asyncio.Event()
+
+    def wants(self, message: EstimateMessage) -> bool:
+        """Under the client's max_hz, a message goes out when it is due, or at once when `valid` or
+        `reason` changes: a rate cap never delays bad news (nor the end of it). A change of mode
+        waits for its turn, as the client asked."""
+        if self._interval_ns == 0:
+            return True
+        key = (message.valid, message.reason)
+        if key == self._last_key and message.publish_host_ns < self._next_due_ns:
+            self.rate_skipped += 1
+            return False
+        self._last_key, self._next_due_ns = key, message.publish_host_ns + self._interval_ns
+        return True
 
     @property
     def keeps_up(self) -> bool:
@@ -67,6 +84,7 @@ class Hub:
         self.direct_total = 0  # messages written straight to a socket by the fan-out
         self.clients: set[Client] = set()
         self.conflated_closed = 0  # conflation counts of clients already gone
+        self.rate_skipped_closed = 0
         self.connected_total = 0
         self.rejected_total = 0  # clients closed for sending garbage or stalling
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -99,6 +117,8 @@ class Hub:
         woken.set()
         frame: bytes | None = None
         for client in self.clients:
+            if not client.wants(message):
+                continue
             if client.keeps_up and self._frame_of is not None:
                 if frame is None:
                     frame = self._frame_of(message)
@@ -125,14 +145,19 @@ class Hub:
     def add(self, client: Client) -> None:
         self.clients.add(client)
         self.connected_total += 1
-        if self.latest is not None:
+        if self.latest is not None and client.wants(self.latest):
             client.offer(self.latest)
 
     def remove(self, client: Client) -> None:
         if client in self.clients:
             self.clients.discard(client)
             self.conflated_closed += client.conflated
+            self.rate_skipped_closed += client.rate_skipped
 
     @property
     def conflated_total(self) -> int:
         return self.conflated_closed + sum(c.conflated for c in self.clients)
+
+    @property
+    def rate_skipped_total(self) -> int:
+        return self.rate_skipped_closed + sum(c.rate_skipped for c in self.clients)

@@ -24,8 +24,9 @@ CLOSE_TIMEOUT_S = 2.0
 
 
 class BoundedCloseProtocol(WebSocketsSansIOProtocol):
-    """uvicorn's WebSocket protocol, with two changes:
+    """uvicorn's WebSocket protocol, with three changes:
 
+    - what a connection may hold unsent is a few messages (`bound_send_queue`), not ~100;
     - a connection the service closed is gone within CLOSE_TIMEOUT_S even if the peer never
       reads: uvicorn's own close timer calls transport.close(), which waits for the unsent
       buffer of such a peer for ever;
@@ -35,6 +36,10 @@ class BoundedCloseProtocol(WebSocketsSansIOProtocol):
     """
 
     close_timeout = CLOSE_TIMEOUT_S
+
+    def connection_made(self, transport: Any) -> None:
+        super().connection_made(transport)
+        bound_send_queue(transport)
 
     def handle_connect(self, event: Request) -> None:
         super().handle_connect(event)
@@ -79,6 +84,25 @@ def _is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return host == "localhost"
+
+
+# A WebSocket's unsent bytes, in the kernel (TCP_NOTSENT_LOWAT) and in the transport (its
+# high-water mark): a few ~600-byte messages each. A reader that falls behind stops being written
+# to within a few messages and gets the newest one from its slot when it catches up; left at the
+# defaults (64 KiB each), ~200 messages, minutes of them for a client reading one a second, would
+# queue in front of it.
+WS_NOTSENT_LOWAT_BYTES = 2048
+WS_TRANSPORT_HIGH_BYTES = 4096
+
+
+def bound_send_queue(transport: Any) -> None:
+    sock = transport.get_extra_info("socket")
+    if sock is not None and hasattr(socket, "TCP_NOTSENT_LOWAT"):
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NOTSENT_LOWAT, WS_NOTSENT_LOWAT_BYTES)
+        except OSError as exc:  # not TCP (a test's socket pair): the transport's own bound still holds
+            log.debug("TCP_NOTSENT_LOWAT not set: %s", exc)
+    transport.set_write_buffer_limits(high=WS_TRANSPORT_HIGH_BYTES)
 
 
 # Accepted connections inherit the listener's send buffer. Left to autotune, the kernel would

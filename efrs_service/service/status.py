@@ -69,7 +69,7 @@ def status_report(rt: ServiceRuntime) -> dict[str, Any]:
         },
         "clients": {"websocket": len(rt.hub.clients), "connected_total": rt.hub.connected_total,
                     "conflated": rt.hub.conflated_total, "rejected": rt.hub.rejected_total,
-                    "direct_writes": rt.hub.direct_total},
+                    "direct_writes": rt.hub.direct_total, "rate_skipped": rt.hub.rate_skipped_total},
         "recording": recording.describe() if recording is not None else None,
         "last_recording": last_recording.describe() if last_recording is not None else None,
         "replay": None if clock is None else {"paused": clock.paused, "loop": clock.loop, "finished": clock.finished},

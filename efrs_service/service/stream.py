@@ -28,6 +28,21 @@ WRITE_FRAME = "efrs.websocket.write_frame"
 PONG = json.dumps({"type": "pong"})
 MAX_CLIENT_MESSAGE = 256
 MAX_CLIENT_MESSAGES_PER_S = 50
+MAX_HZ_LIMIT = 1000.0
+
+
+def _max_hz(websocket: WebSocket) -> float | None:
+    """`?max_hz=N`: the client's own rate cap, for a client that reads slower than the stream."""
+    raw = websocket.query_params.get("max_hz")
+    if raw is None:
+        return None
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 < value <= MAX_HZ_LIMIT:  # NaN fails too
+        raise ProtocolViolation(f"max_hz={raw[:20]!r}: a number of messages a second in (0, {MAX_HZ_LIMIT:g}]")
+    return value
 
 
 def text_frame(text: str) -> bytes:
@@ -85,8 +100,14 @@ async def serve_stream(websocket: WebSocket, hub: Hub, render: Callable[[Estimat
     """`render` turns a message into the JSON text sent, with its age at send time. Where the
     server offers direct writes, the hub sends most messages itself; this task sends the rest."""
     await websocket.accept()
+    try:
+        max_hz = _max_hz(websocket)
+    except ProtocolViolation as exc:
+        hub.rejected_total += 1
+        await websocket.close(code=1008, reason=str(exc)[:120])
+        return
     name = f"{websocket.client.host}:{websocket.client.port}" if websocket.client else "?"
-    client = Client(name, websocket.scope.get("extensions", {}).get(WRITE_FRAME))
+    client = Client(name, websocket.scope.get("extensions", {}).get(WRITE_FRAME), max_hz)
     hub.add(client)
     sender = asyncio.create_task(_send(websocket, client, render), name=f"ws-send-{client.name}")
     receiver = asyncio.create_task(_receive(websocket, client), name=f"ws-recv-{client.name}")
