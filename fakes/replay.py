@@ -60,6 +60,9 @@ class Playback(Protocol):
     def imu_samples(self, start: int = 0) -> Iterator[ImuSample]: ...
 
 
+DELIVERED_KEPT = 2048
+
+
 class RecordingPlayback:
     """A recording file; every call to frames() / imu_samples() reads it afresh (one reader per thread)."""
 
@@ -151,8 +154,9 @@ class ReplayClock:
         self._next = 0
         self._allowed = 0
         self._last_ns: int | None = None
-        # What was delivered, in order: (timeline index, kind). Tests check the ordering.
-        self.delivered: collections.deque[tuple[int, str]] = collections.deque(maxlen=100_000)
+        # The last deliveries, in order: (timeline index, kind), for tests of the ordering. Short:
+        # at 100 000 a served replay filled it for 11 minutes (~10 MB), which read as a leak.
+        self.delivered: collections.deque[tuple[int, str]] = collections.deque(maxlen=DELIVERED_KEPT)
 
     # -- the looped timeline: event i is recorded event i % n of lap i // n --------------------
 

@@ -194,40 +194,7 @@ def bounded(call: Callable[[], object], timeout_s: float, what: str) -> object:
 
 
 def start_configured(tmp_path: Path, service: dict, *extra: str):
-    """`efrs serve` on the bundled replay in a subprocess on a free port of 127.0.0.1, with the
-    given service section (tests/test_service_server.py's start_server fixes its own)."""
-    import subprocess
-    import sys
+    """`efrs serve` on the bundled replay with the given service section (no token unless given)."""
+    from tests.test_service_server import start_server
 
-    import httpx
-
-    from tests.test_service_server import BUNDLED, Server, stop_server
-
-    config = tmp_path / "config.yaml"
-    config.write_text(json.dumps({
-        "source": {"kind": "replay", "path": str(BUNDLED), "timing": "realtime", "loop": True},
-        "service": {"host": "127.0.0.1", "ws_ping_s": 60.0, **service},
-    }))  # fmt: skip
-    log = tmp_path / "server.log"  # a file, not a pipe: a chatty server must never block on a full pipe
-    with log.open("w") as stderr:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "efrs_service", "--config", str(config), "serve", "--port", "0", *extra],
-            stdout=subprocess.PIPE, stderr=stderr, text=True, cwd=tmp_path, env={**os.environ, "OMP_NUM_THREADS": "1"},
-        )  # fmt: skip
-    assert process.stdout is not None
-    line = process.stdout.readline()
-    if "http://" not in line:
-        process.kill()
-        process.wait(5)
-        raise AssertionError(f"server did not start: {line!r} {log.read_text()}")
-    server = Server(process, line[line.index("http://"):].split()[0], log)
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            if server.get("/readyz").status_code == 200:
-                return server
-        except httpx.TransportError:
-            pass
-        time.sleep(0.05)
-    stop_server(server)
-    raise AssertionError("server never became ready")
+    return start_server(tmp_path, *extra, service={"host": "127.0.0.1", "ws_ping_s": 60.0, **service})

@@ -10,6 +10,7 @@ import os
 import pytest
 
 from efrs_service.benchmarks import service
+from efrs_service.benchmarks.clients import CLIENT_NICE, raised_priority
 from efrs_service.benchmarks.timing import BenchResult
 
 NAMES = ["service.capture_to_ws_ms", "service.rest_estimate_ms", "service.loop_rate_hz",
@@ -36,3 +37,16 @@ def test_service_bench_measures_and_leaves_no_server() -> None:
     assert run.server_returncode is not None
     with pytest.raises(ProcessLookupError):
         os.kill(run.server_pid, 0)
+    # The clients' priority is said with the figures, and the server does not inherit it.
+    assert ws.extra["client_priority"] in (f"nice {CLIENT_NICE}", "normal (not root)")
+
+
+def test_raised_priority_is_the_blocks_and_only_where_permitted() -> None:
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    with raised_priority(before - 1) as took:
+        inside = os.getpriority(os.PRIO_PROCESS, 0)
+    assert os.getpriority(os.PRIO_PROCESS, 0) == before
+    if os.geteuid() == 0:
+        assert took and inside == before - 1
+    else:
+        assert not took and inside == before

@@ -168,3 +168,17 @@ def test_bad_replay_arguments_are_refused(recording: Path, tmp_path: Path) -> No
         w.write_imu(ImuSample(0, 0, (1.0, 0.0, 0.0, 0.0)))
     with pytest.raises(RecordingError, match="no frames to replay"):
         ReplayCamera(imu_only)
+
+
+def test_a_looped_replay_keeps_a_bounded_record_of_what_it_delivered(recording: Path) -> None:
+    from fakes.replay import DELIVERED_KEPT
+
+    camera, sensor = open_replay(recording, timing="fast", loop=True)
+    with camera, sensor:
+        deadline = time.monotonic() + 20
+        while camera.status.frames + sensor.status.frames < 2 * DELIVERED_KEPT and time.monotonic() < deadline:
+            time.sleep(0.01)
+        delivered = camera.status.frames + sensor.status.frames
+        kept = len(camera.clock.delivered)
+    assert delivered >= 2 * DELIVERED_KEPT, delivered
+    assert kept <= DELIVERED_KEPT  # what a served replay holds stays put however long it runs

@@ -7,7 +7,10 @@
   process (`python -m efrs_service.benchmarks.clients poll ...`), away from the WebSocket
   clients' event loop, which would otherwise hold its replies up by whole milliseconds.
 
-The benchmark process runs these under uvloop where it is installed (it comes with uvicorn[standard]).
+The benchmark process runs these under uvloop where it is installed (it comes with uvicorn[standard]),
+and, where it may (root), at a raised priority (`raised_priority`): the clients stand in for
+devices of their own, and on a 2-core machine they would otherwise queue for a core behind the
+very server they measure, which a microcontroller on its own board never does.
 """
 
 from __future__ import annotations
@@ -16,12 +19,13 @@ import asyncio
 import contextlib
 import http.client
 import json
+import os
 import signal
 import socket
 import sys
 import threading
 import time
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator
 from typing import Any, Protocol
 from urllib.parse import urlsplit
 
@@ -119,6 +123,25 @@ def run_async(main: Coroutine[Any, Any, Any]) -> Any:
         return runner.run(main)
 
 
+CLIENT_NICE = -10
+
+
+@contextlib.contextmanager
+def raised_priority(nice: int = CLIENT_NICE) -> Iterator[bool]:
+    """The calling thread (Linux: nice is per thread) at `nice` for the block, and processes it
+    starts meanwhile too. Yields whether it took: raising priority needs root or CAP_SYS_NICE."""
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except PermissionError:
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.setpriority(os.PRIO_PROCESS, 0, before)
+
+
 def poll(base: str, hz: float, until_monotonic: float, stopped: Callable[[], bool] = lambda: False,
          path: str = "/api/v1/estimate") -> list[tuple[int, int, int]]:  # fmt: skip
     """GET `path` at `hz` until `until_monotonic` or `stopped()` on one keep-alive connection:
@@ -176,7 +199,9 @@ def _main(argv: list[str]) -> int:
     base, hz, seconds = argv[1], float(argv[2]), float(argv[3])
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    json.dump(poll(base, hz, time.monotonic() + seconds, stop.is_set), sys.stdout)
+    with raised_priority():
+        polls = poll(base, hz, time.monotonic() + seconds, stop.is_set)
+    json.dump(polls, sys.stdout)
     return 0
 
 

@@ -25,7 +25,14 @@ from typing import Any
 import numpy as np
 import yaml
 
-from efrs_service.benchmarks.clients import poller_result, run_async, start_poller, ws_client
+from efrs_service.benchmarks.clients import (
+    CLIENT_NICE,
+    poller_result,
+    raised_priority,
+    run_async,
+    start_poller,
+    ws_client,
+)
 from efrs_service.benchmarks.timing import BenchResult
 from efrs_service.config import load_config
 from efrs_service.errors import UsageError
@@ -367,13 +374,17 @@ def measure(walk_s: float, load_s: float, *, warmup_s: float = 1.0, clients: int
                     base = _wait_url(proc, stdout_path, stderr_path, START_TIMEOUT_S)
                     _wait_ready(httpx, proc, base, stderr_path, START_TIMEOUT_S)
                     start_s = time.monotonic() - t0
-                    load = run_async(asyncio.wait_for(_load(base, proc.pid, clients, poll_hz, warmup_s, load_s),
-                                                        warmup_s + load_s + 30.0))  # fmt: skip
+                    # After the server started: it must not inherit the clients' priority.
+                    with raised_priority() as prioritised:
+                        load = run_async(asyncio.wait_for(_load(base, proc.pid, clients, poll_hz, warmup_s, load_s),
+                                                            warmup_s + load_s + 30.0))  # fmt: skip
                 finally:
                     _stop(proc)
     finally:
         httpx_log.setLevel(level)
     results, messages = _results(load, clients, poll_hz)
+    for result in results:
+        result.extra["client_priority"] = f"nice {CLIENT_NICE}" if prioritised else "normal (not root)"
     details = {"frames": frames, "walk_s": walk_s, "render_s": round(render_s, 2), "start_s": round(start_s, 2)}
     return ServiceRun(results, proc.pid, proc.returncode, messages, details)
 

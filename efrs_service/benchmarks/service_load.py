@@ -33,7 +33,14 @@ from typing import Any
 
 import numpy as np
 
-from efrs_service.benchmarks.clients import poller_result, run_async, start_poller, ws_client
+from efrs_service.benchmarks.clients import (
+    CLIENT_NICE,
+    poller_result,
+    raised_priority,
+    run_async,
+    start_poller,
+    ws_client,
+)
 from efrs_service.benchmarks.service import (
     FPS,
     MAX_RATE_HZ,
@@ -645,16 +652,21 @@ def measure(load_s: float, *, warmup_s: float = 5.0, clients: int = CLIENTS, slo
                 try:
                     base = _wait_url(proc, stdout_path, stderr_path, START_TIMEOUT_S)
                     _wait_ready(httpx, proc, base, stderr_path, START_TIMEOUT_S)
-                    # On uvloop, as uvicorn serves: this process's event-loop time is in every receipt stamp.
-                    load = run_async(asyncio.wait_for(
-                        _load(base, proc.pid, clients, slow, pollers, poll_hz, warmup_s, load_s, sample_s, settle_rss),
-                        warmup_s + RSS_SETTLE_MAX_S + load_s + SLOW_READ_TIMEOUT_S + SETTLE_S + 60.0))  # fmt: skip
+                    # On uvloop, as uvicorn serves: this process's event-loop time is in every receipt
+                    # stamp. Raised in priority after the server started, so the server does not inherit it.
+                    with raised_priority() as prioritised:
+                        load = run_async(asyncio.wait_for(
+                            _load(base, proc.pid, clients, slow, pollers, poll_hz, warmup_s, load_s, sample_s,
+                                  settle_rss),
+                            warmup_s + RSS_SETTLE_MAX_S + load_s + SLOW_READ_TIMEOUT_S + SETTLE_S + 60.0))  # fmt: skip
                 finally:
                     _stop(proc)
             server_log = stderr_path.read_text(errors="replace")
     finally:
         httpx_log.setLevel(level)
     results = _results(load, prefix, poll_hz)
+    for result in results:
+        result.extra["client_priority"] = f"nice {CLIENT_NICE}" if prioritised else "normal (not root)"
     details = {"frames": frames, "walk_s": walk_s, "load_s": load_s, "warmup_s": round(load.warmed_s, 1), "clients": clients,
                "slow": slow, "pollers": pollers, "poll_hz": poll_hz, "load_avg_before": load_avg_before,
                "load_avg_after": os.getloadavg(), "server_warnings": [

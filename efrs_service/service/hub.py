@@ -65,7 +65,8 @@ class Client:
         self._ready.set()
 
     def reply(self, text: str) -> None:
-        """A control reply (a pong), sent by the same task as the messages: one writer per socket."""
+        """A control reply (a pong), sent by the client's sender task. Its writes and the hub's
+        direct ones are each one whole frame in one transport write, so they never interleave."""
         self._replies.append(text)
         self._ready.set()
 
