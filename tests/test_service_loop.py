@@ -289,3 +289,39 @@ def test_a_new_epoch_resets_filter_and_synchroniser_so_no_decision_spans_the_sea
     rig.frame(epoch=1)
     message = rig.loop.run_once(0.0)
     assert message.valid and message.capture_host_ns > old_lap.host_time_ns and resets == [1]
+
+
+def _jittered_walk(rig: Rig, seconds: float, fps: float, jitter_ms: float, seed: int = 0) -> None:
+    """Frames `fps` apart, each up to `jitter_ms` early or late; IMU at 100 Hz; the loop every 1 ms."""
+    rng = np.random.default_rng(seed)
+    period = 1000.0 / fps
+    due = [k * period + rng.uniform(-jitter_ms, jitter_ms) for k in range(1, int(seconds * fps))]
+    t, next_imu = 0.0, 0.0
+    while due:
+        if t >= next_imu:
+            rig.imu_sample()
+            next_imu += 10.0
+        if t >= due[0]:
+            due.pop(0)
+            rig.frame()
+        rig.loop.run_once(0.0)
+        rig.clock.advance(1)
+        t += 1.0
+
+
+@pytest.mark.parametrize("fps", [15.0, 25.0, 45.0])
+def test_a_slow_camera_with_jitter_is_never_called_stale_and_a_stalled_one_is_within_100_ms(fps: float) -> None:
+    rig = Rig(max_rate_hz=60.0)
+    _jittered_walk(rig, 10.0, fps, jitter_ms=15.0)
+    assert rig.loop.stats.processed > 0.95 * 10 * fps
+    spurious = [m.reason for m in rig.published if not m.valid]
+    assert spurious == [], f"{len(spurious)} invalid messages from a healthy {fps:g} fps camera: {spurious[:5]}"
+    # The same camera stalls: the loop still says so before the last frame is max_age old.
+    last_capture = rig.camera.frames[-1].host_time_ns
+    message = None
+    while message is None and rig.clock.t_ns - last_capture <= 100 * MS:
+        rig.imu_sample()
+        message = rig.loop.run_once(0.0)
+        rig.clock.advance(1)
+    assert message is not None and message.reason is Reason.CAMERA_STALE
+    assert (message.publish_host_ns - last_capture) / MS < 100

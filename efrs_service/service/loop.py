@@ -50,6 +50,12 @@ _TIMINGS_KEPT = 512
 _VIEW_POINTS = 2000
 _STATUS_EVERY_NS = 50_000_000
 _YIELD_S = 0.0001
+_LATE_MARGIN_NS = 2_000_000  # the slowest camera's notice still comes this far inside max_age
+_CADENCE_FRAMES = 32
+_CADENCE_MIN = 8  # frames before the period is trusted
+# A frame up to J early and the next up to J late leave a gap of period + 2J: 1.6 periods allow
+# J of 0.3 periods (20 ms at 15 fps) even when the period is still known only to a few ms.
+_LATE_PERIODS = 1.6
 
 
 @dataclass
@@ -140,6 +146,8 @@ class ProcessingLoop:
         # Say why before the REST side's own max_age check would have to: one wait early, so the
         # loop's named reason, not the generic 'stale', is what a poller sees first.
         self._stale_ns = max(self._max_age_ns // 2, self._max_age_ns - int(_MAX_WAIT_S * 1e9))
+        # The last frames' receipt times (per frame: a skipped one counts), for the camera's period.
+        self._cadence: deque[float] = deque(maxlen=_CADENCE_FRAMES)
         self._view_period_ns = int(1e9 / config.view_max_hz)
         self._last_view_ns: int | None = None
         self._imu_cursor = 0
@@ -252,7 +260,9 @@ class ProcessingLoop:
         if frame.epoch > self._epoch:
             self._new_epoch(frame.epoch)
         elif last is not None and last.epoch == frame.epoch:
-            self.stats.skipped += max(0, frame.sequence - last.sequence - 1)
+            passed_over = max(0, frame.sequence - last.sequence - 1)
+            self.stats.skipped += passed_over
+            self._track_period(frame.host_time_ns, passed_over)
         if not self._bucket.take(frame.host_time_ns):
             self.stats.rate_limited += 1
             return None
@@ -318,13 +328,38 @@ class ProcessingLoop:
         self._emit(message)
         return message
 
+    def _track_period(self, t_ns: int, passed_over: int) -> None:
+        if self._cadence and not 0 < t_ns - self._cadence[-1] < self._max_age_ns * (passed_over + 1):
+            self._cadence.clear()  # a stall, or time going back: the cadence starts afresh
+        if self._cadence and passed_over:
+            step = (t_ns - self._cadence[-1]) / (passed_over + 1)
+            self._cadence.extend(self._cadence[-1] + step * (k + 1) for k in range(min(passed_over, _CADENCE_FRAMES)))
+        self._cadence.append(float(t_ns))
+
+    @property
+    def camera_period_ns(self) -> float | None:
+        """The camera's frame period over its last frames, once there are enough of them."""
+        n = len(self._cadence)
+        return (self._cadence[-1] - self._cadence[0]) / (n - 1) if n > _CADENCE_MIN else None
+
+    def _stale_after_ns(self) -> int:
+        """How long after the last frame the loop says the camera is stale: a wait before max_age,
+        but never within a late frame of a slow camera (a 15 fps camera's frames come 67 ms
+        apart, and one 15 ms late after one 15 ms early is normal), and always inside max_age.
+        Until the period is known, the latest that is still inside max_age."""
+        latest = self._max_age_ns - _LATE_MARGIN_NS
+        period = self.camera_period_ns
+        if period is None:
+            return latest
+        return int(min(latest, max(self._stale_ns, _LATE_PERIODS * period)))
+
     def _notice_due_ns(self) -> int:
-        """When an invalid notice is due if no frame comes: just before the last frame is max_age old,
+        """When an invalid notice is due if no frame comes: before the last frame is max_age old,
         then a heartbeat every half of max_age."""
         if self._last_invalid_ns is not None:
             return self._last_invalid_ns + self._max_age_ns // 2
         since = self._last_frame.host_time_ns if self._last_frame is not None else self._started_ns
-        return since + self._stale_ns
+        return since + self._stale_after_ns()
 
     def _next_seq(self) -> int:
         self._seq += 1
