@@ -325,3 +325,13 @@ def test_a_slow_camera_with_jitter_is_never_called_stale_and_a_stalled_one_is_wi
         rig.clock.advance(1)
     assert message is not None and message.reason is Reason.CAMERA_STALE
     assert (message.publish_host_ns - last_capture) / MS < 100
+
+
+def test_a_camera_too_slow_for_max_age_is_said_once_in_the_log(caplog: pytest.LogCaptureFixture) -> None:
+    for fps, warned in ((11.0, True), (15.0, False)):
+        caplog.clear()
+        rig = Rig(max_rate_hz=60.0)
+        with caplog.at_level("WARNING", logger="efrs_service.service.loop"):
+            _jittered_walk(rig, 3.0, fps, jitter_ms=0.0)
+        said = [r for r in caplog.records if "max_age_ms" in r.getMessage()]
+        assert len(said) == (1 if warned else 0), (fps, [r.getMessage() for r in said])

@@ -148,6 +148,7 @@ class ProcessingLoop:
         self._stale_ns = max(self._max_age_ns // 2, self._max_age_ns - int(_MAX_WAIT_S * 1e9))
         # The last frames' receipt times (per frame: a skipped one counts), for the camera's period.
         self._cadence: deque[float] = deque(maxlen=_CADENCE_FRAMES)
+        self._warned_period = False
         self._view_period_ns = int(1e9 / config.view_max_hz)
         self._last_view_ns: int | None = None
         self._imu_cursor = 0
@@ -335,6 +336,12 @@ class ProcessingLoop:
             step = (t_ns - self._cadence[-1]) / (passed_over + 1)
             self._cadence.extend(self._cadence[-1] + step * (k + 1) for k in range(min(passed_over, _CADENCE_FRAMES)))
         self._cadence.append(float(t_ns))
+        period = self.camera_period_ns
+        if period is not None and period >= 0.8 * self._max_age_ns and not self._warned_period:
+            self._warned_period = True  # once: a configuration's problem, not a frame's
+            log.warning("camera frames come every %.0f ms, close to or over service.max_age_ms (%.0f ms): messages "
+                        "will turn invalid between frames; raise max_age_ms or the camera's rate",
+                        period / 1e6, self._max_age_ns / 1e6)  # fmt: skip
 
     @property
     def camera_period_ns(self) -> float | None:
