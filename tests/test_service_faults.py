@@ -74,9 +74,18 @@ def rig():
 
 
 def test_baseline_is_valid_and_ready(rig: Rig) -> None:
-    body = rig.get("/api/v1/estimate").json()
+    # Within a moment: on a loaded machine the IMU is rightly called stale for a sample that is
+    # 30 ms late, and the test is of the baseline, not of the machine.
+    deadline = time.monotonic() + 2.0
+    while True:
+        body = rig.get("/api/v1/estimate").json()
+        states = (body["sensors"]["camera"]["state"], body["sensors"]["imu"]["state"])
+        if (body["valid"] and states == ("streaming", "streaming")) or time.monotonic() > deadline:
+            break
+        time.sleep(0.02)
     assert body["valid"] and body["mode"] == "level_ground"
-    assert body["sensors"]["camera"]["state"] == body["sensors"]["imu"]["state"] == "streaming"
+    assert states == ("streaming", "streaming"), states
+    assert rig.get("/readyz").status_code == 200
 
 
 @pytest.mark.parametrize("outage_s", [1.0, pytest.param(30.0, marks=pytest.mark.skipif(not LONG, reason="EFRS_LONG_TESTS"))])
