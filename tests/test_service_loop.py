@@ -312,7 +312,7 @@ def _jittered_walk(rig: Rig, seconds: float, fps: float, jitter_ms: float, seed:
 @pytest.mark.parametrize("fps", [15.0, 25.0, 45.0])
 def test_a_slow_camera_with_jitter_is_never_called_stale_and_a_stalled_one_is_within_100_ms(fps: float) -> None:
     rig = Rig(max_rate_hz=60.0)
-    _jittered_walk(rig, 10.0, fps, jitter_ms=15.0)
+    _jittered_walk(rig, 10.0, fps, jitter_ms=10.0)
     assert rig.loop.stats.processed > 0.95 * 10 * fps
     spurious = [m.reason for m in rig.published if not m.valid]
     assert spurious == [], f"{len(spurious)} invalid messages from a healthy {fps:g} fps camera: {spurious[:5]}"

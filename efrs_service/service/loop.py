@@ -50,11 +50,11 @@ _TIMINGS_KEPT = 512
 _VIEW_POINTS = 2000
 _STATUS_EVERY_NS = 50_000_000
 _YIELD_S = 0.0001
-_LATE_MARGIN_NS = 2_000_000  # the slowest camera's notice still comes this far inside max_age
+_LATE_MARGIN_NS = 10_000_000  # the slowest camera's notice is due this far inside max_age
 _CADENCE_FRAMES = 32
 _CADENCE_MIN = 8  # frames before the period is trusted
 # A frame up to J early and the next up to J late leave a gap of period + 2J: 1.6 periods allow
-# J of 0.3 periods (20 ms at 15 fps) even when the period is still known only to a few ms.
+# J of 0.3 periods, up to the margin inside max_age (at 15 fps: 90 ms, J up to 11 ms).
 _LATE_PERIODS = 1.6
 
 
@@ -148,6 +148,7 @@ class ProcessingLoop:
         self._stale_ns = max(self._max_age_ns // 2, self._max_age_ns - int(_MAX_WAIT_S * 1e9))
         # The last frames' receipt times (per frame: a skipped one counts), for the camera's period.
         self._cadence: deque[float] = deque(maxlen=_CADENCE_FRAMES)
+        self._period_ns: float | None = None
         self._warned_period = False
         self._view_period_ns = int(1e9 / config.view_max_hz)
         self._last_view_ns: int | None = None
@@ -331,34 +332,35 @@ class ProcessingLoop:
 
     def _track_period(self, t_ns: int, passed_over: int) -> None:
         if self._cadence and not 0 < t_ns - self._cadence[-1] < self._max_age_ns * (passed_over + 1):
-            self._cadence.clear()  # a stall, or time going back: the cadence starts afresh
+            self._cadence.clear()  # a stall, or time going back: measure afresh (the last period stands)
         if self._cadence and passed_over:
             step = (t_ns - self._cadence[-1]) / (passed_over + 1)
             self._cadence.extend(self._cadence[-1] + step * (k + 1) for k in range(min(passed_over, _CADENCE_FRAMES)))
         self._cadence.append(float(t_ns))
-        period = self.camera_period_ns
-        if period is not None and period >= 0.8 * self._max_age_ns and not self._warned_period:
-            self._warned_period = True  # once: a configuration's problem, not a frame's
-            log.warning("camera frames come every %.0f ms, close to or over service.max_age_ms (%.0f ms): messages "
-                        "will turn invalid between frames; raise max_age_ms or the camera's rate",
-                        period / 1e6, self._max_age_ns / 1e6)  # fmt: skip
+        n = len(self._cadence)
+        if n > _CADENCE_MIN:
+            self._period_ns = (self._cadence[-1] - self._cadence[0]) / (n - 1)
+            if self._period_ns >= 0.8 * self._max_age_ns and not self._warned_period:
+                self._warned_period = True  # once: a configuration's problem, not a frame's
+                log.warning("camera frames come every %.0f ms, close to or over service.max_age_ms (%.0f ms): "
+                            "messages will turn invalid between frames; raise max_age_ms or the camera's rate",
+                            self._period_ns / 1e6, self._max_age_ns / 1e6)  # fmt: skip
 
     @property
     def camera_period_ns(self) -> float | None:
-        """The camera's frame period over its last frames, once there are enough of them."""
-        n = len(self._cadence)
-        return (self._cadence[-1] - self._cadence[0]) / (n - 1) if n > _CADENCE_MIN else None
+        """The camera's frame period, measured over its last frames (None until it has given some)."""
+        return self._period_ns
 
     def _stale_after_ns(self) -> int:
         """How long after the last frame the loop says the camera is stale: a wait before max_age,
-        but never within a late frame of a slow camera (a 15 fps camera's frames come 67 ms
-        apart, and one 15 ms late after one 15 ms early is normal), and always inside max_age.
-        Until the period is known, the latest that is still inside max_age."""
+        but not within a late frame of a slow camera (1.6 periods: at 15 fps, frames 67 ms apart
+        may come one 10 ms early and the next 10 ms late), and never later than a margin inside
+        max_age, left for the wake-up and the hand-over on a busy machine. Until the period is
+        known, that latest time."""
         latest = self._max_age_ns - _LATE_MARGIN_NS
-        period = self.camera_period_ns
-        if period is None:
+        if self._period_ns is None:
             return latest
-        return int(min(latest, max(self._stale_ns, _LATE_PERIODS * period)))
+        return int(min(latest, max(self._stale_ns, _LATE_PERIODS * self._period_ns)))
 
     def _notice_due_ns(self) -> int:
         """When an invalid notice is due if no frame comes: before the last frame is max_age old,
