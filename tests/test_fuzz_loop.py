@@ -134,16 +134,22 @@ def test_a_bad_frame_gives_an_explained_message_and_the_loop_goes_on(
     assert_recovers(rig)
 
 
-@pytest.mark.parametrize("name", list(BAD_SAMPLES))
-def test_a_broken_quaternion_gives_an_invalid_message_and_the_loop_goes_on(
-    name: str, caplog: pytest.LogCaptureFixture
-) -> None:
+def _frame_after_broken_quaternion(name: str, caplog: pytest.LogCaptureFixture):
+    """A settled rig whose newest IMU sample is broken as `name` says, and a frame after it."""
     caplog.set_level(logging.CRITICAL, logger="efrs_service.service.loop")
     rig = settled()
     rig.clock.advance(5)
     rig.imu.samples[-1:] = [BAD_SAMPLES[name](rig.imu_sample())]
     rig.clock.advance(1)
     rig.frame()
+    return rig
+
+
+@pytest.mark.parametrize("name", list(BAD_SAMPLES))
+def test_a_broken_quaternion_gives_an_invalid_message_and_the_loop_goes_on(
+    name: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    rig = _frame_after_broken_quaternion(name, caplog)
     message = assert_explained(run_bad(rig)[0])
     assert not message.valid
     assert_recovers(rig)
@@ -153,12 +159,7 @@ def test_a_broken_quaternion_gives_an_invalid_message_and_the_loop_goes_on(
 def test_a_broken_quaternion_is_a_bad_orientation_not_an_internal_error(
     name: str, caplog: pytest.LogCaptureFixture
 ) -> None:
-    caplog.set_level(logging.CRITICAL, logger="efrs_service.service.loop")
-    rig = settled()
-    rig.clock.advance(5)
-    rig.imu.samples[-1:] = [BAD_SAMPLES[name](rig.imu_sample())]
-    rig.clock.advance(1)
-    rig.frame()
+    rig = _frame_after_broken_quaternion(name, caplog)
     message, _ = run_bad(rig)
     assert message is not None and message.reason is Reason.BAD_ORIENTATION and rig.loop.stats.errors == 0
 
