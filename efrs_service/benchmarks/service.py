@@ -10,6 +10,7 @@ loop's processing rate and the server's CPU time over the window.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import os
@@ -18,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -344,49 +346,71 @@ def server_command(config: Path) -> list[str]:
     return [sys.executable, "-m", "efrs_service", "--config", str(config), *serve]
 
 
-def measure(walk_s: float, load_s: float, *, warmup_s: float = 1.0, clients: int = WS_CLIENTS,
-            poll_hz: float = POLL_HZ) -> ServiceRun:  # fmt: skip
-    """Renders the walk, serves it, loads the server for `load_s` after `warmup_s`; the server is
-    gone and the temporary files removed when this returns or raises."""
+@dataclass
+class Served:
+    """`efrs serve` on a rendered walk, listening and ready."""
+
+    proc: subprocess.Popen
+    base: str
+    stderr_path: Path
+    frames: int
+    render_s: float
+    start_s: float
+
+
+@contextlib.contextmanager
+def served_walk(directory: Path, walk_s: float) -> Iterator[Served]:
+    """Renders a walk into `directory` and serves it; the server is stopped when the block ends.
+    httpx's per-request INFO lines (which `efrs` turns on) are silenced meanwhile."""
     try:
         import httpx
     except ImportError:
-        raise UsageError("the service benchmark needs httpx (pip install -e '.[test]')") from None
+        raise UsageError("the service benchmarks need httpx (pip install -e '.[test]')") from None
 
-    # httpx logs every request at INFO, which `efrs` turns on: 200 lines a second of noise and CPU.
+    # httpx logs every request at INFO: 200 lines a second of noise and CPU.
     httpx_log = logging.getLogger("httpx")
     level = httpx_log.level
     httpx_log.setLevel(logging.WARNING)
     try:
-        with tempfile.TemporaryDirectory(prefix="efrs-bench-service-") as tmp:
-            directory = Path(tmp)
-            t0 = time.monotonic()
-            frames = render_walk(directory / "walk.mcap", walk_s)
-            render_s = time.monotonic() - t0
-            config = write_config(directory, directory / "walk.mcap")
-            env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-            stdout_path, stderr_path = directory / "serve.out", directory / "serve.err"
-            with stdout_path.open("wb") as out, stderr_path.open("wb") as err:
-                proc = subprocess.Popen(server_command(config), stdin=subprocess.DEVNULL, stdout=out, stderr=err,
-                                        env=env, cwd=directory)  # fmt: skip
-                try:
-                    t0 = time.monotonic()
-                    base = _wait_url(proc, stdout_path, stderr_path, START_TIMEOUT_S)
-                    _wait_ready(httpx, proc, base, stderr_path, START_TIMEOUT_S)
-                    start_s = time.monotonic() - t0
-                    # After the server started: it must not inherit the clients' priority.
-                    with raised_priority() as prioritised:
-                        load = run_async(asyncio.wait_for(_load(base, proc.pid, clients, poll_hz, warmup_s, load_s),
-                                                            warmup_s + load_s + 30.0))  # fmt: skip
-                finally:
-                    _stop(proc)
+        t0 = time.monotonic()
+        frames = render_walk(directory / "walk.mcap", walk_s)
+        render_s = time.monotonic() - t0
+        config = write_config(directory, directory / "walk.mcap")
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        stdout_path, stderr_path = directory / "serve.out", directory / "serve.err"
+        with stdout_path.open("wb") as out, stderr_path.open("wb") as err:
+            proc = subprocess.Popen(server_command(config), stdin=subprocess.DEVNULL, stdout=out, stderr=err,
+                                    env=env, cwd=directory)  # fmt: skip
+            try:
+                t0 = time.monotonic()
+                base = _wait_url(proc, stdout_path, stderr_path, START_TIMEOUT_S)
+                _wait_ready(httpx, proc, base, stderr_path, START_TIMEOUT_S)
+                yield Served(proc, base, stderr_path, frames, render_s, time.monotonic() - t0)
+            finally:
+                _stop(proc)
     finally:
         httpx_log.setLevel(level)
+
+
+def priority_note(prioritised: bool) -> str:
+    return f"nice {CLIENT_NICE}" if prioritised else "normal (not root)"
+
+
+def measure(walk_s: float, load_s: float, *, warmup_s: float = 1.0, clients: int = WS_CLIENTS,
+            poll_hz: float = POLL_HZ) -> ServiceRun:  # fmt: skip
+    """Renders the walk, serves it, loads the server for `load_s` after `warmup_s`; the server is
+    gone and the temporary files removed when this returns or raises."""
+    # Priority raised after the server started: it must not inherit the clients' priority.
+    with tempfile.TemporaryDirectory(prefix="efrs-bench-service-") as tmp, served_walk(Path(tmp), walk_s) as served, \
+            raised_priority() as prioritised:  # fmt: skip
+        load = run_async(asyncio.wait_for(_load(served.base, served.proc.pid, clients, poll_hz, warmup_s, load_s),
+                                          warmup_s + load_s + 30.0))  # fmt: skip
     results, messages = _results(load, clients, poll_hz)
     for result in results:
-        result.extra["client_priority"] = f"nice {CLIENT_NICE}" if prioritised else "normal (not root)"
-    details = {"frames": frames, "walk_s": walk_s, "render_s": round(render_s, 2), "start_s": round(start_s, 2)}
-    return ServiceRun(results, proc.pid, proc.returncode, messages, details)
+        result.extra["client_priority"] = priority_note(prioritised)
+    details = {"frames": served.frames, "walk_s": walk_s, "render_s": round(served.render_s, 2),
+               "start_s": round(served.start_s, 2)}  # fmt: skip
+    return ServiceRun(results, served.proc.pid, served.proc.returncode, messages, details)
 
 
 def run(quick: bool) -> list[BenchResult]:

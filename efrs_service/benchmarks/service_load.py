@@ -22,7 +22,6 @@ import os
 import re
 import socket
 import struct
-import subprocess
 import tempfile
 import time
 from array import array
@@ -34,7 +33,6 @@ from typing import Any
 import numpy as np
 
 from efrs_service.benchmarks.clients import (
-    CLIENT_NICE,
     poller_result,
     raised_priority,
     run_async,
@@ -44,16 +42,11 @@ from efrs_service.benchmarks.clients import (
 from efrs_service.benchmarks.service import (
     FPS,
     MAX_RATE_HZ,
-    START_TIMEOUT_S,
-    _stop,
-    _wait_ready,
-    _wait_url,
     _Window,
     cpu_seconds,
-    render_walk,
-    server_command,
+    priority_note,
+    served_walk,
     thread_cpu_seconds,
-    write_config,
 )
 from efrs_service.benchmarks.timing import BenchResult
 from efrs_service.errors import UsageError
@@ -630,48 +623,24 @@ def measure(load_s: float, *, warmup_s: float = 5.0, clients: int = CLIENTS, slo
     server is gone and the temporary files removed when this returns or raises."""
     if not 0 <= slow <= clients:
         raise UsageError(f"{slow} slow clients out of {clients}")
-    try:
-        import httpx
-    except ImportError:
-        raise UsageError("the service load benchmark needs httpx (pip install -e '.[test]')") from None
-
-    httpx_log = logging.getLogger("httpx")  # one INFO line per request otherwise
-    level = httpx_log.level
-    httpx_log.setLevel(logging.WARNING)
     load_avg_before = os.getloadavg()
-    try:
-        with tempfile.TemporaryDirectory(prefix="efrs-bench-service-load-") as tmp:
-            directory = Path(tmp)
-            frames = render_walk(directory / "walk.mcap", walk_s)
-            config = write_config(directory, directory / "walk.mcap")
-            env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-            stdout_path, stderr_path = directory / "serve.out", directory / "serve.err"
-            with stdout_path.open("wb") as out, stderr_path.open("wb") as err:
-                proc = subprocess.Popen(server_command(config), stdin=subprocess.DEVNULL, stdout=out, stderr=err,
-                                        env=env, cwd=directory)  # fmt: skip
-                try:
-                    base = _wait_url(proc, stdout_path, stderr_path, START_TIMEOUT_S)
-                    _wait_ready(httpx, proc, base, stderr_path, START_TIMEOUT_S)
-                    # On uvloop, as uvicorn serves: this process's event-loop time is in every receipt
-                    # stamp. Raised in priority after the server started, so the server does not inherit it.
-                    with raised_priority() as prioritised:
-                        load = run_async(asyncio.wait_for(
-                            _load(base, proc.pid, clients, slow, pollers, poll_hz, warmup_s, load_s, sample_s,
-                                  settle_rss),
-                            warmup_s + RSS_SETTLE_MAX_S + load_s + SLOW_READ_TIMEOUT_S + SETTLE_S + 60.0))  # fmt: skip
-                finally:
-                    _stop(proc)
-            server_log = stderr_path.read_text(errors="replace")
-    finally:
-        httpx_log.setLevel(level)
+    with tempfile.TemporaryDirectory(prefix="efrs-bench-service-load-") as tmp:
+        # On uvloop, as uvicorn serves: this process's event-loop time is in every receipt stamp.
+        # Priority raised after the server started, so the server does not inherit it.
+        with served_walk(Path(tmp), walk_s) as served, raised_priority() as prioritised:
+            load = run_async(asyncio.wait_for(
+                _load(served.base, served.proc.pid, clients, slow, pollers, poll_hz, warmup_s, load_s, sample_s,
+                      settle_rss),
+                warmup_s + RSS_SETTLE_MAX_S + load_s + SLOW_READ_TIMEOUT_S + SETTLE_S + 60.0))  # fmt: skip
+        server_log = served.stderr_path.read_text(errors="replace")
     results = _results(load, prefix, poll_hz)
     for result in results:
-        result.extra["client_priority"] = f"nice {CLIENT_NICE}" if prioritised else "normal (not root)"
-    details = {"frames": frames, "walk_s": walk_s, "load_s": load_s, "warmup_s": round(load.warmed_s, 1), "clients": clients,
+        result.extra["client_priority"] = priority_note(prioritised)
+    details = {"frames": served.frames, "walk_s": walk_s, "load_s": load_s, "warmup_s": round(load.warmed_s, 1), "clients": clients,
                "slow": slow, "pollers": pollers, "poll_hz": poll_hz, "load_avg_before": load_avg_before,
                "load_avg_after": os.getloadavg(), "server_warnings": [
                    line for line in server_log.splitlines() if " WARNING " in line or " ERROR " in line][:50]}  # fmt: skip
-    return LoadRun(results, proc.pid, proc.returncode, load.samples, details)
+    return LoadRun(results, served.proc.pid, served.proc.returncode, load.samples, details)
 
 
 def soak_seconds() -> float:
