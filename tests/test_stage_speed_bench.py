@@ -27,3 +27,28 @@ def test_pipeline_bench_reports_each_stage_against_the_reference() -> None:
     targets = {r.name: r.target for r in results}
     assert targets["pipeline: align + slab (stages 1-2)"] == "median <= 0.15 ms"
     assert targets["pipeline: whole, without CNN"] == "median <= 0.35 ms, p99 <= 3 ms"
+
+
+def test_paced_calls_come_a_camera_period_apart() -> None:
+    import time
+
+    from efrs_service.benchmarks.cnn import paced_ms
+
+    starts: list[float] = []
+    t0 = time.monotonic()
+    samples = paced_ms(lambda _: starts.append(time.monotonic()), range(6), 0.02)
+    assert samples.shape == (6,) and (samples >= 0).all()
+    # On a schedule: no call early, and a late one does not push the others back.
+    early = [i for i, t in enumerate(starts) if t < t0 + (i + 1) * 0.02 - 1e-3]
+    assert not early, [round(t - t0, 4) for t in starts]
+    assert starts[-1] <= t0 + 6 * 0.02 + 0.1, [round(t - t0, 4) for t in starts]
+
+
+def test_cnn_bench_reports_the_paced_pipeline_beside_the_back_to_back_one() -> None:
+    from efrs_service.benchmarks import cnn
+
+    results = {r.name: r for r in cnn.run(quick=True)}
+    hot, cold = results["pipeline: whole, with CNN"], results["pipeline: whole, with CNN, frames 22 ms apart"]
+    assert cold.count == 60 and 0 < cold.median <= cold.p99
+    assert cold.extra["back_to_back_median_ms"] == round(hot.median, 4)
+    assert math.isclose(cold.extra["paced_over_back_to_back"], cold.median / hot.median, rel_tol=0.01, abs_tol=0.01)

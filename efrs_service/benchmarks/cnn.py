@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import logging
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -16,6 +19,26 @@ log = logging.getLogger(__name__)
 
 # Per image, one intra-op thread: fp32 the first model card's target, int8 the quantization's.
 MEDIAN_MAX_MS = {"fp32": 0.5, "int8": 0.15}
+# A camera at 45 fps: what the live loop sees between frames.
+CAMERA_PERIOD_S = 1 / 45
+
+
+def paced_ms(fn: Callable[[Any], object], items: Sequence[Any], period_s: float) -> np.ndarray:
+    """Wall time in ms of `fn` on each item, the calls `period_s` apart as a camera's frames come.
+
+    Back to back, each call finds the last one's code and data in the caches. Paced, the other
+    tenants of this machine's shared L3 have evicted them in between (streaming ~256 MB between
+    calls costs the CNN as much), so this is what a frame costs in the service.
+    """
+    out = np.empty(len(items))
+    due = time.monotonic()
+    for i, item in enumerate(items):
+        due += period_s
+        time.sleep(max(0.0, due - time.monotonic()))
+        t0 = time.perf_counter_ns()
+        fn(item)
+        out[i] = (time.perf_counter_ns() - t0) / 1e6
+    return out
 
 
 def _with_precision(config: PipelineConfig, precision: str) -> PipelineConfig:
@@ -65,11 +88,19 @@ def run(quick: bool) -> list[BenchResult]:
         for precision, values in samples.items()
     ]  # fmt: skip
     results.append(summarize_ms("pipeline: whole, with CNN", np.asarray(whole), median_max=1.5, p99_max=4.0))
+    pipeline.filter.reset()
+    paced_pairs = pairs[: 60 if quick else 300]
+    paced = paced_ms(lambda p: pipeline.process(p[0], p[1]), paced_pairs, CAMERA_PERIOD_S)
+    cold = summarize_ms("pipeline: whole, with CNN, frames 22 ms apart", paced)
+    cold.extra["back_to_back_median_ms"] = round(results[-1].median, 4)
+    cold.extra["paced_over_back_to_back"] = round(cold.median / results[-1].median, 2)
+    results.append(cold)
     for r in results:
         r.extra["frames"] = len(pairs)
         r.extra["intra_op_threads"] = config.classifier.intra_op_threads
     for r, precision in zip(results, samples, strict=False):
         r.extra["model"] = classifiers[precision].model_path.name
-    results[-1].extra["precision"] = config.classifier.precision
-    results[-1].extra["filter"] = getattr(pipeline.filter, "name", config.filter.kind)
+    for r in results[-2:]:
+        r.extra["precision"] = config.classifier.precision
+        r.extra["filter"] = getattr(pipeline.filter, "name", config.filter.kind)
     return results
