@@ -114,6 +114,10 @@ def test_evaluate_command_writes_report(tmp_path: Path, capsys) -> None:
         assert (out / name).stat().st_size > 1000, name
     report = (out / "report.md").read_text()
     assert "## Targets" in report and "Tables III / IV" in report and "Lead time per transition" in report
+    realistic = summary["realistic"]
+    assert set(realistic["environments"]) == {"indoor", "outdoor"} and realistic["seeds"] == [100, 104]
+    assert "Decision filters on the realistic classifier model" in report and "Report seeds 100-104" in report
+    assert sum("realistic classifier" in t["target"] for t in summary["targets"]) == 4
 
 
 def test_evaluate_command_bad_input(tmp_path: Path, capsys) -> None:

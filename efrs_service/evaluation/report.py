@@ -15,6 +15,7 @@ from tqdm import tqdm
 from efrs_service.config import PipelineConfig
 from efrs_service.evaluation import metrics as M
 from efrs_service.evaluation.plots import plot_confusion, plot_filter_comparison, plot_timeline
+from efrs_service.evaluation.realistic import MIN_CLASS_ACCURACY, compare_on_model
 from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
 from efrs_service.perception.classes import CLASS_NAMES, Terrain
 from efrs_service.perception.classifier import OnnxClassifier, load_classifier
@@ -211,6 +212,20 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
                                  f"delay {online['added_delay_frames']}",
                         "passed": online["accuracy_pure"] >= centred["accuracy_pure"]
                         and (online["added_delay_frames"] or 0) <= 1.0})  # fmt: skip
+    realistic = summary.get("realistic")
+    for environment, part in (realistic or {}).get("environments", {}).items():
+        online, centred = (next(r for r in part["filters"] if r["filter"] == name)
+                           for name in (part["online_filter"], "median_centred_7"))  # fmt: skip
+        out.append({"target": f"realistic classifier ({environment}, seeds {realistic['seeds'][0]}-"
+                              f"{realistic['seeds'][1]}): filtered >= centred median 7, added delay <= 1 frame, "
+                              "spurious switches no more often",
+                    "value": f"{online['accuracy_pure']:.4f} vs {centred['accuracy_pure']:.4f}, delay "
+                             f"{_num(online['added_delay_frames'])}, spurious {online['spurious_per_min']:.2f} vs "
+                             f"{centred['spurious_per_min']:.2f}/min", "passed": part["passed"]})
+        lowest = online["lowest_class"]
+        out.append({"target": f"realistic classifier ({environment}): no class below 98 %",
+                    "value": f"{lowest[0]} {lowest[1]:.4f}" if lowest else "n/a",
+                    "passed": bool(lowest) and lowest[1] >= MIN_CLASS_ACCURACY})  # fmt: skip
     return out
 
 
@@ -227,6 +242,26 @@ def _confusion_md(m: list[list[int]]) -> list[str]:
     for name, row in zip(CLASS_NAMES, m, strict=True):
         lines.append(f"| {name} | " + " | ".join(str(v) for v in row) + " |")
     return lines
+
+
+def _realistic_md(realistic: dict[str, Any] | None) -> list[str]:
+    if not realistic:
+        return []
+    seeds, tuning = realistic["seeds"], realistic["tuning_seeds"]
+    L = ["### Decision filters on the realistic classifier model", "",
+         "The walks' true classes scored by `evaluation/classifier_model.py`: a classifier with the error "
+         "statistics of real pico flexx CNN sequences (bursty, often confident errors, more of them near "
+         f"changes). Report seeds {seeds[0]}-{seeds[1]}; filter parameters may only be tuned on seeds "
+         f"{tuning[0]}-{tuning[1]}.", "",
+         "| model | filter | online | acc. pure | lowest class | added delay (fr) | spurious / min |",
+         "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for environment, part in realistic["environments"].items():
+        for r in part["filters"]:
+            lowest = r["lowest_class"]
+            L.append(f"| {environment} | {r['filter']} | {'yes' if r['online'] else 'no'} | "
+                     f"{_pct(r['accuracy_pure'])} | {f'{lowest[0]} {_pct(lowest[1])}' if lowest else 'n/a'} | "
+                     f"{_num(r['added_delay_frames'])} | {_num(r['spurious_per_min'])} |")  # fmt: skip
+    return [*L, ""]
 
 
 def write_markdown(summary: dict[str, Any], path: Path) -> Path:
@@ -291,6 +326,7 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
             L.append(f"| {key} | " + " | ".join(cells) + " |")
         L += ["", "Sequences: " + "; ".join(f"W{i} = {s['name']} ({s['environment']}, {s['fps']:g} fps)"
                                           for i, s in enumerate(walks["sequences"])), ""]  # fmt: skip
+        L += _realistic_md(summary.get("realistic"))
         L += ["### Timelines (cf. Fig. 13)", ""] + [f"![{t}]({t})" for t in walks["timelines"]]
         lead_rows = walks["filter_details"][walks["online_filter"]]["lead_times"] if walks["online_filter"] in \
             walks["filter_details"] else []  # fmt: skip
@@ -315,6 +351,7 @@ def evaluate(config: PipelineConfig, out: Path, options: EvaluationOptions) -> d
     sequences = _sequences(config, options)
     if sequences:
         summary["walks"] = _walk_section(sequences, config, out, options)
+        summary["realistic"] = compare_on_model(sequences, build_hmm(config.filter))
         save_sequences(sequences, out / "sequences.npz")
     summary["targets"] = _targets(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")

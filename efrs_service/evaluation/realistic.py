@@ -1,0 +1,72 @@
+"""The decision filters on the realistic classifier model (`classifier_model`): the walks' true
+classes scored as a real pico flexx CNN scores, so a filter is judged on errors it was not
+tuned on. Filter parameters may be chosen on `TUNING_SEEDS`; the report uses `REPORT_SEEDS`
+only, and says which are which."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from efrs_service.evaluation import metrics as M
+from efrs_service.evaluation.classifier_model import REAL, realistic_probabilities
+from efrs_service.evaluation.sequences import LabelledSequence
+from efrs_service.perception.classes import CLASS_NAMES
+from efrs_service.perception.filters import HmmForwardFilter
+
+TUNING_SEEDS = range(0, 10)
+REPORT_SEEDS = range(100, 105)
+CENTRED = "median_centred_7"
+MIN_CLASS_ACCURACY = 0.98
+
+
+def scored_as_real(sequences: list[LabelledSequence], environment: str, seed: int) -> list[LabelledSequence]:
+    """Each sequence with its CNN scores replaced by the model's for its true classes."""
+    rng = np.random.default_rng(seed)
+    return [dataclasses.replace(seq, probabilities=realistic_probabilities(seq.label, environment, rng))
+            for seq in sequences if len(seq.label)]  # fmt: skip
+
+
+def _row(rows: list[dict], name: str) -> dict:
+    return next(r for r in rows if r["filter"] == name)
+
+
+def compare_on_model(sequences: list[LabelledSequence], hmm: HmmForwardFilter,
+                     seeds: range = REPORT_SEEDS) -> dict[str, Any]:  # fmt: skip
+    """Per environment of the model: accuracy on pure frames, lowest class accuracy, added delay
+    and spurious switches per minute, for raw, the medians and the configured HMM."""
+    from efrs_service.evaluation.report import compare_filters  # the walk report's own measures
+
+    minutes = sum(float(s.t_s[-1] - s.t_s[0]) for s in sequences if len(s.t_s) > 1) / 60 * len(seeds)
+    out: dict[str, Any] = {"seeds": [seeds.start, seeds.stop - 1], "tuning_seeds": [TUNING_SEEDS.start,
+                           TUNING_SEEDS.stop - 1], "environments": {}}  # fmt: skip
+    for environment in sorted(REAL):
+        scored = [s for seed in seeds for s in scored_as_real(sequences, environment, seed)]
+        rows, _ = compare_filters(scored, hmm)
+        outputs = [M.filter_outputs(seq, hmm) for seq in scored]
+        table = []
+        for name in ("raw", "median_causal_7", CENTRED, hmm.name):
+            r = _row(rows, name)
+            per_class = _per_class(scored, [o[name] for o in outputs])
+            table.append({"filter": name, "online": r["online"], "accuracy_pure": r["accuracy_pure"],
+                          "lowest_class": min(per_class.items(), key=lambda kv: kv[1]) if per_class else None,
+                          "added_delay_frames": r["added_delay_frames"],
+                          "spurious_per_min": r["spurious_switches"] / minutes if minutes else None})  # fmt: skip
+        centred, online = _row(table, CENTRED), _row(table, hmm.name)
+        passed = (online["accuracy_pure"] >= centred["accuracy_pure"] and (online["added_delay_frames"] or 0) <= 1.0
+                  and online["spurious_per_min"] <= centred["spurious_per_min"])  # fmt: skip
+        out["environments"][environment] = {"filters": table, "online_filter": hmm.name, "passed": passed}
+    return out
+
+
+def _per_class(sequences: list[LabelledSequence], outputs: list[np.ndarray]) -> dict[str, float]:
+    right: dict[str, int] = {}
+    total: dict[str, int] = {}
+    for seq, output in zip(sequences, outputs, strict=True):
+        for c, class_name in enumerate(CLASS_NAMES):
+            rows = seq.pure & (seq.label == c)
+            total[class_name] = total.get(class_name, 0) + int(rows.sum())
+            right[class_name] = right.get(class_name, 0) + int((output[rows] == c).sum())
+    return {k: right[k] / total[k] for k in total if total[k]}
