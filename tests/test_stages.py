@@ -8,6 +8,7 @@ import pytest
 from efrs_service.perception.alignment import (
     OrientationError,
     ground_rotation,
+    ground_slab,
     quaternion_to_matrix,
     to_ground,
     valid_points,
@@ -15,14 +16,66 @@ from efrs_service.perception.alignment import (
 from efrs_service.perception.filters import CausalMedianFilter, RawArgmax, centred_median
 from efrs_service.perception.projection import Window, binary_image, crop_window, side_view_slab
 from efrs_service.perception.slope import slope_deg
-from efrs_service.perception.stairs import densest_band, estimate_stairs, horizontal_lines, ransac_horizontal_line
+from efrs_service.perception.stairs import (
+    densest_band,
+    estimate_stairs,
+    horizontal_lines,
+    ransac_horizontal_line,
+    tread_lines,
+)
 from tests.scenes import MOUNT, pose_scene, surface_profile
 
 
 def ground_points(kind: str, pitch: float, heading: float, roll: float = 0.0, **geometry: float) -> np.ndarray:
+    """All ground-frame points through the readable forms: the oracle for `ground_slab`."""
     frame, imu = pose_scene(surface_profile(kind, **geometry), pitch, roll, heading)
     rotation = ground_rotation(imu.quaternion, MOUNT)
     return to_ground(valid_points(frame.points, frame.confidence, 4.0), rotation)
+
+
+def slab(kind: str, pitch: float, heading: float, roll: float = 0.0, half_width: float = 0.1, **geometry: float
+         ) -> np.ndarray:  # fmt: skip
+    """The side-view slab as the pipeline makes it (`ground_slab`, flying-pixel filter off)."""
+    frame, imu = pose_scene(surface_profile(kind, **geometry), pitch, roll, heading)
+    return ground_slab(frame.points, frame.confidence, ground_rotation(imu.quaternion, MOUNT), half_width, 4.0)[0]
+
+
+def _rows(xz: np.ndarray) -> np.ndarray:
+    """Rows in a canonical order: by x to the millimetre (a riser's points share an x that float32
+    and float64 round differently), then by z."""
+    return xz[np.lexsort((xz[:, 1], np.round(xz[:, 0], 3)))]
+
+
+SCENES = {"level": {}, "ramp": {"slope_deg": 8.0, "start": 0.3},
+          "stairs": {"tread": 0.3, "riser": 0.15, "start": 0.5}}  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", sorted(SCENES))
+@pytest.mark.parametrize("pitch, heading, roll", [(20.0, 0.0, 0.0), (45.0, 123.0, 4.0), (60.0, -45.0, -3.0)])
+def test_ground_slab_is_the_readable_stages_composed(kind: str, pitch: float, heading: float, roll: float) -> None:
+    # The scenes' pixel rows fall exactly on |y| = 0.1, where float32 and float64 round apart.
+    production = slab(kind, pitch, heading, roll, half_width=0.1037, **SCENES[kind])
+    oracle = side_view_slab(ground_points(kind, pitch, heading, roll, **SCENES[kind]), 0.1037)
+    assert production.shape == oracle.shape and production.shape[0] > 100
+    np.testing.assert_allclose(_rows(production), _rows(oracle), atol=2e-5)
+
+
+def test_ground_slab_on_a_broken_frame_keeps_what_valid_points_keeps() -> None:
+    rng = np.random.default_rng(5)
+    points = rng.uniform(-1.5, 3.0, (171, 224, 3)).astype(np.float32)
+    points[..., 1] *= 0.05  # most pixels near the slab, some outside it
+    confidence = rng.integers(0, 3, (171, 224)).astype(np.uint16)
+    points[rng.random((171, 224)) < 0.05] = np.nan
+    points[rng.random((171, 224)) < 0.02] = np.inf
+    points[rng.random((171, 224)) < 0.03] = 0.0  # the zero point: no measurement
+    points[:5] *= 3  # beyond max_range
+    rotation = ground_rotation((0.93, -0.35, 0.05, 0.02), MOUNT)
+    xz, measured = ground_slab(points, confidence, rotation, 0.1, 4.0)
+    oracle = side_view_slab(to_ground(valid_points(points, confidence, 4.0), rotation), 0.1)
+    assert xz.shape == oracle.shape and xz.shape[0] > 1000
+    np.testing.assert_allclose(_rows(xz), _rows(oracle), atol=2e-5)
+    finite = np.isfinite(points).all(axis=2)
+    assert measured == int(np.count_nonzero((confidence > 0) & finite))
 
 
 @pytest.mark.parametrize("heading", [0.0, 90.0, 217.0, -45.0])
@@ -89,11 +142,10 @@ def test_binary_image_of_nothing_is_empty() -> None:
 @pytest.mark.parametrize("heading", [0.0, 123.0])
 @pytest.mark.parametrize("pitch", [20.0, 45.0])
 def test_twelve_degree_ramp(pitch: float, heading: float) -> None:
-    pts = ground_points("ramp", pitch, heading, slope_deg=12.0, start=0.0)
-    window = crop_window(side_view_slab(pts, 0.1), 1.0)
+    window = crop_window(slab("ramp", pitch, heading, slope_deg=12.0, start=0.0), 1.0)
     assert slope_deg(window.points) == pytest.approx(12.0, abs=0.05)
-    down = ground_points("ramp", pitch, heading, slope_deg=-12.0, start=0.0)
-    assert slope_deg(crop_window(side_view_slab(down, 0.1), 1.0).points) == pytest.approx(-12.0, abs=0.05)
+    down = slab("ramp", pitch, heading, slope_deg=-12.0, start=0.0)
+    assert slope_deg(crop_window(down, 1.0).points) == pytest.approx(-12.0, abs=0.05)
 
 
 def test_slope_of_vertical_or_tiny_set_is_none() -> None:
@@ -107,8 +159,7 @@ def test_up_stairs_030_by_015(pitch: float, heading: float) -> None:
     # At 40 degrees the first riser is placed where the camera sees the landing before it and
     # the whole first tread; at 60 it sees only the landing and part of the first tread.
     start = 0.5 if pitch == 40.0 else 0.3
-    pts = ground_points("stairs", pitch, heading, tread=0.30, riser=0.15, start=start)
-    window = crop_window(side_view_slab(pts, 0.1), 1.0)
+    window = crop_window(slab("stairs", pitch, heading, tread=0.30, riser=0.15, start=start), 1.0)
     est = estimate_stairs(window.points, 0.02, 10)
     assert est is not None
     assert est.height_m == pytest.approx(0.15, rel=0.03)
@@ -123,8 +174,7 @@ def test_up_stairs_030_by_015(pitch: float, heading: float) -> None:
 
 @pytest.mark.parametrize("pitch", [20.0, 40.0])
 def test_down_stairs_030_by_015(pitch: float) -> None:
-    pts = ground_points("stairs", pitch, 60.0, tread=0.30, riser=-0.15, start=0.5)
-    window = crop_window(side_view_slab(pts, 0.1), 1.0)
+    window = crop_window(slab("stairs", pitch, 60.0, tread=0.30, riser=-0.15, start=0.5), 1.0)
     est = estimate_stairs(window.points, 0.02, 10)
     assert est is not None
     assert est.height_m == pytest.approx(0.15, rel=0.03)
@@ -150,6 +200,26 @@ def test_exact_search_agrees_with_ransac_reference() -> None:
         assert exact.inliers >= ransac_count, trial
         # ...and lands on the same tread as the reference.
         assert abs(exact.z_median - ransac_z) < 0.02, trial
+
+
+def test_the_tread_search_the_pipeline_runs_finds_the_widest_treads() -> None:
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+        tread, riser = rng.uniform(0.25, 0.4), rng.uniform(0.1, 0.2)
+        x = rng.uniform(0, 1, 2000)
+        z = np.floor(x / tread) * riser + rng.normal(0, 0.004, x.size)
+        pts = np.vstack((np.column_stack((x, z)), rng.uniform(0, 1, (100, 2))))
+        first, second = tread_lines(pts, 0.02, 2)
+        # Oracle: each true tread level's support, counted in occupied 1 cm columns as eq. 5's
+        # search counts it; the best line is the widest tread, the second the next one.
+        support = {k: len(set(np.floor(pts[np.abs(pts[:, 1] - k * riser) <= 0.02, 0] / 0.01).astype(int)))
+                   for k in range(int(1 / tread) + 1)}  # fmt: skip
+        levels = [round(line.z_median / riser) for line in (first, second)]
+        for line, level in zip((first, second), levels, strict=True):
+            assert abs(line.z_median - level * riser) < 0.01, (trial, line)  # on a tread, not a riser
+        assert levels[0] != levels[1] and first.columns >= second.columns, trial
+        # The first is the widest tread (grid alignment may cost a column or two).
+        assert first.columns >= max(support.values()) - 2 and support[levels[0]] >= max(support.values()) - 2, trial
 
 
 def test_stairs_need_two_populated_lines() -> None:

@@ -88,10 +88,6 @@ def centred_median(labels: Sequence[int], window: int) -> np.ndarray:
     )
 
 
-def delay_seconds(filter_: DecisionFilter, frame_rate_hz: float) -> float:
-    return filter_.delay_frames / frame_rate_hz
-
-
 class HmmForwardFilter:
     """Causal Bayesian forward filter: the class ahead is a hidden Markov chain, the CNN's
     probabilities are its per-frame evidence.

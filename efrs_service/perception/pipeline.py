@@ -56,11 +56,6 @@ def build_filter(config: FilterConfig) -> DecisionFilter:
     )
 
 
-def build_classifier(config: PipelineConfig) -> Classifier:
-    """The CNN of `config.classifier` (ModelError, a ConfigError, if it cannot be used)."""
-    return load_classifier(config)
-
-
 @dataclass(frozen=True)
 class SideView:
     """Stages 1-3 of one frame: the levelled slab, the window ahead, and the image the CNN sees."""
@@ -119,7 +114,7 @@ class Pipeline:
         decision_filter: DecisionFilter | None = None,
     ) -> None:
         self.config = config
-        self.classifier = classifier if classifier is not None else build_classifier(config)
+        self.classifier = classifier if classifier is not None else load_classifier(config)
         self.filter = decision_filter if decision_filter is not None else build_filter(config.filter)
         self._sequence = 0
         # Stages 1-3 of the last frame processed (None if it gave no image), for a live view.

@@ -24,10 +24,6 @@ class TreadLine:
     x_min: float = float("nan")
     columns: int = 0  # distinct x cells the line's inliers occupy
 
-    @property
-    def extent_m(self) -> float:
-        return self.x_max - self.x_min
-
 
 @dataclass(frozen=True)
 class StairEstimate:
