@@ -16,13 +16,7 @@ from efrs_service.perception.alignment import (
 from efrs_service.perception.filters import CausalMedianFilter, RawArgmax, centred_median
 from efrs_service.perception.projection import Window, binary_image, crop_window, side_view_slab
 from efrs_service.perception.slope import slope_deg
-from efrs_service.perception.stairs import (
-    densest_band,
-    estimate_stairs,
-    horizontal_lines,
-    ransac_horizontal_line,
-    tread_lines,
-)
+from efrs_service.perception.stairs import estimate_stairs, tread_lines
 from tests.scenes import MOUNT, pose_scene, surface_profile
 
 
@@ -179,27 +173,6 @@ def test_down_stairs_030_by_015(pitch: float) -> None:
     assert est is not None
     assert est.height_m == pytest.approx(0.15, rel=0.03)
     assert est.width_m == pytest.approx(0.30, rel=0.03)
-
-
-def test_densest_band_exact() -> None:
-    z = np.sort(np.array([0.0, 0.01, 0.02, 0.5, 0.51, 0.515, 0.52, 0.9]))
-    assert densest_band(z, 0.01) == (3, 7)
-
-
-def test_exact_search_agrees_with_ransac_reference() -> None:
-    rng = np.random.default_rng(3)
-    for trial in range(20):
-        tread, riser = rng.uniform(0.25, 0.4), rng.uniform(0.1, 0.2)
-        x = rng.uniform(0, 1, 2000)
-        z = np.floor(x / tread) * riser + rng.normal(0, 0.004, x.size)
-        outliers = rng.uniform(0, 1, (100, 2))
-        pts = np.vstack((np.column_stack((x, z)), outliers))
-        exact = horizontal_lines(pts, 0.02, 1)[0]
-        ransac_z, ransac_count = ransac_horizontal_line(pts, 0.02, 500, rng)
-        # The exact search sees every candidate band, so it never finds fewer inliers...
-        assert exact.inliers >= ransac_count, trial
-        # ...and lands on the same tread as the reference.
-        assert abs(exact.z_median - ransac_z) < 0.02, trial
 
 
 def test_the_tread_search_the_pipeline_runs_finds_the_widest_treads() -> None:

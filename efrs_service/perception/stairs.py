@@ -1,8 +1,8 @@
-"""Stage 6, stair dimensions (eq. 5): the two horizontal lines with most inliers.
+"""Stage 6, stair dimensions (eq. 5): the two horizontal lines with most support.
 
 A horizontal line is one number, its height z, so "the line with most inliers within d" is the
-densest band of width 2d in the sorted z values: an exact sliding-window search finds it in
-O(n log n), deterministically, where RANSAC samples candidates at random.
+best band of height 2d: an exact search over every band start on a fine z grid finds it
+deterministically, where the paper's RANSAC samples candidates at random (`tread_lines`).
 """
 
 from __future__ import annotations
@@ -30,34 +30,6 @@ class StairEstimate:
     width_m: float | None  # None when a tread's far edge is not in view
     height_m: float
     lines: tuple[TreadLine, TreadLine]
-
-
-def densest_band(z_sorted: np.ndarray, d: float) -> tuple[int, int]:
-    """Half-open [start, stop) of the most populated run with z within +-d of one height."""
-    stops = np.searchsorted(z_sorted, z_sorted + 2.0 * d, side="right")
-    counts = stops - np.arange(z_sorted.shape[0])
-    start = int(np.argmax(counts))
-    return start, int(stops[start])
-
-
-def horizontal_lines(points_xz: np.ndarray, d: float, count: int) -> list[TreadLine]:
-    """Up to `count` lines found greedily as eq. 5 does: best band, remove its inliers, repeat."""
-    order = np.argsort(points_xz[:, 1], kind="stable")
-    z = points_xz[order, 1]
-    x = points_xz[order, 0]
-    lines: list[TreadLine] = []
-    for _ in range(count):
-        if z.shape[0] == 0:
-            break
-        start, stop = densest_band(z, d)
-        band_x = x[start:stop]
-        lines.append(
-            TreadLine(float(np.median(z[start:stop])), float(band_x.max()), stop - start, float(band_x.min()))
-        )
-        # The removed inliers are one contiguous block of the sorted arrays, so what is left stays sorted.
-        z = np.concatenate((z[:start], z[stop:]))
-        x = np.concatenate((x[:start], x[stop:]))
-    return lines
 
 
 class _Grid:
@@ -264,16 +236,3 @@ def estimate_stairs(
         width = abs(high.x_max - low.x_max)
     low, high = strongest
     return StairEstimate(width_m=width, height_m=high.z_median - low.z_median, lines=(low, high))
-
-
-def ransac_horizontal_line(
-    points_xz: np.ndarray, d: float, iterations: int, rng: np.random.Generator
-) -> tuple[float, int]:
-    """Reference RANSAC for one horizontal line: sample a point's z, count |z - z_k| <= d."""
-    z = points_xz[:, 1]
-    best_z, best_count = float("nan"), -1
-    for k in rng.integers(0, z.shape[0], size=iterations):
-        count = int(np.count_nonzero(np.abs(z - z[k]) <= d))
-        if count > best_count:
-            best_z, best_count = float(z[k]), count
-    return best_z, best_count
