@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from efrs_service.config import PROJECT_ROOT
-from efrs_service.evaluation.classifier_model import REAL, _near_change, realistic_probabilities
+from efrs_service.evaluation.classifier_model import REAL, REAL_FILTER_GAP, _near_change, realistic_probabilities
 from efrs_service.evaluation.sequences import load_sequences
 from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES
 from efrs_service.perception.filters import HmmForwardFilter, centred_median, run_filter
@@ -63,11 +63,11 @@ def test_the_generated_errors_have_the_real_statistics(walks, environment: str) 
 
 
 @pytest.mark.parametrize("environment", sorted(REAL))
-def test_on_the_model_the_shipped_hmm_does_not_beat_the_centred_median_as_on_the_real_sequences(
+def test_on_the_model_the_shipped_hmm_stands_to_the_centred_median_as_on_the_real_sequences(
     walks, environment: str
 ) -> None:
     """Real sequences: the shipped HMM 96.8 / 96.1 %, the centred median 7 97.3 / 96.0 % (indoor /
-    outdoor). A model on which the HMM won clearly would flatter every confidence-weighting filter."""
+    outdoor). A model on which the HMM won by more would flatter every confidence-weighting filter."""
     right = {"raw": 0, "median": 0, "hmm": 0}
     pure = 0
     for walk, p in _generated(walks, environment):
@@ -76,9 +76,9 @@ def test_on_the_model_the_shipped_hmm_does_not_beat_the_centred_median_as_on_the
                           ("hmm", run_filter(HmmForwardFilter(0.02, 0.005), p))):  # fmt: skip
             right[name] += int((out == walk.label)[walk.pure].sum())
         pure += int(walk.pure.sum())
-    accuracy = {k: v / pure for k, v in right.items()}
-    assert accuracy["median"] > accuracy["raw"] + 0.015 and accuracy["hmm"] > accuracy["raw"] + 0.015, accuracy
-    assert accuracy["hmm"] <= accuracy["median"] + 0.001, accuracy
+    accuracy = {k: 100 * v / pure for k, v in right.items()}
+    assert accuracy["median"] > accuracy["raw"] + 1.5 and accuracy["hmm"] > accuracy["raw"] + 1.5, accuracy
+    assert abs(accuracy["hmm"] - accuracy["median"] - REAL_FILTER_GAP[environment]) <= 0.25, accuracy
 
 
 def test_the_model_is_reproducible_and_refuses_an_unknown_environment(walks) -> None:

@@ -16,10 +16,10 @@ The model, per frame:
 - The top probability follows the real quantiles (piecewise linear through them). Which frames
   get which confidence the table does not say, and it decides how much a confidence-weighting
   filter can gain over a median. Here confidence is correlated from frame to frame (AR(1) in a
-  Gaussian copula), longer error runs are surer (`LENGTH_CONFIDENCE`), and right frames next to
-  an error run are less sure (`HESITATION`); with these the shipped HMM trails the centred
-  median 7 as it did on the real sequences (96.8 against 97.3 % indoor), where independent
-  draws would let it win. The rest of the mass goes to the true class at an error and to a
+  Gaussian copula), longer error runs are surer, and right frames next to an error run are less
+  sure, by amounts fitted per environment so that the shipped HMM trails the centred median 7
+  indoors and leads it outdoors by what it did on the real sequences; independent draws would
+  let it win by 0.4 points indoors. The rest of the mass goes to the true class at an error and to a
   confusable class when right.
 """
 
@@ -36,8 +36,6 @@ NEAR_CHANGE_FRAMES = 7
 # An error rate near changes above this is no longer a classifier's but a coin's.
 MAX_NEAR_ERROR_RATE = 0.5
 CONFIDENCE_CORRELATION = 0.7
-LENGTH_CONFIDENCE = 0.5
-HESITATION = 0.5
 HESITATION_FRAMES = 2
 
 _L, _US, _DS, _UR, _DR = (t.value for t in Terrain)
@@ -65,6 +63,10 @@ class ErrorStatistics:
     wrong_top: tuple[tuple[float, float], ...]  # (quantile, top probability) at errors
     right_top: tuple[tuple[float, float], ...]  # the same where the classifier is right
     near_change_share: float = 0.28
+    # Not in the table: fitted so that the shipped HMM (0.02, 0.005) trails or leads the centred
+    # median 7 on this model by what it did on the real sequences (see `REAL_FILTER_GAP`).
+    length_confidence: float = 0.0  # how much surer longer error runs are (0: not at all)
+    hesitation: float = 0.0  # how much less sure the right frames beside an error run are
 
 
 REAL = {
@@ -72,13 +74,18 @@ REAL = {
         accuracy=0.950, run_mean=2.1, run_median=1, run_p90=4, run_max=14, long_run_share=0.42,
         wrong_top=((0.0, 0.40), (0.5, 0.75), (0.9, 0.98), (1.0, 0.999)),
         right_top=((0.0, 0.50), (0.1, 0.86), (0.5, 0.98), (1.0, 0.9995)),
+        length_confidence=0.5, hesitation=1.0,
     ),
     "outdoor": ErrorStatistics(
         accuracy=0.919, run_mean=1.85, run_median=1, run_p90=3, run_max=28, long_run_share=0.36,
         wrong_top=((0.0, 0.40), (0.5, 0.70), (0.9, 0.98), (1.0, 0.999)),
         right_top=((0.0, 0.45), (0.1, 0.76), (0.5, 0.97), (1.0, 0.9995)),
+        length_confidence=0.0, hesitation=0.15,
     ),
 }  # fmt: skip
+# Pure-frame accuracy of the shipped HMM minus the centred median 7's on the real sequences
+# (96.8 - 97.3 indoor, 96.1 - 96.0 outdoor, percentage points).
+REAL_FILTER_GAP = {"indoor": -0.5, "outdoor": 0.1}
 
 
 def _run_length_pmf(short: tuple[float, float, float], continue_p: float, max_length: int) -> np.ndarray:
@@ -199,18 +206,18 @@ def realistic_probabilities(
     environment: str,
     rng: np.random.Generator,
     *,
-    length_confidence: float = LENGTH_CONFIDENCE,
-    hesitation: float = HESITATION,
+    length_confidence: float | None = None,
+    hesitation: float | None = None,
 ) -> np.ndarray:
     """(N, 5) probabilities with the real error statistics for the true classes `labels` (N,).
 
-    `length_confidence` ties an error run's confidence to its length (0: independent): the table
-    does not give it, and it decides how much a confidence-weighting filter can gain over a
-    median; its default makes the shipped HMM and the centred median 7 score on this model as
-    they did on the real sequences (see `tests/test_classifier_model.py`)."""
+    `length_confidence` and `hesitation` (None: the environment's fitted values) shape which
+    frames get which confidence; see `ErrorStatistics`."""
     if environment not in REAL:
         raise ValueError(f"environment must be one of {sorted(REAL)}, got {environment!r}")
     stats = REAL[environment]
+    length_confidence = stats.length_confidence if length_confidence is None else length_confidence
+    hesitation = stats.hesitation if hesitation is None else hesitation
     labels = np.asarray(labels, dtype=np.int64)
     n = len(labels)
     output = error_runs(labels, environment, rng)
