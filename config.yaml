@@ -46,6 +46,9 @@ pipeline:
       - [0.0, 0.0, 1.0]
       - [-1.0, 0.0, 0.0]
       - [0.0, -1.0, 0.0]
+    # A file written by `efrs calibrate` (standing still on level ground, a few seconds): its
+    # corrected mount replaces camera_to_imu above, which must stay the mount it corrects.
+    calibration: null
   geometry:
     slab_half_width_m: 0.1   # eq. 2
     window_m: 1.0            # eq. 3

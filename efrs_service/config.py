@@ -37,18 +37,57 @@ class _Strict(BaseModel):
 DEFAULT_CAMERA_TO_IMU = ((0.0, 0.0, 1.0), (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0))
 
 
+Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+
+
+def _is_rotation(value: Any) -> bool:
+    try:
+        r = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return (r.shape == (3, 3) and bool(np.all(np.isfinite(r))) and np.allclose(r @ r.T, np.eye(3), atol=1e-3)
+            and bool(np.isclose(np.linalg.det(r), 1.0, atol=1e-3)))  # fmt: skip
+
+
 class MountConfig(_Strict):
-    camera_to_imu: tuple[
-        tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]
-    ] = Field(DEFAULT_CAMERA_TO_IMU, description="rotation matrix taking camera-frame vectors to the IMU frame")
+    camera_to_imu: Matrix3 = Field(DEFAULT_CAMERA_TO_IMU,
+                                   description="rotation matrix taking camera-frame vectors to the IMU frame")  # fmt: skip
+    calibration: Path | None = Field(
+        None, description="calibration file written by `efrs calibrate` (relative to the working directory): its "
+        "corrected mount replaces camera_to_imu, which must be the mount it was calibrated from")  # fmt: skip
 
     @field_validator("camera_to_imu")
     @classmethod
     def _must_be_rotation(cls, value: Any) -> Any:
-        r = np.asarray(value, dtype=float)
-        if not np.allclose(r @ r.T, np.eye(3), atol=1e-3) or not np.isclose(np.linalg.det(r), 1.0, atol=1e-3):
+        if not _is_rotation(value):
             raise ValueError("must be a proper rotation matrix (orthonormal rows, determinant +1)")
         return value
+
+    @model_validator(mode="after")
+    def _apply_calibration(self) -> MountConfig:
+        if self.calibration is not None:
+            calibrated = read_mount_calibration(self.calibration, self.camera_to_imu)
+            object.__setattr__(self, "camera_to_imu", calibrated)  # frozen: set once, while validating
+        return self
+
+
+def read_mount_calibration(path: Path, configured: Matrix3) -> Matrix3:
+    """The corrected mount of an `efrs calibrate` file, checked against the mount it corrects."""
+    where = f"calibration file {path}"
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ValueError(f"{where}: cannot read it ({exc.strerror}); run `efrs calibrate` to make one") from None
+    except (UnicodeDecodeError, yaml.YAMLError, RecursionError) as exc:
+        raise ValueError(f"{where}: not a calibration file ({type(exc).__name__})") from None
+    if not isinstance(data, dict) or not _is_rotation(data.get("camera_to_imu")):
+        raise ValueError(f"{where}: needs camera_to_imu, a 3 x 3 rotation matrix")
+    if not _is_rotation(data.get("calibrated_from")):
+        raise ValueError(f"{where}: needs calibrated_from, the 3 x 3 mount it corrects")
+    if not np.allclose(np.asarray(data["calibrated_from"], dtype=float), np.asarray(configured), atol=1e-6):
+        raise ValueError(f"{where} corrects another mount than pipeline.mount.camera_to_imu: recalibrate with this "
+                         "mount, or set camera_to_imu to the file's calibrated_from")  # fmt: skip
+    return tuple(tuple(float(v) for v in row) for row in data["camera_to_imu"])  # type: ignore[return-value]
 
 
 class GeometryConfig(_Strict):

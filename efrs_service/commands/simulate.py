@@ -28,6 +28,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     walk.add_argument("--duration", type=float, default=None, help="seconds (default: the whole scenario)")
     walk.set_defaults(func=run_walk)
 
+    stand = kinds.add_parser("stand", help="standing still on level ground, for `efrs calibrate`")
+    stand.add_argument("--out", type=Path, required=True, help="output file (.npz)")
+    stand.add_argument("--seconds", type=float, default=3.0)
+    stand.add_argument("--pitch", type=float, default=35.0, help="camera pitch below the horizon (deg)")
+    stand.add_argument("--mount-error", type=float, nargs=2, default=(0.0, 0.0), metavar=("PITCH", "ROLL"),
+                       help="the true mount differs from the config's by this much (deg)")
+    stand.add_argument("--seed", type=int, default=0)
+    stand.set_defaults(func=run_stand)
+
 
 def run_paper(args: argparse.Namespace) -> int:
     from efrs_service.simulation.paper_db import iter_database, write_database
@@ -64,4 +73,22 @@ def run_walk(args: argparse.Namespace) -> int:
     save_walk(walk, args.out)
     print(f"wrote {args.out}: {len(walk.frames)} frames, {len(walk.imu)} IMU samples, "
           f"{len(walk.transitions)} transitions")  # fmt: skip
+    return 0
+
+
+def run_stand(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from efrs_service.simulation.standing import mount_with_error, simulate_standing
+    from efrs_service.simulation.walk_io import save_walk
+
+    config = load_config(args.config)
+    mount = mount_with_error(np.asarray(config.pipeline.mount.camera_to_imu), *args.mount_error)
+    try:
+        walk = simulate_standing(args.seconds, pitch_deg=args.pitch, mount=mount, seed=args.seed)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    save_walk(walk, args.out)
+    print(f"wrote {args.out}: {len(walk.frames)} frames standing still, mount error {args.mount_error[0]:+g} deg "
+          f"pitch, {args.mount_error[1]:+g} deg roll")  # fmt: skip
     return 0
