@@ -5,6 +5,7 @@ An unknown key or an out-of-range value is a `ConfigError` naming the key and wh
 
 from __future__ import annotations
 
+import datetime
 import os
 import reprlib
 import types
@@ -69,6 +70,30 @@ class MountConfig(_Strict):
             calibrated = read_mount_calibration(self.calibration, self.camera_to_imu)
             object.__setattr__(self, "camera_to_imu", calibrated)  # frozen: set once, while validating
         return self
+
+
+def uncalibrated_mount(mount: MountConfig) -> Matrix3:
+    """The mount a calibration corrects: the config's own, or the one its calibration file corrected."""
+    if mount.calibration is None:
+        return mount.camera_to_imu
+    data = yaml.safe_load(mount.calibration.read_text(encoding="utf-8"))  # checked when the config loaded
+    return tuple(tuple(float(v) for v in row) for row in data["calibrated_from"])  # type: ignore[return-value]
+
+
+def write_mount_calibration(path: Path, result: dict[str, Any], calibrated_from: Any, source: str) -> dict[str, Any]:
+    """The file `read_mount_calibration` reads: `result` (camera_to_imu and the fit's figures),
+    the mount it corrects, the date and the source; written whole or not at all."""
+    document = {
+        **result,
+        "calibrated_from": [[float(v) for v in row] for row in np.asarray(calibrated_from, dtype=float)],
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "source": source,
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("# written by `efrs calibrate`; point pipeline.mount.calibration at this file\n"
+                   + yaml.safe_dump(document, sort_keys=False), encoding="utf-8")  # fmt: skip
+    tmp.replace(path)
+    return document
 
 
 def read_mount_calibration(path: Path, configured: Matrix3) -> Matrix3:

@@ -31,7 +31,7 @@ OPERATIONS = [
     ("GET", "/api/v1/estimate"), ("GET", "/api/v1/schema/estimate"), ("GET", "/api/v1/view"),
     ("GET", "/api/v1/status"), ("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics"),
     ("GET", "/api/v1/recordings"), ("POST", "/api/v1/recordings"), ("DELETE", "/api/v1/recordings/current"),
-    ("POST", "/api/v1/replay"),
+    ("POST", "/api/v1/replay"), ("GET", "/api/v1/calibration"), ("POST", "/api/v1/calibration"),
 ]  # fmt: skip
 STATE_CHANGING = [op for op in OPERATIONS if op[0] != "GET"]
 MODES = [GenerationMode.POSITIVE, GenerationMode.NEGATIVE]

@@ -40,15 +40,16 @@ class Server:
         return httpx.post(self.url + path.lstrip("/"), timeout=5.0, **kwargs)
 
 
-def start_server(tmp_path: Path, *extra: str, service: dict | None = None) -> Server:
-    """`efrs serve` on the bundled replay on a free port of 127.0.0.1, ready; `service` replaces
-    the default service section (a token, recordings in `tmp_path`)."""
+def start_server(tmp_path: Path, *extra: str, service: dict | None = None, source: Path = BUNDLED) -> Server:
+    """`efrs serve` on a looped replay of `source` (the bundled recording) on a free port of
+    127.0.0.1, ready; `service` replaces the default service section (a token, recordings in
+    `tmp_path`)."""
     if service is None:
         # keep-alive pings rarer than the stuck-client test lasts, so that test sees conflation close it
         service = {"api_token": TOKEN, "recordings_dir": str(tmp_path / "recordings"), "ws_ping_s": 60.0}
     config = tmp_path / "config.yaml"
     config.write_text(json.dumps({
-        "source": {"kind": "replay", "path": str(BUNDLED), "timing": "realtime", "loop": True},
+        "source": {"kind": "replay", "path": str(source), "timing": "realtime", "loop": True},
         "service": service,
     }))  # fmt: skip
     log = tmp_path / "server.log"  # a file, not a pipe: a chatty server must never block on a full pipe

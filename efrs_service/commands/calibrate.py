@@ -8,17 +8,14 @@ source is read for `--seconds`. The frames are paired with the IMU as the pipeli
 from __future__ import annotations
 
 import argparse
-import datetime
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import yaml
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.config import Config, load_config
+from efrs_service.config import Config, load_config, uncalibrated_mount, write_mount_calibration
 from efrs_service.errors import UsageError
 
 _FRAME_TIMEOUT_S = 1.0
@@ -94,15 +91,6 @@ def _from_source(config: Config, seconds: float) -> list[tuple[DepthFrame, ImuSa
     return pairs
 
 
-def calibration_document(result: Any, calibrated_from: np.ndarray, source: str) -> dict[str, Any]:
-    return {
-        **result.to_dict(),
-        "calibrated_from": [[float(v) for v in row] for row in np.asarray(calibrated_from, dtype=float)],
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "source": source,
-    }
-
-
 def run(args: argparse.Namespace) -> int:
     from efrs_service.perception.calibration import CalibrationError, calibrate_mount
 
@@ -111,11 +99,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--seconds must lie in [0.2, 60], got {args.seconds:g}")
     if args.out.exists() and not args.force:
         raise UsageError(f"{args.out} exists; pass --force to overwrite it")
-    calibrated_from = np.asarray(config.pipeline.mount.camera_to_imu, dtype=float)
-    if config.pipeline.mount.calibration is not None:
-        # The config already applies a calibration: correct the mount it was made from, afresh.
-        with config.pipeline.mount.calibration.open(encoding="utf-8") as f:
-            calibrated_from = np.asarray(yaml.safe_load(f)["calibrated_from"], dtype=float)
+    # With a calibration already applied, correct the mount it was made from, afresh.
+    calibrated_from = np.asarray(uncalibrated_mount(config.pipeline.mount), dtype=float)
     if args.input is not None:
         pairs, source = _from_input(args.input, config, args.skip, args.seconds), str(args.input)
     else:
@@ -124,11 +109,7 @@ def run(args: argparse.Namespace) -> int:
         result = calibrate_mount(pairs, calibrated_from, config.pipeline.geometry.max_range_m)
     except CalibrationError as exc:
         raise UsageError(f"calibration refused: {exc}") from None
-    document = calibration_document(result, calibrated_from, source)
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text("# written by `efrs calibrate`; point pipeline.mount.calibration at this file\n"
-                   + yaml.safe_dump(document, sort_keys=False))  # fmt: skip
-    tmp.replace(args.out)
+    write_mount_calibration(args.out, result.to_dict(), calibrated_from, source)
     print(f"wrote {args.out}: mount corrected by {result.pitch_deg:+.2f} deg pitch, {result.roll_deg:+.2f} deg roll "
           f"(floor and IMU were {result.residual_deg:.2f} deg apart; floor rms {result.floor_rms_m * 1000:.1f} mm, "
           f"camera {result.camera_height_m:.2f} m above it, {result.frames} frames). To use it, set "

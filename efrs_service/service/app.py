@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from efrs_service.config import Config
 from efrs_service.sensing.factory import SensorPair
+from efrs_service.service.calibration import CalibrationRequestError
 from efrs_service.service.loop import Clock
 from efrs_service.service.message import EstimateMessage, Reason, Renderer, as_sent, without_frame
 from efrs_service.service.recorder import RecordingRequestError
@@ -47,6 +48,12 @@ class RecordingRequest(BaseModel):
 
     name: str | None = Field(None, min_length=1, max_length=100, description="file name without .mcap (default: a timestamp)")
     duration_s: float | None = Field(None, gt=0, description="stop by itself after this long")
+
+
+class CalibrationRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    seconds: float = Field(3.0, ge=0.5, le=30.0, description="how long to stand still on level ground")
 
 
 class ReplayControl(BaseModel):
@@ -136,6 +143,7 @@ def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: Se
         try:
             yield
         finally:
+            await rt.calibration.aclose()
             await asyncio.to_thread(rt.stop)
             # Every WebSocket's tasks end with its connection; any still here is a leak, said out loud.
             leftover = [t.get_name() for t in asyncio.all_tasks() if t.get_name().startswith("ws-") and not t.done()]
@@ -254,6 +262,19 @@ def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: Se
         except RecordingRequestError as exc:
             raise HTTPException(exc.status, str(exc)) from None
         return active.describe()
+
+    @app.get("/api/v1/calibration", tags=["calibration"], summary="the mount in use and the last calibration")
+    async def calibration(request: Request) -> dict[str, Any]:
+        return rt_of(request).calibration.describe()
+
+    @app.post("/api/v1/calibration", status_code=202, tags=["calibration"], dependencies=[Depends(require_token)],
+              summary="calibrate the mount: stand still on level ground for `seconds`; GET says how it ended")  # fmt: skip
+    async def calibrate(request: Request, body: CalibrationRequest | None = None) -> dict[str, Any]:
+        body = body or CalibrationRequest()
+        try:
+            return rt_of(request).calibration.start(body.seconds)
+        except CalibrationRequestError as exc:
+            raise HTTPException(exc.status, str(exc)) from None
 
     @app.post("/api/v1/replay", tags=["replay"], dependencies=[Depends(require_token)],
               summary="pause or resume a replayed or simulated source")  # fmt: skip

@@ -26,7 +26,7 @@ import numpy as np
 from drivers.sensor import SensorClosedError, SensorFinishedError
 from drivers.threads import join_bounded
 from drivers.types import DepthFrame, ImuSample, SensorState, SensorStatus
-from efrs_service.config import ServiceConfig
+from efrs_service.config import Matrix3, ServiceConfig
 from efrs_service.perception.classes import CLASS_NAMES
 from efrs_service.perception.estimate import Estimate, InvalidReason
 from efrs_service.perception.pipeline import SideView
@@ -165,6 +165,20 @@ class ProcessingLoop:
         self._status_cache: tuple[int, SensorStatus, SensorStatus] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._pending_mount: Matrix3 | None = None
+
+    def set_mount(self, camera_to_imu: Matrix3) -> None:
+        """Use this mount rotation from the next frame on (a calibration's result; any thread)."""
+        self._pending_mount = camera_to_imu
+
+    def _apply_pending_mount(self) -> None:
+        mount, self._pending_mount = self._pending_mount, None
+        if mount is None:
+            return
+        pipeline = self.step.pipeline
+        config = pipeline.config.model_copy(update={"mount": pipeline.config.mount.model_copy(
+            update={"camera_to_imu": mount})})  # fmt: skip
+        pipeline.config = self.step.config = config
 
     # -- the thread ----------------------------------------------------------------------
 
@@ -272,6 +286,8 @@ class ProcessingLoop:
 
     def _process(self, frame: DepthFrame) -> EstimateMessage:
         t0 = time.perf_counter_ns()
+        if self._pending_mount is not None:
+            self._apply_pending_mount()
         try:
             estimate = self.step.process(frame)
         except Exception as exc:

@@ -14,13 +14,16 @@ from typing import Any
 
 from drivers.sensor import Sensor
 from drivers.threads import join_bounded
+from drivers.types import DepthFrame, ImuSample
 from efrs_service import __version__
 from efrs_service.config import Config
 from efrs_service.perception.pipeline import Pipeline
 from efrs_service.perception.step import PerceptionStep
 from efrs_service.sensing.factory import SensorPair, open_sensors
+from efrs_service.service.calibration import LiveCalibration
 from efrs_service.service.hub import Hub
 from efrs_service.service.loop import Clock, ProcessingLoop
+from efrs_service.service.message import EstimateMessage
 from efrs_service.service.metrics import build_registry
 from efrs_service.service.recorder import Recorder
 
@@ -84,11 +87,16 @@ class ServiceRuntime:
             config.model_dump(mode="json", exclude={"service": {"api_token"}}), f"efrs serve ({self.sensors.kind})",
         )  # fmt: skip
         self.loop = ProcessingLoop(self.sensors, self.step, config.service, self.hub.publish, clock=clock,
-                                   on_frame=self.recorder.offer)  # fmt: skip
+                                   on_frame=self._on_frame)  # fmt: skip
+        self.calibration = LiveCalibration(config, self.loop.set_mount, clock)
         self.registry, histogram = build_registry(self.loop, self.hub, clock)
         self.loop.observe_duration = histogram.observe
         self._stop = threading.Event()
         self.connectors: dict[str, SensorConnector] = {}
+
+    def _on_frame(self, frame: DepthFrame, imu: tuple[ImuSample, ...], message: EstimateMessage) -> None:
+        self.recorder.offer(frame, imu, message)
+        self.calibration.offer(frame, imu, message)
 
     def start(self) -> None:
         for name, sensor in (("camera", self.sensors.camera), ("imu", self.sensors.imu)):
