@@ -18,7 +18,8 @@ from efrs_service.perception.classes import Terrain
 from efrs_service.perception.pipeline import Pipeline
 from efrs_service.perception.step import paired_frames
 from efrs_service.sensing.sync import Synchroniser
-from efrs_service.simulation.standing import mount_with_error, simulate_standing
+from efrs_service.simulation.conditions import mount_with_error
+from efrs_service.simulation.standing import simulate_standing
 from efrs_service.simulation.terrain import TerrainSegment
 from efrs_service.simulation.walk import render_static, scenario, simulate_walk
 

@@ -15,7 +15,8 @@ from drivers.types import DepthFrame
 from efrs_service.config import DEFAULT_CAMERA_TO_IMU
 from efrs_service.offline.inputs import merge_by_host_time
 from efrs_service.recording import RecordingWriter
-from efrs_service.simulation.standing import mount_with_error, simulate_standing
+from efrs_service.simulation.conditions import mount_with_error
+from efrs_service.simulation.standing import simulate_standing
 from tests.test_service_server import AUTH, Server, start_server, stop_server
 
 pytestmark = pytest.mark.timeout(120)

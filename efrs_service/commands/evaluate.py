@@ -20,6 +20,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-paper", action="store_true", help="skip the paper database's validation split")
     p.add_argument("--workers", type=int, default=2, help="processes simulating walks")
     p.add_argument("--timelines", type=int, default=4, help="Fig. 13-like plots to draw")
+    p.add_argument("--randomised", type=int, default=0, metavar="N",
+                   help="also N walks of the randomised family of conditions, reported per family")
+    p.add_argument("--randomised-seed", type=int, default=11000, help="first seed of the randomised walks")
     p.set_defaults(func=run)
 
 
@@ -27,16 +30,17 @@ def run(args: argparse.Namespace) -> int:
     from efrs_service.evaluation.report import EvaluationOptions, evaluate
     from efrs_service.offline.inputs import InputError
 
-    if args.walks < 0 or args.workers < 1 or args.timelines < 0:
-        raise UsageError("--walks and --timelines must be >= 0, --workers >= 1")
+    if args.walks < 0 or args.workers < 1 or args.timelines < 0 or args.randomised < 0:
+        raise UsageError("--walks, --randomised and --timelines must be >= 0, --workers >= 1")
     if args.walk_duration is not None and args.walk_duration <= 0:
         raise UsageError(f"--walk-duration must be > 0, got {args.walk_duration}")
-    if args.no_paper and args.walks == 0 and not args.inputs:
-        raise UsageError("nothing to evaluate: give inputs, --walks > 0 or drop --no-paper")
+    if args.no_paper and args.walks == 0 and not args.inputs and args.randomised == 0:
+        raise UsageError("nothing to evaluate: give inputs, --walks > 0, --randomised > 0 or drop --no-paper")
     config = load_config(args.config).pipeline
     options = EvaluationOptions(walks=args.walks, walk_seed=args.walk_seed, walk_duration_s=args.walk_duration,
                                 paper=not args.no_paper, inputs=list(args.inputs), workers=args.workers,
-                                timelines=args.timelines)  # fmt: skip
+                                timelines=args.timelines, randomised_walks=args.randomised,
+                                randomised_seed=args.randomised_seed)  # fmt: skip
     try:
         summary = evaluate(config, args.out, options)
     except ConfigError:

@@ -79,7 +79,8 @@ def run_walk(args: argparse.Namespace) -> int:
 def run_stand(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from efrs_service.simulation.standing import mount_with_error, simulate_standing
+    from efrs_service.simulation.conditions import mount_with_error
+    from efrs_service.simulation.standing import simulate_standing
     from efrs_service.simulation.walk_io import save_walk
 
     config = load_config(args.config)

@@ -14,6 +14,7 @@ from tqdm import tqdm
 
 from efrs_service.config import PipelineConfig
 from efrs_service.evaluation import metrics as M
+from efrs_service.evaluation.families import compare_by_family, randomised_jobs, run_jobs
 from efrs_service.evaluation.plots import plot_confusion, plot_filter_comparison, plot_timeline
 from efrs_service.evaluation.realistic import MIN_CLASS_ACCURACY, compare_on_model
 from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
@@ -40,6 +41,8 @@ class EvaluationOptions:
     inputs: list[Path] = field(default_factory=list)
     workers: int = 2
     timelines: int = 4
+    randomised_walks: int = 0  # walks of the randomised family of conditions (`families.py`)
+    randomised_seed: int = 11000
 
 
 def _paper_db(classifier: OnnxClassifier, config: PipelineConfig, out: Path) -> dict[str, Any]:
@@ -212,6 +215,14 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
                                  f"delay {online['added_delay_frames']}",
                         "passed": online["accuracy_pure"] >= centred["accuracy_pure"]
                         and (online["added_delay_frames"] or 0) <= 1.0})  # fmt: skip
+    randomised = summary.get("randomised")
+    if randomised:
+        online = randomised["overall"][randomised["online_filter"]]
+        lowest = online["lowest_class"]
+        out.append({"target": f"randomised conditions ({randomised['walks']} walks), pure frames, filtered >= 99.5 %",
+                    "value": online["accuracy"], "passed": randomised["passed_filtered"]})
+        out.append({"target": "randomised conditions: no class below 98 %",
+                    "value": f"{lowest[0]} {lowest[1]:.4f}" if lowest else "n/a", "passed": randomised["passed_class"]})
     realistic = summary.get("realistic")
     for environment, part in (realistic or {}).get("environments", {}).items():
         online, centred = (next(r for r in part["filters"] if r["filter"] == name)
@@ -242,6 +253,30 @@ def _confusion_md(m: list[list[int]]) -> list[str]:
     for name, row in zip(CLASS_NAMES, m, strict=True):
         lines.append(f"| {name} | " + " | ".join(str(v) for v in row) + " |")
     return lines
+
+
+def _randomised_md(randomised: dict[str, Any] | None) -> list[str]:
+    if not randomised:
+        return []
+    names = list(randomised["overall"])
+    L = ["", f"## Randomised conditions ({randomised['walks']} walks)", "",
+         "Walks drawn from `simulation/conditions.py`: mean camera pitch 32-48 deg, camera height 0.42-0.56 m, "
+         "0.8-1.3 m/s, 15 or 25 fps, 1-2 % range noise, 3-10 % dropouts, the mount off by up to 3 deg in pitch "
+         "and roll (the config's mount uncalibrated), and static walks starting on every terrain. Pure frames, "
+         "per family; lowest class in brackets.", "",
+         "| family | value | frames | " + " | ".join(names) + " |", "|---|---|---|" + "---|" * len(names)]  # fmt: skip
+
+    def cell(row: dict[str, Any]) -> str:
+        lowest = row["lowest_class"]
+        return f"{_pct(row['accuracy'])} ({lowest[0]} {_pct(lowest[1])})" if lowest else "n/a"
+
+    overall = randomised["overall"]
+    L.append(f"| all | | {overall[names[0]]['pure_frames']} | " + " | ".join(cell(overall[n]) for n in names) + " |")
+    for family, values in randomised["by_family"].items():
+        for value, rows in values.items():
+            L.append(f"| {family} | {value} | {rows[names[0]]['pure_frames']} | "
+                     + " | ".join(cell(rows[n]) for n in names) + " |")  # fmt: skip
+    return [*L, ""]
 
 
 def _realistic_md(realistic: dict[str, Any] | None) -> list[str]:
@@ -281,6 +316,7 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
         for key, row in paper["features"].items():
             L.append(f"| {key} | {row['max_pct']:.3f} | {row['median_pct']:.3f} | {row['p90_pct']:.3f} | "
                      f"{row['count']} | {row['failures']} |")  # fmt: skip
+    L += _randomised_md(summary.get("randomised"))
     walks = summary.get("walks")
     if walks:
         n = len(walks["sequences"])
@@ -348,11 +384,14 @@ def evaluate(config: PipelineConfig, out: Path, options: EvaluationOptions) -> d
                                "filter_config": config.filter.model_dump()}  # fmt: skip
     if options.paper:
         summary["paper_db"] = _paper_db(classifier, config, out)
-    sequences = _sequences(config, options)
+    sequences = _sequences(config, options) if options.inputs or options.walks else []
     if sequences:
         summary["walks"] = _walk_section(sequences, config, out, options)
         summary["realistic"] = compare_on_model(sequences, build_hmm(config.filter))
         save_sequences(sequences, out / "sequences.npz")
+    if options.randomised_walks:
+        jobs = randomised_jobs(options.randomised_walks, options.randomised_seed, options.walk_duration_s, config)
+        summary["randomised"] = compare_by_family(run_jobs(jobs, options.workers), build_hmm(config.filter))
     summary["targets"] = _targets(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
     write_markdown(summary, out / "report.md")

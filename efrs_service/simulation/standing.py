@@ -10,7 +10,7 @@ import numpy as np
 
 from drivers.types import ImuSample
 from efrs_service.perception.classes import Terrain
-from efrs_service.simulation.gait import attitude_error, camera_rotation, matrix_to_quaternion, rot_x, rot_z
+from efrs_service.simulation.gait import attitude_error, camera_rotation, matrix_to_quaternion, rot_z
 from efrs_service.simulation.raycast import IDEAL, INDOOR, CameraPose, render_frame
 from efrs_service.simulation.terrain import TerrainProfile, TerrainSegment
 from efrs_service.simulation.walk import IMU_RATE_HZ, FrameTruth, SimulatedWalk, WalkScenario, check_mount
@@ -18,13 +18,6 @@ from efrs_service.simulation.walk import IMU_RATE_HZ, FrameTruth, SimulatedWalk,
 _HOST_EPOCH_NS = 5 * 10**9
 _CAMERA_EPOCH_NS = 7 * 10**10
 _SWAY_HZ = (0.31, 0.23)
-
-
-def mount_with_error(mount: np.ndarray, pitch_deg: float, roll_deg: float) -> np.ndarray:
-    """`mount` (R_imu_cam) with the camera turned by `pitch_deg` about its x axis and `roll_deg`
-    about its optical axis: a camera seated a little off on its bracket."""
-    roll = rot_z(np.radians(roll_deg))
-    return np.asarray(mount, dtype=float) @ rot_x(np.radians(pitch_deg)) @ roll
 
 
 def simulate_standing(

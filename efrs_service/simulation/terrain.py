@@ -315,4 +315,13 @@ def builtin_segments(base: str, rng: np.random.Generator, sizes: str) -> list[Te
         return [_level(rng, 4, 6), up_ramp, _level(rng, 3, 5), down_stairs, _level(rng, 4, 6)]
     if base == "random":
         return _random_segments(rng)
+    if base.startswith("on_"):
+        # A walk that starts on the terrain (a static start: no approach to see it coming).
+        first = {"on_level_ground": _level(rng, 6, 9), "on_up_stairs": up_stairs, "on_down_stairs": down_stairs,
+                 "on_up_ramp": up_ramp, "on_down_ramp": down_ramp}.get(base)  # fmt: skip
+        if first is not None:
+            if first.kind.is_stairs:  # long enough to be seen as a flight, not a step
+                first = TerrainSegment(first.kind, max(first.length_m, 8 * (first.tread_m or 0.3)),
+                                       tread_m=first.tread_m, riser_m=first.riser_m)  # fmt: skip
+            return [first, _level(rng, 4, 6)]
     raise ValueError(f"unknown built-in terrain {base!r}")

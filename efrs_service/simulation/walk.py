@@ -34,6 +34,7 @@ import numpy as np
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import DEFAULT_CAMERA_TO_IMU
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
+from efrs_service.simulation.conditions import WalkConditions
 from efrs_service.simulation.gait import (
     GaitParams,
     Trajectory,
@@ -77,7 +78,8 @@ __all__ = [
 ]
 
 DEFAULT_MOUNT = np.array(DEFAULT_CAMERA_TO_IMU, dtype=float)
-SCENARIO_NAMES = ("level", "level_stairs_up_level_ramp_down", "ramp_up_level_stairs_down", "random")
+SCENARIO_NAMES = ("level", "level_stairs_up_level_ramp_down", "ramp_up_level_stairs_down", "random",
+                  "on_level_ground", "on_up_stairs", "on_down_stairs", "on_up_ramp", "on_down_ramp")  # fmt: skip
 ENVIRONMENT_FPS = {"indoor": 25.0, "outdoor": 15.0}
 IMU_RATE_HZ = 100.0
 SLAB_HALF_WIDTH_M = 0.1
@@ -313,17 +315,21 @@ class WalkPlan:
         mount: np.ndarray | None = None,
         noise: bool = True,
         heading_deg: float | None = None,
+        conditions: WalkConditions | None = None,
     ) -> None:
         if duration_s is not None and not (0 < duration_s <= _MAX_WALK_S):
             raise ValueError(f"duration_s must lie in (0, {_MAX_WALK_S:g}] s, got {duration_s!r}")
         self.scenario, self.seed = scenario, int(seed)
-        self.mount = check_mount(mount)
-        self.noise: NoiseModel = (OUTDOOR if scenario.environment == "outdoor" else INDOOR) if noise else IDEAL
+        self.conditions = conditions or WalkConditions()
+        # The true mount: the given one (the config's) seated off by the conditions' error.
+        self.mount = self.conditions.seat(check_mount(mount))
+        self.noise: NoiseModel = self.conditions.noise(
+            (OUTDOOR if scenario.environment == "outdoor" else INDOOR) if noise else IDEAL)  # fmt: skip
         r_terrain, r_gait, r_clock, r_imu = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
         self.profile = TerrainProfile(
             scenario.segments, walls_m=scenario.walls_m, unevenness_m=self.noise.unevenness_m, rng=r_terrain
         )
-        self.gait = GaitParams.sample(r_gait)
+        self.gait = self.conditions.gait(GaitParams.sample(r_gait))
         drawn_heading = float(r_clock.uniform(0.0, 360.0))
         self.heading_deg = float(heading_deg) % 360.0 if heading_deg is not None else drawn_heading
         self.camera_epoch_ns = int(r_clock.integers(10**10, 10**12))
@@ -372,6 +378,7 @@ class WalkPlan:
             "max_range_m": MAX_RANGE_M, "noise": self.noise.to_dict(), "gait": self.gait.to_dict(),
             "walls_m": list(self.profile.walls_m), "segments": [p.to_dict() for p in self.profile.placed],
             "transition_foot": "foot taken at the camera's horizontal position",
+            "conditions": self.conditions.to_dict(),
         }
 
     def imu_sample(self, j: int) -> ImuSample:
@@ -418,9 +425,11 @@ def iter_walk(
     mount: np.ndarray | None = None,
     noise: bool = True,
     heading_deg: float | None = None,
+    conditions: WalkConditions | None = None,
 ) -> Iterator[WalkStep]:
     """The walk of `simulate_walk`, one frame at a time (use `WalkPlan` for transitions and meta)."""
-    plan = WalkPlan(scenario, seed, duration_s=duration_s, mount=mount, noise=noise, heading_deg=heading_deg)
+    plan = WalkPlan(scenario, seed, duration_s=duration_s, mount=mount, noise=noise, heading_deg=heading_deg,
+                    conditions=conditions)  # fmt: skip
     return plan.steps()
 
 
@@ -432,10 +441,13 @@ def simulate_walk(
     mount: np.ndarray | None = None,
     noise: bool = True,
     heading_deg: float | None = None,
+    conditions: WalkConditions | None = None,
 ) -> SimulatedWalk:
     """Render a whole walk; deterministic for a seed. Stops at the profile's end or at duration_s.
-    `noise=False`: exact depth, no dropouts or flying pixels, smooth ground, exact IMU attitude."""
-    plan = WalkPlan(scenario, seed, duration_s=duration_s, mount=mount, noise=noise, heading_deg=heading_deg)
+    `noise=False`: exact depth, no dropouts or flying pixels, smooth ground, exact IMU attitude.
+    `conditions`: gait, camera noise and mount error other than the simulator's own draws."""
+    plan = WalkPlan(scenario, seed, duration_s=duration_s, mount=mount, noise=noise, heading_deg=heading_deg,
+                    conditions=conditions)  # fmt: skip
     frames, imu, truths = [], [], []
     for step in plan.steps():
         frames.append(step.frame)

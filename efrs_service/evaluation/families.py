@@ -1,0 +1,107 @@
+"""`efrs evaluate --conditions randomised`: walks drawn from the randomised family of conditions
+(`simulation/conditions.py`), static starts on every terrain among them, and the filters'
+accuracy per condition family (pitch band, frame rate, environment, start, mount error), so a
+weakness in one band cannot hide in an average."""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from efrs_service.config import PipelineConfig
+from efrs_service.evaluation.sequences import LabelledSequence, run_labelled
+from efrs_service.perception.classes import CLASS_NAMES
+from efrs_service.perception.filters import DecisionFilter, HmmForwardFilter, centred_median, run_filter
+
+RANDOMISED_SCENARIOS = ("level_stairs_up_level_ramp_down", "ramp_up_level_stairs_down", "random", "on_level_ground",
+                        "on_up_stairs", "on_down_stairs", "on_up_ramp", "on_down_ramp")  # fmt: skip
+TARGET_FILTERED = 0.995
+TARGET_CLASS = 0.98
+
+
+def randomised_jobs(count: int, seed: int, duration_s: float | None, config: PipelineConfig) -> list[tuple]:
+    """Walk `i`: a scenario in turn, indoor and outdoor alternating, conditions drawn from seed + i."""
+    return [(RANDOMISED_SCENARIOS[(i // 2) % len(RANDOMISED_SCENARIOS)], "indoor" if i % 2 == 0 else "outdoor",
+             seed + i, duration_s, config) for i in range(count)]  # fmt: skip
+
+
+def randomised_sequence(job: tuple) -> tuple[LabelledSequence, dict[str, Any]]:
+    """One walk of the family through the pipeline (picklable for a process pool)."""
+    from efrs_service.offline.inputs import merge_by_host_time
+    from efrs_service.perception.pipeline import Pipeline
+    from efrs_service.simulation.conditions import sample_conditions
+    from efrs_service.simulation.walk import scenario, simulate_walk
+
+    name, environment, seed, duration_s, config = job
+    conditions = sample_conditions(np.random.default_rng([seed, 12]))
+    walk_scenario = scenario(name, np.random.default_rng(seed), environment=environment, fps=conditions.fps)
+    # A static start plays from where the wearer stands; an approach to its end (or duration_s).
+    walk = simulate_walk(walk_scenario, seed, duration_s=duration_s, conditions=conditions,
+                         mount=np.asarray(config.mount.camera_to_imu))  # fmt: skip
+    seq = run_labelled(f"{name}_{environment}#{seed}", merge_by_host_time(walk.frames, walk.imu), walk.truths,
+                       walk.transitions, config, Pipeline(config), environment, walk_scenario.fps)  # fmt: skip
+    return seq, {**conditions.to_dict(), "scenario": name, "environment": environment}
+
+
+def run_jobs(jobs: list[tuple], workers: int) -> list[tuple[LabelledSequence, dict[str, Any]]]:
+    if workers > 1 and len(jobs) > 1:
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            return list(tqdm(pool.imap(randomised_sequence, jobs), total=len(jobs), desc="randomised", unit="walk"))
+    return [randomised_sequence(job) for job in tqdm(jobs, desc="randomised", unit="walk")]
+
+
+def families(conditions: dict[str, Any]) -> dict[str, str]:
+    pitch = conditions["pitch_mean_deg"]
+    error = max(abs(v) for v in conditions["mount_error_deg"])
+    return {
+        "pitch": "32-40 deg" if pitch < 40.0 else "40-48 deg",
+        "fps": f"{conditions['fps']:g} fps",
+        "environment": conditions["environment"],
+        "start": "static on the terrain" if conditions["scenario"].startswith("on_") else "walking up to it",
+        "mount error": "< 1.5 deg" if error < 1.5 else "1.5-3 deg",
+    }
+
+
+def _designs(hmm: HmmForwardFilter) -> dict[str, Callable[[LabelledSequence], np.ndarray]]:
+    plain: DecisionFilter = HmmForwardFilter(hmm.switch_probability, hmm.min_likelihood)
+    designs: dict[str, Callable[[LabelledSequence], np.ndarray]] = {
+        "raw": lambda s: s.raw,
+        "median_centred_7": lambda s: centred_median(s.raw.tolist(), 7) if len(s.raw) else s.raw,
+        hmm.name: lambda s: run_filter(hmm, s.probabilities, s.window_far_m),
+    }
+    if plain.name != hmm.name:
+        designs[plain.name] = lambda s: run_filter(plain, s.probabilities)
+    return designs
+
+
+def _accuracy(rows: list[tuple[LabelledSequence, np.ndarray]]) -> dict[str, Any]:
+    label = np.concatenate([s.label[s.pure] for s, _ in rows]) if rows else np.zeros(0, np.int64)
+    out = np.concatenate([o[s.pure] for s, o in rows]) if rows else np.zeros(0, np.int64)
+    per_class = {name: float(np.mean(out[label == c] == c)) for c, name in enumerate(CLASS_NAMES) if (label == c).any()}
+    return {"pure_frames": len(label), "accuracy": float(np.mean(out == label)) if len(label) else None,
+            "per_class": per_class,
+            "lowest_class": min(per_class.items(), key=lambda kv: kv[1]) if per_class else None}  # fmt: skip
+
+
+def compare_by_family(results: list[tuple[LabelledSequence, dict[str, Any]]], hmm: HmmForwardFilter) -> dict[str, Any]:
+    designs = _designs(hmm)
+    outputs = {name: [(seq, fn(seq)) for seq, _ in results] for name, fn in designs.items()}
+    tags = [families(c) for _, c in results]
+    by_family: dict[str, dict[str, dict[str, Any]]] = {}
+    for family in (tags[0] if tags else {}):
+        for value in sorted({t[family] for t in tags}):
+            chosen = [i for i, t in enumerate(tags) if t[family] == value]
+            by_family.setdefault(family, {})[value] = {
+                name: _accuracy([rows[i] for i in chosen]) for name, rows in outputs.items()}  # fmt: skip
+    overall = {name: _accuracy(rows) for name, rows in outputs.items()}
+    online = overall[hmm.name]
+    return {
+        "walks": len(results), "online_filter": hmm.name, "overall": overall, "by_family": by_family,
+        "conditions": [c for _, c in results],
+        "passed_filtered": online["accuracy"] is not None and online["accuracy"] >= TARGET_FILTERED,
+        "passed_class": online["lowest_class"] is not None and online["lowest_class"][1] >= TARGET_CLASS,
+    }
