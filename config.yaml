@@ -69,8 +69,13 @@ pipeline:
     median_window_outdoor: 11
     hmm_switch_probability: 0.02   # prior chance per frame that the class ahead changes
     hmm_min_likelihood: 0.005      # floor on each class probability: caps one frame's evidence
-    # A window ending this close ahead (the gait swings the camera down at the feet) says nothing
-    # about the terrain coming; from blind to full reach a frame's evidence counts 0 -> 1.
+    # The gait swings a knee camera down to the feet, where a frame says nothing about the terrain
+    # coming. pitch: the camera's pitch below the horizon by the IMU; from full to blind pitch a
+    # frame's evidence counts 1 -> 0. reach: the same by how far ahead the window ends (a proxy
+    # that also mutes the first riser of stairs underfoot). none: every frame counts.
+    hmm_weighting: pitch
+    hmm_full_pitch_deg: 40.0
+    hmm_blind_pitch_deg: 55.0
     hmm_blind_reach_m: 0.8
     hmm_full_reach_m: 1.2
   sync:

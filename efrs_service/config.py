@@ -154,6 +154,13 @@ class FilterConfig(_Strict):
     hmm_full_reach_m: float = Field(
         1.2, ge=0.0, le=5.0, description="hmm: a window reaching this far counts fully (0 = every frame counts fully)"
     )
+    hmm_weighting: Literal["none", "reach", "pitch"] = Field(
+        "pitch", description="hmm: what tempers a frame's evidence when the camera looks at the feet: the camera's "
+        "pitch by the IMU (default), the window's reach (hmm_*_reach_m), or nothing")  # fmt: skip
+    hmm_full_pitch_deg: float = Field(40.0, ge=0.0, le=90.0,
+                                      description="hmm: camera pitch below the horizon up to which a frame counts fully")  # fmt: skip
+    hmm_blind_pitch_deg: float = Field(55.0, ge=0.0, le=90.0,
+                                       description="hmm: camera pitch from which a frame carries no evidence")  # fmt: skip
 
     @field_validator("median_window_indoor", "median_window_outdoor")
     @classmethod
@@ -166,6 +173,10 @@ class FilterConfig(_Strict):
     def _reach_order(self) -> FilterConfig:
         if self.hmm_full_reach_m > 0 and self.hmm_blind_reach_m > self.hmm_full_reach_m:
             raise ValueError("hmm_blind_reach_m must not exceed hmm_full_reach_m")
+        if self.hmm_full_pitch_deg >= self.hmm_blind_pitch_deg:
+            raise ValueError("hmm_full_pitch_deg must be below hmm_blind_pitch_deg")
+        if self.hmm_weighting == "reach" and self.hmm_full_reach_m <= 0:
+            raise ValueError("hmm_weighting reach needs hmm_full_reach_m > 0")
         return self
 
     @property

@@ -165,3 +165,41 @@ def test_bad_reach_parameters_are_rejected(blind, full) -> None:
     if blind >= 0:
         with pytest.raises(ConfigError, match="hmm_blind_reach_m"):
             parse_config({"pipeline": {"filter": {"hmm_blind_reach_m": blind, "hmm_full_reach_m": full}}})
+
+
+def test_the_pitch_weighting_mutes_frames_looking_at_the_feet_and_nothing_else() -> None:
+    """Issue 12: the camera's pitch by the IMU says when it looks at the feet, whatever the terrain;
+    the window's reach also ends short at the first riser of stairs underfoot."""
+    hmm = HmmForwardFilter(0.02, 0.005, weighting="pitch", full_pitch_deg=45.0, blind_pitch_deg=60.0)
+    assert hmm.name == "hmm_0.02_0.005_pitch_45_60"
+    assert hmm.evidence_weight(0.3, 30.0) == 1.0  # a short window seen from a level camera counts fully
+    assert hmm.evidence_weight(3.0, 60.0) == 0.0 and hmm.evidence_weight(3.0, 52.5) == pytest.approx(0.5)
+    assert hmm.evidence_weight(0.3, None) == 1.0 and hmm.evidence_weight(0.3, float("nan")) == 1.0
+    level, stairs = np.array([0.96, 0.01, 0.01, 0.01, 0.01]), np.array([0.01, 0.96, 0.01, 0.01, 0.01])
+    for _ in range(30):
+        hmm.update(level, 2.0, 30.0)
+    before = hmm.belief
+    for _ in range(10):  # looking at the feet: stairs there say nothing of the terrain ahead
+        assert hmm.update(stairs, 0.4, 70.0) == 0
+    assert np.allclose(hmm.belief, before @ np.linalg.matrix_power(hmm._transition, 10), atol=1e-9)
+    # The same stairs seen with the camera level, even in a window that ends at a riser, switch it.
+    assert [hmm.update(stairs, 0.4, 35.0) for _ in range(3)][-1] == 1
+    reach = HmmForwardFilter(0.02, 0.005, 0.8, 1.2)
+    assert reach.weighting == "reach" and reach.evidence_weight(0.4, 35.0) == 0.0
+
+
+def test_bad_pitch_weighting_parameters_are_refused() -> None:
+    with pytest.raises(ValueError, match="full_pitch_deg < blind_pitch_deg"):
+        HmmForwardFilter(weighting="pitch", full_pitch_deg=60.0, blind_pitch_deg=45.0)
+    with pytest.raises(ValueError, match="weighting must be"):
+        HmmForwardFilter(weighting="gait")
+    with pytest.raises(ValueError, match="needs full_reach_m"):
+        HmmForwardFilter(weighting="reach")
+
+
+def test_the_shipped_config_weights_by_pitch() -> None:
+    from efrs_service.config import load_config
+    from efrs_service.perception.pipeline import build_hmm
+
+    hmm = build_hmm(load_config().pipeline.filter)
+    assert hmm.weighting == "pitch" and (hmm.full_pitch_deg, hmm.blind_pitch_deg) == (40.0, 55.0)

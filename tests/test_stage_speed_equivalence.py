@@ -146,13 +146,16 @@ def test_pipeline_estimates_match_the_reference(frames) -> None:
         assert set(a.timings_ms) == set(b.timings_ms), k
         with_stairs += b.stair_height_m is not None
         a, b = a.to_dict(), b.to_dict()
-        for key in ("timings_ms", "window_near_m", "window_far_m", "slope_deg", "stair_width_m", "stair_height_m"):
+        for key in ("timings_ms", "window_near_m", "window_far_m", "slope_deg", "stair_width_m", "stair_height_m",
+                    "camera_pitch_deg"):  # fmt: skip
             x, y = a.pop(key), b.pop(key)
             if key == "timings_ms":
                 continue
             assert (x is None) == (y is None), (k, key)
             if x is not None:
-                assert x == pytest.approx(y, abs=POINT_ATOL if key.startswith("window") else FEATURE_ATOL), (k, key)
+                # the rotation is the same to float64 rounding: the pitch agrees to 1e-9 deg
+                tolerance = 1e-9 if key == "camera_pitch_deg" else POINT_ATOL if key.startswith("window") else FEATURE_ATOL
+                assert x == pytest.approx(y, abs=tolerance), (k, key)
         assert a == b, k
     assert with_stairs > 50
 

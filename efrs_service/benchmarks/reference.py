@@ -332,7 +332,9 @@ def side_view(
     image = binary_image(window, geometry.pixel_m, geometry.image_size)
     if timings is not None:
         timings["window_image"] = (clock() - t1) / 1e6
-    return SideView(slab, window, image)
+    # The filter's input besides the image: the optical axis' angle below the horizon.
+    pitch = float(np.degrees(np.arcsin(np.clip(-rotation[2, 2], -1.0, 1.0))))
+    return SideView(slab, window, image, camera_pitch_deg=pitch)
 
 
 class ReferencePipeline(Pipeline):
@@ -363,7 +365,7 @@ class ReferencePipeline(Pipeline):
         t3 = clock()
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = float(window.points[:, 0].max())
-        filtered = self.filter.update(probabilities, window_far_m)
+        filtered = self.filter.update(probabilities, window_far_m, view.camera_pitch_deg)
         t4 = clock()
         timings["filter"] = (t4 - t3) / 1e6
 
@@ -394,5 +396,6 @@ class ReferencePipeline(Pipeline):
             window_points=int(window.points.shape[0]),
             window_near_m=window.x_min,
             window_far_m=window_far_m,
+            camera_pitch_deg=view.camera_pitch_deg,
             timings_ms=timings,
         )

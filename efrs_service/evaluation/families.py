@@ -67,14 +67,19 @@ def families(conditions: dict[str, Any]) -> dict[str, str]:
 
 
 def _designs(hmm: HmmForwardFilter) -> dict[str, Callable[[LabelledSequence], np.ndarray]]:
-    plain: DecisionFilter = HmmForwardFilter(hmm.switch_probability, hmm.min_likelihood)
+    """Raw, the centred median 7, the configured HMM, and the same HMM with each other weighting."""
     designs: dict[str, Callable[[LabelledSequence], np.ndarray]] = {
         "raw": lambda s: s.raw,
         "median_centred_7": lambda s: centred_median(s.raw.tolist(), 7) if len(s.raw) else s.raw,
-        hmm.name: lambda s: run_filter(hmm, s.probabilities, s.window_far_m),
     }
-    if plain.name != hmm.name:
-        designs[plain.name] = lambda s: run_filter(plain, s.probabilities)
+    variants: list[DecisionFilter] = [hmm]
+    for weighting in ("none", "reach", "pitch"):
+        if weighting != hmm.weighting:
+            variants.append(HmmForwardFilter(
+                hmm.switch_probability, hmm.min_likelihood, hmm.blind_reach_m or 0.8, hmm.full_reach_m or 1.2,
+                weighting=weighting, full_pitch_deg=hmm.full_pitch_deg, blind_pitch_deg=hmm.blind_pitch_deg))  # fmt: skip
+    for variant in variants:
+        designs[variant.name] = lambda s, f=variant: run_filter(f, s.probabilities, s.window_far_m, s.camera_pitch_deg)
     return designs
 
 

@@ -77,9 +77,9 @@ def filter_outputs(seq: LabelledSequence, hmm: HmmForwardFilter) -> dict[str, np
     for w in (7, 11):
         out[f"median_causal_{w}"] = run_filter(CausalMedianFilter(w), seq.probabilities)
         out[f"median_centred_{w}"] = centred_median(raw.tolist(), w) if len(raw) else raw
-    out[hmm.name] = run_filter(hmm, seq.probabilities, seq.window_far_m)
+    out[hmm.name] = run_filter(hmm, seq.probabilities, seq.window_far_m, seq.camera_pitch_deg)
     out[TRUTH] = seq.label
-    out[LABELS] = run_filter(hmm, _sure_of(anticipating_labels(seq)), seq.window_far_m)
+    out[LABELS] = run_filter(hmm, _sure_of(anticipating_labels(seq)), seq.window_far_m, seq.camera_pitch_deg)
     return out
 
 

@@ -50,6 +50,7 @@ class LabelledSequence:
     visible_fractions: np.ndarray | None = None  # (N, 5) share of the window's points in view per class
     window_near_m: np.ndarray | None = None  # (N,) how far ahead the window starts and ends (m); NaN where unknown
     window_far_m: np.ndarray | None = None
+    camera_pitch_deg: np.ndarray | None = None  # (N,) the camera's pitch below the horizon by the IMU
 
     @property
     def raw(self) -> np.ndarray:
@@ -149,6 +150,7 @@ def run_labelled(
             _nan(_get(truth, "stair_height_m")), _nan(estimate.slope_deg), _nan(estimate.stair_width_m),
             _nan(estimate.stair_height_m), _fractions(_get(truth, "class_fractions")),
             _fractions(_get(truth, "visible_fractions")), _nan(estimate.window_near_m), _nan(estimate.window_far_m),
+            _nan(estimate.camera_pitch_deg),
         ))  # fmt: skip
     if rows:
         cols = list(zip(*rows, strict=True))
@@ -157,16 +159,17 @@ def run_labelled(
         fractions = np.asarray(cols[11], float).reshape(-1, NUM_CLASSES)
         visible = np.asarray(cols[12], float).reshape(-1, NUM_CLASSES)
         window_near_m, window_far_m = np.asarray(cols[13], float), np.asarray(cols[14], float)
+        camera_pitch = np.asarray(cols[15], float)
     else:
         arrays = [np.zeros(0), np.zeros((0, NUM_CLASSES), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64),
                   np.zeros(0, bool)] + [np.zeros(0) for _ in range(6)]
         fractions = np.zeros((0, NUM_CLASSES))
-        window_near_m, window_far_m = np.zeros(0), np.zeros(0)
+        window_near_m, window_far_m, camera_pitch = np.zeros(0), np.zeros(0), np.zeros(0)
         visible = np.zeros((0, NUM_CLASSES))
     return LabelledSequence(name, environment, fps, *arrays, transitions=_transitions(transitions), frames=k,
                             online_filter=getattr(pipeline.filter, "name", ""), fractions=fractions,
                             visible_fractions=visible, window_near_m=window_near_m,
-                            window_far_m=window_far_m)  # fmt: skip
+                            window_far_m=window_far_m, camera_pitch_deg=camera_pitch)  # fmt: skip
 
 
 def from_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline) -> LabelledSequence:

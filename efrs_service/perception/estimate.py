@@ -32,6 +32,7 @@ class Estimate:
     # that ends near the feet says little about the terrain coming, which the filter weighs.
     window_near_m: float | None = None
     window_far_m: float | None = None
+    camera_pitch_deg: float | None = None  # the optical axis below the horizon, by the IMU
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:

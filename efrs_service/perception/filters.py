@@ -17,15 +17,17 @@ from efrs_service.perception.classes import NUM_CLASSES
 
 
 class DecisionFilter(Protocol):
-    """Online filter: `update` takes the classifier's probabilities for one frame and how far
-    ahead of the camera that frame's window reaches (metres; None when unknown)."""
+    """Online filter: `update` takes the classifier's probabilities for one frame, how far ahead
+    of the camera that frame's window reaches (metres) and the camera's pitch below the horizon
+    by the IMU (degrees); None where unknown."""
 
     name: str
 
     @property
     def delay_frames(self) -> float: ...
 
-    def update(self, probabilities: np.ndarray, window_far_m: float | None = None) -> int: ...
+    def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
+               camera_pitch_deg: float | None = None) -> int: ...  # fmt: skip
 
     def reset(self) -> None: ...
 
@@ -48,7 +50,8 @@ class RawArgmax:
     name = "raw"
     delay_frames = 0.0
 
-    def update(self, probabilities: np.ndarray, window_far_m: float | None = None) -> int:
+    def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
+               camera_pitch_deg: float | None = None) -> int:  # fmt: skip
         return int(np.argmax(_check(probabilities)))
 
     def reset(self) -> None:
@@ -69,7 +72,8 @@ class CausalMedianFilter:
     def delay_frames(self) -> float:
         return (self.window - 1) / 2
 
-    def update(self, probabilities: np.ndarray, window_far_m: float | None = None) -> int:
+    def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
+               camera_pitch_deg: float | None = None) -> int:  # fmt: skip
         self._labels.append(int(np.argmax(_check(probabilities))))
         return _median_label(self._labels)
 
@@ -100,11 +104,16 @@ class HmmForwardFilter:
     Unlike a median it costs no fixed delay: a confident, consistent change switches within a
     frame or two.
 
-    Beyond the paper: a frame's evidence is tempered (likelihood ** w) by how far ahead its window
-    reaches. Every gait cycle swings a knee camera down to the feet; its window then ends ~0.5 m
-    ahead and shows the terrain being walked on, not the terrain coming. Counting those frames
-    fully flips a change seen further ahead back to the old class for a third of each cycle
-    (on validation walks this alone cost a third of the transitions their 0.6 s lead time).
+    Beyond the paper: a frame's evidence may be tempered (likelihood ** w). Every gait cycle
+    swings a knee camera down to the feet, where the window shows the terrain being walked on,
+    not the terrain coming; counting those frames fully flips a change seen further ahead back
+    to the old class for part of each cycle. `weighting`:
+    - "pitch" (default): w falls from 1 at `full_pitch_deg` to 0 at `blind_pitch_deg` of camera
+      pitch below the horizon, which the IMU measures directly, whatever the terrain;
+    - "reach": w falls from 1 at a window reaching `full_reach_m` ahead to 0 at `blind_reach_m`.
+      A proxy tuned to one simulated gait: the first riser of a stair ends the window close to
+      the camera too, and this weighting then throws away the evidence of stairs underfoot;
+    - "none": every frame counts fully.
     """
 
     def __init__(
@@ -113,6 +122,10 @@ class HmmForwardFilter:
         min_likelihood: float = 0.005,
         blind_reach_m: float = 0.0,
         full_reach_m: float = 0.0,
+        *,
+        weighting: str | None = None,
+        full_pitch_deg: float = 45.0,
+        blind_pitch_deg: float = 60.0,
     ) -> None:
         if not 0.0 < switch_probability < 0.5:
             raise ValueError(f"switch_probability must lie in (0, 0.5), got {switch_probability}")
@@ -120,13 +133,23 @@ class HmmForwardFilter:
             raise ValueError(f"min_likelihood must lie in (0, 1], got {min_likelihood}")
         if blind_reach_m < 0.0 or full_reach_m < 0.0 or (full_reach_m > 0.0 and blind_reach_m > full_reach_m):
             raise ValueError(f"need 0 <= blind_reach_m <= full_reach_m, got {blind_reach_m}, {full_reach_m}")
+        if not 0.0 <= full_pitch_deg < blind_pitch_deg <= 90.0:
+            raise ValueError(f"need 0 <= full_pitch_deg < blind_pitch_deg <= 90, got {full_pitch_deg}, {blind_pitch_deg}")
+        # Without an explicit weighting, reach distances given mean the reach weighting (as before).
+        weighting = weighting if weighting is not None else ("reach" if full_reach_m > 0 else "none")
+        if weighting not in ("none", "reach", "pitch"):
+            raise ValueError(f"weighting must be none, reach or pitch, got {weighting!r}")
+        if weighting == "reach" and full_reach_m <= 0.0:
+            raise ValueError("the reach weighting needs full_reach_m > 0")
+        self.weighting = weighting
         self.blind_reach_m = blind_reach_m
         self.full_reach_m = full_reach_m
+        self.full_pitch_deg, self.blind_pitch_deg = full_pitch_deg, blind_pitch_deg
         self.switch_probability = switch_probability
         self.min_likelihood = min_likelihood
-        self.name = f"hmm_{switch_probability:g}_{min_likelihood:g}" + (
-            f"_reach_{blind_reach_m:g}_{full_reach_m:g}" if full_reach_m > 0 else ""
-        )
+        suffix = {"none": "", "reach": f"_reach_{blind_reach_m:g}_{full_reach_m:g}",
+                  "pitch": f"_pitch_{full_pitch_deg:g}_{blind_pitch_deg:g}"}[weighting]  # fmt: skip
+        self.name = f"hmm_{switch_probability:g}_{min_likelihood:g}{suffix}"
         off = switch_probability / (NUM_CLASSES - 1)
         self._transition = np.full((NUM_CLASSES, NUM_CLASSES), off)
         np.fill_diagonal(self._transition, 1.0 - switch_probability)
@@ -156,19 +179,25 @@ class HmmForwardFilter:
     def belief(self) -> np.ndarray | None:
         return None if self._belief is None else self._belief.copy()
 
-    def evidence_weight(self, window_far_m: float | None) -> float:
-        """1 for a window reaching `full_reach_m` ahead or more, falling linearly to 0 at
-        `blind_reach_m`: a window that ends at the feet shows the terrain underfoot, not ahead."""
-        if window_far_m is None or self.full_reach_m <= 0.0:
+    def evidence_weight(self, window_far_m: float | None, camera_pitch_deg: float | None = None) -> float:
+        """How much of a frame's evidence counts (see the class): 1 unless the weighting's input
+        says the camera looks at the feet; 1 where that input is unknown."""
+        if self.weighting == "pitch":
+            if camera_pitch_deg is None or not np.isfinite(camera_pitch_deg):
+                return 1.0
+            return float(np.clip((self.blind_pitch_deg - camera_pitch_deg) / (self.blind_pitch_deg - self.full_pitch_deg),
+                                 0.0, 1.0))  # fmt: skip
+        if self.weighting == "none" or window_far_m is None or not np.isfinite(window_far_m):
             return 1.0
         if self.full_reach_m == self.blind_reach_m:
             return 1.0 if window_far_m >= self.full_reach_m else 0.0
         return float(np.clip((window_far_m - self.blind_reach_m) / (self.full_reach_m - self.blind_reach_m), 0.0, 1.0))
 
-    def update(self, probabilities: np.ndarray, window_far_m: float | None = None) -> int:
+    def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
+               camera_pitch_deg: float | None = None) -> int:  # fmt: skip
         p = _check(probabilities)
         likelihood = np.clip(p, 0.0, None) + self.min_likelihood
-        weight = self.evidence_weight(window_far_m)
+        weight = self.evidence_weight(window_far_m, camera_pitch_deg)
         if weight < 1.0:
             # Tempered evidence: a weight of 0 leaves the prior as it is.
             likelihood = likelihood**weight
@@ -181,13 +210,20 @@ class HmmForwardFilter:
         self._belief = None
 
 
+def _per_frame(values: np.ndarray | None, n: int) -> list[float | None]:
+    if values is None or len(values) != n:
+        return [None] * n
+    return [None if not np.isfinite(v) else float(v) for v in values]
+
+
 def run_filter(
-    filter_: DecisionFilter, probabilities: np.ndarray, window_far_m: np.ndarray | None = None
-) -> np.ndarray:
-    """The online filter over a whole (N, 5) sequence (and its (N,) window reach), from a fresh state."""
+    filter_: DecisionFilter, probabilities: np.ndarray, window_far_m: np.ndarray | None = None,
+    camera_pitch_deg: np.ndarray | None = None,
+) -> np.ndarray:  # fmt: skip
+    """The online filter over a whole (N, 5) sequence (and its (N,) window reach and camera
+    pitch), from a fresh state."""
     filter_.reset()
-    if window_far_m is None or len(window_far_m) != len(probabilities):
-        reach: list[float | None] = [None] * len(probabilities)
-    else:
-        reach = [None if not np.isfinite(r) else float(r) for r in window_far_m]
-    return np.array([filter_.update(p, r) for p, r in zip(probabilities, reach, strict=True)], dtype=np.int64)
+    n = len(probabilities)
+    reach, pitch = _per_frame(window_far_m, n), _per_frame(camera_pitch_deg, n)
+    return np.array([filter_.update(p, r, a) for p, r, a in zip(probabilities, reach, pitch, strict=True)],
+                    dtype=np.int64)  # fmt: skip

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -40,7 +41,8 @@ def check_frame(frame: DepthFrame) -> None:
 def build_hmm(config: FilterConfig) -> HmmForwardFilter:
     """The HMM filter with the config's parameters (whatever `kind` picks online)."""
     return HmmForwardFilter(config.hmm_switch_probability, config.hmm_min_likelihood, config.hmm_blind_reach_m,
-                            config.hmm_full_reach_m)
+                            config.hmm_full_reach_m, weighting=config.hmm_weighting,
+                            full_pitch_deg=config.hmm_full_pitch_deg, blind_pitch_deg=config.hmm_blind_pitch_deg)  # fmt: skip
 
 
 def build_filter(config: FilterConfig) -> DecisionFilter:
@@ -65,6 +67,8 @@ class SideView:
     image: np.ndarray  # uint8 (size, size)
     # The window's farthest x when stage 3 had it at hand (a pass over the window's points less).
     window_far_m: float | None = None
+    # The optical axis' angle below the horizon, by the IMU: how far down the camera looks.
+    camera_pitch_deg: float | None = None
 
 
 def side_view(
@@ -101,7 +105,8 @@ def side_view(
     window, image, window_far_m = window_image(columns, geometry.window_m, geometry.pixel_m, geometry.image_size)
     if timings is not None:
         timings["window_image"] = (clock() - t1) / 1e6
-    return SideView(slab, window, image, window_far_m)
+    pitch = math.degrees(math.asin(max(-1.0, min(1.0, -float(rotation[2, 2])))))
+    return SideView(slab, window, image, window_far_m, pitch)
 
 
 class Pipeline:
@@ -145,7 +150,7 @@ class Pipeline:
         t3 = clock()
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = view.window_far_m if view.window_far_m is not None else float(window.points[:, 0].max())
-        filtered = self.filter.update(probabilities, window_far_m)
+        filtered = self.filter.update(probabilities, window_far_m, view.camera_pitch_deg)
         t4 = clock()
         timings["filter"] = (t4 - t3) / 1e6
 
@@ -176,5 +181,6 @@ class Pipeline:
             window_points=int(window.points.shape[0]),
             window_near_m=window.x_min,
             window_far_m=window_far_m,
+            camera_pitch_deg=view.camera_pitch_deg,
             timings_ms=timings,
         )

@@ -135,7 +135,11 @@ class ServiceRuntime:
         info: dict[str, Any] = {"kind": cfg.kind, "name": getattr(decision, "name", cfg.kind)}
         if cfg.kind == "hmm":
             info.update(switch_probability=cfg.hmm_switch_probability, min_likelihood=cfg.hmm_min_likelihood,
-                        blind_reach_m=cfg.hmm_blind_reach_m, full_reach_m=cfg.hmm_full_reach_m)  # fmt: skip
+                        weighting=cfg.hmm_weighting)  # fmt: skip
+            if cfg.hmm_weighting == "reach":
+                info.update(blind_reach_m=cfg.hmm_blind_reach_m, full_reach_m=cfg.hmm_full_reach_m)
+            elif cfg.hmm_weighting == "pitch":
+                info.update(full_pitch_deg=cfg.hmm_full_pitch_deg, blind_pitch_deg=cfg.hmm_blind_pitch_deg)
         elif cfg.kind == "median_causal":
             info["window"] = cfg.median_window
         delay = getattr(decision, "delay_frames", None)
