@@ -76,5 +76,9 @@ def test_efrs_evaluate_reports_the_randomised_walks_per_family(tmp_path: Path) -
     assert {"indoor", "outdoor"} == set(randomised["by_family"]["environment"])
     online = randomised["overall"][randomised["online_filter"]]
     assert online["pure_frames"] > 50 and 0.0 <= online["accuracy"] <= 1.0
-    assert sum("randomised conditions" in t["target"] for t in summary["targets"]) == 2
+    calibrated = randomised["calibrated"][randomised["online_filter"]]
+    # the same walks: a frame or two may change validity with the mount (slab membership), no more
+    assert abs(calibrated["pure_frames"] - online["pure_frames"]) <= 0.02 * online["pure_frames"]
+    assert 0.0 <= calibrated["accuracy"] <= 1.0
+    assert sum("randomised conditions" in t["target"] for t in summary["targets"]) == 3
     assert "## Randomised conditions (2 walks)" in (out / "report.md").read_text()

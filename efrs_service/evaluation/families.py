@@ -29,8 +29,23 @@ def randomised_jobs(count: int, seed: int, duration_s: float | None, config: Pip
              seed + i, duration_s, config) for i in range(count)]  # fmt: skip
 
 
-def randomised_sequence(job: tuple) -> tuple[LabelledSequence, dict[str, Any]]:
-    """One walk of the family through the pipeline (picklable for a process pool)."""
+def calibrated_mount(true_mount: np.ndarray, nominal: np.ndarray, config: PipelineConfig, seed: int) -> np.ndarray:
+    """What `efrs calibrate` makes of three seconds standing on level ground with `true_mount`."""
+    from efrs_service.offline.inputs import merge_by_host_time
+    from efrs_service.perception.calibration import calibrate_mount
+    from efrs_service.perception.step import paired_frames
+    from efrs_service.sensing.sync import Synchroniser
+    from efrs_service.simulation.standing import simulate_standing
+
+    standing = simulate_standing(3.0, mount=true_mount, seed=seed)
+    pairs = [(f, i) for f, i in paired_frames(merge_by_host_time(standing.frames, standing.imu),
+                                              Synchroniser(config.sync)) if i is not None]  # fmt: skip
+    return calibrate_mount(pairs, nominal, config.geometry.max_range_m).camera_to_imu
+
+
+def randomised_sequence(job: tuple) -> tuple[LabelledSequence, LabelledSequence, dict[str, Any]]:
+    """One walk of the family through the pipeline, with the config's mount and with the mount
+    calibrated on a standing start (picklable for a process pool)."""
     from efrs_service.offline.inputs import merge_by_host_time
     from efrs_service.perception.pipeline import Pipeline
     from efrs_service.simulation.conditions import sample_conditions
@@ -39,15 +54,18 @@ def randomised_sequence(job: tuple) -> tuple[LabelledSequence, dict[str, Any]]:
     name, environment, seed, duration_s, config = job
     conditions = sample_conditions(np.random.default_rng([seed, 12]))
     walk_scenario = scenario(name, np.random.default_rng(seed), environment=environment, fps=conditions.fps)
+    nominal = np.asarray(config.mount.camera_to_imu, dtype=float)
     # A static start plays from where the wearer stands; an approach to its end (or duration_s).
-    walk = simulate_walk(walk_scenario, seed, duration_s=duration_s, conditions=conditions,
-                         mount=np.asarray(config.mount.camera_to_imu))  # fmt: skip
-    seq = run_labelled(f"{name}_{environment}#{seed}", merge_by_host_time(walk.frames, walk.imu), walk.truths,
-                       walk.transitions, config, Pipeline(config), environment, walk_scenario.fps)  # fmt: skip
-    return seq, {**conditions.to_dict(), "scenario": name, "environment": environment}
+    walk = simulate_walk(walk_scenario, seed, duration_s=duration_s, conditions=conditions, mount=nominal)
+    rows = tuple(tuple(float(v) for v in row) for row in calibrated_mount(walk.mount, nominal, config, seed))
+    calibrated = config.model_copy(update={"mount": config.mount.model_copy(update={"camera_to_imu": rows})})
+    label = f"{name}_{environment}#{seed}"
+    seqs = [run_labelled(label, merge_by_host_time(walk.frames, walk.imu), walk.truths, walk.transitions, c,
+                         Pipeline(c), environment, walk_scenario.fps) for c in (config, calibrated)]  # fmt: skip
+    return seqs[0], seqs[1], {**conditions.to_dict(), "scenario": name, "environment": environment}
 
 
-def run_jobs(jobs: list[tuple], workers: int) -> list[tuple[LabelledSequence, dict[str, Any]]]:
+def run_jobs(jobs: list[tuple], workers: int) -> list[tuple[LabelledSequence, LabelledSequence, dict[str, Any]]]:
     if workers > 1 and len(jobs) > 1:
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
             return list(tqdm(pool.imap(randomised_sequence, jobs), total=len(jobs), desc="randomised", unit="walk"))
@@ -92,10 +110,14 @@ def _accuracy(rows: list[tuple[LabelledSequence, np.ndarray]]) -> dict[str, Any]
             "lowest_class": min(per_class.items(), key=lambda kv: kv[1]) if per_class else None}  # fmt: skip
 
 
-def compare_by_family(results: list[tuple[LabelledSequence, dict[str, Any]]], hmm: HmmForwardFilter) -> dict[str, Any]:
+def compare_by_family(results: list[tuple[LabelledSequence, LabelledSequence, dict[str, Any]]],
+                      hmm: HmmForwardFilter) -> dict[str, Any]:  # fmt: skip
+    """Per design and family on the walks as they are (the config's mount, off by the walk's
+    error), and overall with the mount calibrated as `efrs calibrate` would."""
     designs = _designs(hmm)
-    outputs = {name: [(seq, fn(seq)) for seq, _ in results] for name, fn in designs.items()}
-    tags = [families(c) for _, c in results]
+    outputs = {name: [(seq, fn(seq)) for seq, _, _ in results] for name, fn in designs.items()}
+    calibrated = {name: _accuracy([(seq, fn(seq)) for _, seq, _ in results]) for name, fn in designs.items()}
+    tags = [families(c) for _, _, c in results]
     by_family: dict[str, dict[str, dict[str, Any]]] = {}
     for family in (tags[0] if tags else {}):
         for value in sorted({t[family] for t in tags}):
@@ -106,7 +128,7 @@ def compare_by_family(results: list[tuple[LabelledSequence, dict[str, Any]]], hm
     online = overall[hmm.name]
     return {
         "walks": len(results), "online_filter": hmm.name, "overall": overall, "by_family": by_family,
-        "conditions": [c for _, c in results],
+        "calibrated": calibrated, "conditions": [c for _, _, c in results],
         "passed_filtered": online["accuracy"] is not None and online["accuracy"] >= TARGET_FILTERED,
         "passed_class": online["lowest_class"] is not None and online["lowest_class"][1] >= TARGET_CLASS,
     }

@@ -223,6 +223,11 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
                     "value": online["accuracy"], "passed": randomised["passed_filtered"]})
         out.append({"target": "randomised conditions: no class below 98 %",
                     "value": f"{lowest[0]} {lowest[1]:.4f}" if lowest else "n/a", "passed": randomised["passed_class"]})
+        calibrated = randomised["calibrated"][randomised["online_filter"]]
+        low = calibrated["lowest_class"]
+        out.append({"target": "randomised conditions, mount calibrated: filtered >= 99.5 %, no class below 98 %",
+                    "value": f"{100 * (calibrated['accuracy'] or 0):.2f} %, lowest {low[0]} {100 * low[1]:.2f} %"
+                    if low else "n/a", "passed": bool(low) and calibrated["accuracy"] >= 0.995 and low[1] >= 0.98})
     realistic = summary.get("realistic")
     for environment, part in (realistic or {}).get("environments", {}).items():
         online, centred = (next(r for r in part["filters"] if r["filter"] == name)
@@ -272,6 +277,10 @@ def _randomised_md(randomised: dict[str, Any] | None) -> list[str]:
 
     overall = randomised["overall"]
     L.append(f"| all | | {overall[names[0]]['pure_frames']} | " + " | ".join(cell(overall[n]) for n in names) + " |")
+    calibrated = randomised.get("calibrated")
+    if calibrated:
+        L.append(f"| all, mount calibrated (`efrs calibrate` on a standing start) | | "
+                 f"{calibrated[names[0]]['pure_frames']} | " + " | ".join(cell(calibrated[n]) for n in names) + " |")  # fmt: skip
     for family, values in randomised["by_family"].items():
         for value, rows in values.items():
             L.append(f"| {family} | {value} | {rows[names[0]]['pure_frames']} | "
