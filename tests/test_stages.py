@@ -254,3 +254,26 @@ def test_tread_lines_count_columns_not_points() -> None:
     lines = tread_lines(np.vstack((tread, riser)), 0.02, 1)
     assert lines[0].z_median == pytest.approx(0.15, abs=0.005)
     assert lines[0].columns >= 29
+
+
+@pytest.mark.parametrize("tilt_deg", [-3.0, -1.5, 0.0, 2.0, 3.0])
+def test_riser_height_survives_a_levelling_error(tilt_deg: float) -> None:
+    """Issue 12 part 5: a frame levelled a few degrees off tilts the treads; the riser height is the
+    perpendicular distance between the tread planes, not the difference of their heights (which
+    would be off by the tilt times the tread: ~1.6 cm of a 16 cm riser at 3 deg)."""
+    rng = np.random.default_rng(int(10 * tilt_deg) + 50)
+    tread, riser = 0.29, 0.16
+    x = rng.uniform(0.2, 1.2, 3000)
+    steps = np.floor((x - 0.2) / tread)
+    flight = np.column_stack((x, steps * riser + rng.normal(0, 0.003, x.size)))
+    edges = 0.2 + tread * np.arange(1, 4)
+    risers = np.vstack([np.column_stack((np.full(200, e) + rng.normal(0, 0.003, 200),
+                                         rng.uniform(k * riser, (k + 1) * riser, 200))) for k, e in enumerate(edges)])  # fmt: skip
+    points = np.vstack((flight, risers))
+    a = np.radians(tilt_deg)
+    tilted = points @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    est = estimate_stairs(tilted, 0.02, 10)
+    assert est is not None
+    assert est.height_m == pytest.approx(riser, rel=0.03), (tilt_deg, est)
+    if est.width_m is not None:
+        assert est.width_m == pytest.approx(tread, rel=0.05), (tilt_deg, est)

@@ -19,7 +19,7 @@ from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.estimate import Estimate, InvalidReason
 from efrs_service.perception.pipeline import Pipeline, SideView, check_frame
 from efrs_service.perception.projection import Window
-from efrs_service.perception.stairs import StairEstimate, TreadLine
+from efrs_service.perception.stairs import StairEstimate, TreadLine, stair_dimensions
 
 
 def quaternion_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> np.ndarray:
@@ -292,12 +292,9 @@ def estimate_stairs(
         if all(tread_end_in_view(line, grid, edge_margin_m) for line in pair)
     ]
     widest_evidence = max(closed, key=lambda pair: min(pair[0].columns, pair[1].columns)) if closed else None
-    width = None
-    if widest_evidence is not None:
-        low, high = widest_evidence
-        width = abs(high.x_max - low.x_max)
-    low, high = strongest
-    return StairEstimate(width_m=width, height_m=high.z_median - low.z_median, lines=(low, high))
+    # The riser and tread definitions are production's (they are not what the rewrite sped up).
+    width, height = stair_dimensions(points_xz, strongest, widest_evidence, d)
+    return StairEstimate(width_m=width, height_m=height, lines=strongest)
 
 
 def side_view(

@@ -230,9 +230,60 @@ def estimate_stairs(
         if all(tread_end_in_view(line, grid, edge_margin_m) for line in pair)
     ]
     widest_evidence = max(closed, key=lambda pair: min(pair[0].columns, pair[1].columns)) if closed else None
+    width, height = stair_dimensions(points_xz, strongest, widest_evidence, d)
+    return StairEstimate(width_m=width, height_m=height, lines=strongest)
+
+
+def stair_dimensions(
+    points_xz: np.ndarray, strongest: tuple[TreadLine, TreadLine], widest_evidence: tuple[TreadLine, TreadLine] | None,
+    d: float,
+) -> tuple[float | None, float]:  # fmt: skip
+    """(tread width or None, riser height) from the chosen pairs of neighbouring treads.
+
+    Riser height is the perpendicular distance between the tread planes, z = a_k + slope x. In a
+    frame levelled a few degrees off (an IMU or mount error), or on treads that slope, the plain
+    difference of the treads' heights also holds slope times their offset along the walk: 1 deg
+    is ~5 mm of a 0.3 m tread. Width is measured along the treads, between where each ends.
+    """
+    low, high = strongest
+    slope = tread_slope(points_xz, strongest, d)
+    scale = 1.0 / math.sqrt(1.0 + slope * slope)
+    height = ((high.z_median - slope * _mid_x(high)) - (low.z_median - slope * _mid_x(low))) * scale
     width = None
     if widest_evidence is not None:
-        low, high = widest_evidence
-        width = abs(high.x_max - low.x_max)
-    low, high = strongest
-    return StairEstimate(width_m=width, height_m=high.z_median - low.z_median, lines=(low, high))
+        a, b = widest_evidence
+        width = abs((b.x_max + slope * b.z_median) - (a.x_max + slope * a.z_median)) * scale
+    return width, height
+
+
+def _mid_x(line: TreadLine) -> float:
+    return 0.5 * (line.x_min + line.x_max)
+
+
+def tread_slope(points_xz: np.ndarray, lines: tuple[TreadLine, ...], d: float, max_slope: float = 0.14,
+                column_m: float = 0.01, trim_m: float = 0.03) -> float:  # fmt: skip
+    """dz/dx shared by the treads `lines`: least squares over each tread's 1 cm columns (the mean
+    z of its inliers in each, about the tread's own mean: one slope, an intercept per tread).
+    Columns, not points, so a riser's dense points at a tread's end cannot tip it; and the last
+    `trim_m` at either end are left out for the same reason. 0 where the treads are too short to
+    say; clipped to +-8 deg, past which it would be a stair, not a levelling error."""
+    sxx = sxz = 0.0
+    x_all, z_all = points_xz[:, 0], points_xz[:, 1]
+    for line in lines:
+        lo, hi = line.x_min + trim_m, line.x_max - trim_m
+        if hi - lo < 0.05:
+            continue
+        inside = (np.abs(z_all - line.z_median) <= d) & (x_all >= lo) & (x_all <= hi)
+        cols = ((x_all[inside] - lo) / column_m).astype(np.intp)
+        counts = np.bincount(cols)
+        occupied = counts > 0
+        if np.count_nonzero(occupied) < 3:
+            continue
+        z = np.bincount(cols, weights=z_all[inside])[occupied] / counts[occupied]
+        x = lo + (np.flatnonzero(occupied) + 0.5) * column_m
+        dx = x - x.mean()
+        sxx += float(dx @ dx)
+        sxz += float(dx @ (z - z.mean()))
+    if sxx <= 0.0:
+        return 0.0
+    return float(np.clip(sxz / sxx, -max_slope, max_slope))
