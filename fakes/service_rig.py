@@ -113,13 +113,20 @@ class Rig:
             time.sleep(0.02)
         return time.monotonic() - t0
 
-    def wait_not_ready(self, timeout_s: float = 2.0) -> list[str]:
+    def wait_not_ready(self, timeout_s: float = 2.0, until: Callable[[list[str]], bool] | None = None) -> list[str]:
+        """/readyz's reasons once it says 503 (and, with `until`, once they satisfy it: on a loaded
+        machine a late IMU sample can make it 503 for a moment for another reason first)."""
         t0 = time.monotonic()
-        while (response := self.get("/readyz")).status_code != 503:
+        last: list[str] = []
+        while True:
+            response = self.get("/readyz")
+            if response.status_code == 503:
+                last = response.json()["reasons"]
+                if until is None or until(last):
+                    return last
             if time.monotonic() - t0 > timeout_s:
-                raise AssertionError(f"/readyz still 200 after {timeout_s} s")
+                raise AssertionError(f"/readyz not 503 with the expected reasons after {timeout_s} s (last: {last})")
             time.sleep(0.01)
-        return response.json()["reasons"]
 
 
 def free_port() -> int:

@@ -149,8 +149,11 @@ def test_camera_frames_with_every_pixel_invalid(rig: Rig) -> None:
     rig.camera_hw.frames["source"] = INVALID
     latency_ms, message = rig.watcher.first_after(t0, lambda m: not m.get("valid"), 3)
     assert message["reason"] == "no_points" and latency_ms <= FAULT_MS
-    reasons = rig.wait_not_ready(2.0)  # after half a second of frames without an estimate
-    assert any("no valid estimate" in r and "no_points" in r for r in reasons), reasons
+    def names_it(rs: list[str]) -> bool:
+        return any("no valid estimate" in r and "no_points" in r for r in rs)
+
+    reasons = rig.wait_not_ready(2.0, until=names_it)  # after half a second of frames without an estimate
+    assert names_it(reasons), reasons
     rig.camera_hw.frames["source"] = LEVEL
     expect_recovery(rig, time.monotonic_ns())
     assert rig.status()["loop"]["invalid"].get("no_points", 0) >= 1

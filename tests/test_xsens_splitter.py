@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
 from drivers.xsens.framing import MAX_FRAME_SIZE, FrameSplitter, XbusFrame, build_frame
@@ -83,8 +83,15 @@ def test_random_bytes_never_raise_and_only_checked_frames_come_out(data, cuts):
     assert splitter.counters.frames == len(out)
 
 
+# Found by CI: a truncated MTData2 frame whose claimed length ran into the next frame and whose
+# checksum happened to pass swallowed the first of two identical intact frames.
+_SWALLOWED = bytes.fromhex("faff361f1020020002106004000000c82010103e8000000000000000000000000000003e")
+_TRUNCATED = bytes.fromhex("faff361f1020020002106004000000c82010103e")
+
+
 @SETTINGS
 @given(streams(), st.lists(st.integers(0, 10_000), max_size=40))
+@example(sample=(_TRUNCATED + _SWALLOWED * 2, [(20, _SWALLOWED), (56, _SWALLOWED)]), cuts=[])
 def test_every_intact_frame_is_found_in_any_chunking(sample, cuts):
     stream, intact = sample
     whole = FrameSplitter().feed(stream + FLUSH)
@@ -111,9 +118,12 @@ def test_every_intact_frame_is_found_in_any_chunking(sample, cuts):
         start = stream.find(raw)
         assert start >= 0
         spans.append((start, start + len(raw)))
-    for off, _ in missing:
+    for off, frame in missing:
         # The only way to lose an intact frame: a bogus frame that passed the checksum overlapped it.
-        assert any(a < off + 1 and b > off for a, b in spans), f"intact frame at {off} lost"
+        # Identical frames are interchangeable in the matching above: when a bogus frame swallows
+        # the first of two, the second is matched to it and the second looks lost. Any copy counts.
+        copies = [o for o, f in intact if f == frame]
+        assert any(a < o + 1 and b > o for o in copies for a, b in spans), f"intact frame at {off} lost"
 
 
 def test_byte_by_byte_and_counters_per_fault():
