@@ -268,13 +268,17 @@ def tread_slope(points_xz: np.ndarray, lines: tuple[TreadLine, ...], d: float, m
     `trim_m` at either end are left out for the same reason. 0 where the treads are too short to
     say; clipped to +-8 deg, past which it would be a stair, not a levelling error."""
     sxx = sxz = 0.0
-    x_all, z_all = points_xz[:, 0], points_xz[:, 1]
+    # Contiguous columns: the masks below then run over plain arrays, not strided views.
+    x_all, z_all = np.ascontiguousarray(points_xz[:, 0]), np.ascontiguousarray(points_xz[:, 1])
     for line in lines:
         lo, hi = line.x_min + trim_m, line.x_max - trim_m
         if hi - lo < 0.05:
             continue
-        inside = (np.abs(z_all - line.z_median) <= d) & (x_all >= lo) & (x_all <= hi)
-        cols = ((x_all[inside] - lo) / column_m).astype(np.intp)
+        inside = np.abs(z_all - line.z_median) <= d
+        inside &= x_all >= lo
+        inside &= x_all <= hi
+        x_in = x_all[inside]
+        cols = ((x_in - lo) * (1.0 / column_m)).astype(np.intp)
         counts = np.bincount(cols)
         occupied = counts > 0
         if np.count_nonzero(occupied) < 3:
@@ -286,4 +290,4 @@ def tread_slope(points_xz: np.ndarray, lines: tuple[TreadLine, ...], d: float, m
         sxz += float(dx @ (z - z.mean()))
     if sxx <= 0.0:
         return 0.0
-    return float(np.clip(sxz / sxx, -max_slope, max_slope))
+    return max(-max_slope, min(max_slope, sxz / sxx))
