@@ -142,3 +142,14 @@ def test_efrs_calibrate_refuses_a_walk_with_the_reason(tmp_path: Path, capsys, m
     assert not Path("cal.yaml").exists()
     assert main(["calibrate", "missing.npz"]) == 2
     assert "missing.npz" in capsys.readouterr().err
+
+
+def test_a_long_stand_keeps_a_bounded_even_sample_of_frames() -> None:
+    from efrs_service.perception.calibration import EvenSample
+
+    kept = EvenSample(limit=10)
+    for k in range(1000):
+        kept.offer(k)
+    assert 5 <= len(kept) < 10 and kept[0] == 0
+    gaps = {b - a for a, b in zip(kept, kept[1:], strict=False)}
+    assert len(gaps) == 1 and kept[-1] >= 1000 - next(iter(gaps))  # evenly spread over all of it

@@ -34,19 +34,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _from_input(path: Path, config: Config, skip_s: float, seconds: float) -> list[tuple[DepthFrame, ImuSample]]:
     from efrs_service.offline.inputs import InputError, open_input
+    from efrs_service.perception.calibration import EvenSample
     from efrs_service.perception.step import paired_frames
     from efrs_service.sensing.sync import Synchroniser
 
     try:
         stream = open_input(path)
-        pairs, t0 = [], None
+        pairs, t0 = EvenSample(), None
         for frame, imu in paired_frames(stream.items, Synchroniser(config.pipeline.sync)):
             t0 = frame.host_time_ns if t0 is None else t0
             t = (frame.host_time_ns - t0) / 1e9
             if t >= skip_s + seconds:
                 break
             if t >= skip_s and imu is not None:
-                pairs.append((frame, imu))
+                pairs.offer((frame, imu))
     except InputError as exc:
         raise UsageError(str(exc)) from None
     return pairs
@@ -54,6 +55,7 @@ def _from_input(path: Path, config: Config, skip_s: float, seconds: float) -> li
 
 def _from_source(config: Config, seconds: float) -> list[tuple[DepthFrame, ImuSample]]:
     from drivers.sensor import SensorClosedError, SensorFinishedError
+    from efrs_service.perception.calibration import EvenSample
     from efrs_service.sensing.factory import SensorSetupError, open_sensors
     from efrs_service.sensing.sync import Synchroniser
 
@@ -62,7 +64,7 @@ def _from_source(config: Config, seconds: float) -> list[tuple[DepthFrame, ImuSa
     except SensorSetupError as exc:
         raise UsageError(f"cannot open the {config.source.kind} source: {exc}") from None
     synchroniser = Synchroniser(config.pipeline.sync)
-    pairs: list[tuple[DepthFrame, ImuSample]] = []
+    pairs = EvenSample()  # bounded: a minute of 45 fps frames would be 1.3 GB
     cursor = 0
     try:
         try:
@@ -82,7 +84,7 @@ def _from_source(config: Config, seconds: float) -> list[tuple[DepthFrame, ImuSa
                 synchroniser.add_imu(sample)
             imu = synchroniser.pair(frame)
             if imu is not None:
-                pairs.append((frame, imu))
+                pairs.offer((frame, imu))
     except (SensorClosedError, SensorFinishedError) as exc:
         raise UsageError(f"the {config.source.kind} source stopped during the calibration ({exc}); "
                          f"{len(pairs)} frames were read") from None  # fmt: skip

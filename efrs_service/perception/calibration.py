@@ -33,6 +33,27 @@ _RANSAC_TRIALS = 200
 _SAMPLE_POINTS = 4000
 
 
+MAX_KEPT_FRAMES = 150  # ~75 MB of frames at most, however long the wearer stands
+
+
+class EvenSample(list):
+    """A list that keeps at most `limit` items spread evenly over everything appended: when full,
+    every other item goes and from then on every other one offered is taken (and so on)."""
+
+    def __init__(self, limit: int = MAX_KEPT_FRAMES) -> None:
+        super().__init__()
+        self.limit, self.stride, self.offered = max(2, limit), 1, 0
+
+    def offer(self, item: object) -> None:
+        self.offered += 1
+        if (self.offered - 1) % self.stride:
+            return
+        self.append(item)
+        if len(self) >= self.limit:
+            del self[1::2]
+            self.stride *= 2
+
+
 class CalibrationError(ValueError):
     """The frames cannot calibrate the mount: the message says what was wrong with them."""
 

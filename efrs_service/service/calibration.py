@@ -23,7 +23,7 @@ import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import Config, Matrix3, uncalibrated_mount, write_mount_calibration
-from efrs_service.perception.calibration import CalibrationError, calibrate_mount
+from efrs_service.perception.calibration import CalibrationError, EvenSample, calibrate_mount
 from efrs_service.sensing.sync import Synchroniser
 
 log = logging.getLogger(__name__)
@@ -43,7 +43,7 @@ class CalibrationRequestError(Exception):
 class _Collection:
     deadline_ns: int
     synchroniser: Synchroniser
-    pairs: list[tuple[DepthFrame, ImuSample]]
+    pairs: EvenSample
     done: threading.Event
 
 
@@ -70,7 +70,7 @@ class LiveCalibration:
             collection.synchroniser.add_imu(sample)
         paired = collection.synchroniser.pair(frame)
         if paired is not None:
-            collection.pairs.append((frame, paired))
+            collection.pairs.offer((frame, paired))
         if frame.host_time_ns >= collection.deadline_ns:
             self._collection = None
             collection.done.set()
@@ -86,8 +86,8 @@ class LiveCalibration:
         with self._lock:
             if self._collection is not None or (self._task is not None and not self._task.done()):
                 raise CalibrationRequestError(409, "a calibration is already collecting frames")
-            collection = _Collection(self._clock() + int(seconds * 1e9), Synchroniser(self._config.pipeline.sync), [],
-                                     threading.Event())  # fmt: skip
+            collection = _Collection(self._clock() + int(seconds * 1e9), Synchroniser(self._config.pipeline.sync),
+                                     EvenSample(), threading.Event())  # fmt: skip
             self._collection = collection
         self._task = asyncio.get_running_loop().create_task(self._finish(collection, seconds), name="efrs-calibration")
         return {"collecting": True, "seconds": seconds, "file": str(self.path)}
