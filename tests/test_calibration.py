@@ -3,6 +3,7 @@ and roll, so slopes and classes come out as with the true mount; bad attempts ar
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -151,5 +152,5 @@ def test_a_long_stand_keeps_a_bounded_even_sample_of_frames() -> None:
     for k in range(1000):
         kept.offer(k)
     assert 5 <= len(kept) < 10 and kept[0] == 0
-    gaps = {b - a for a, b in zip(kept, kept[1:], strict=False)}
+    gaps = {b - a for a, b in itertools.pairwise(kept)}
     assert len(gaps) == 1 and kept[-1] >= 1000 - next(iter(gaps))  # evenly spread over all of it
