@@ -18,6 +18,7 @@ from fakes.service_rig import INVALID, LEVEL, Rig, live_service
 
 pytestmark = pytest.mark.timeout(120)
 LONG = bool(os.environ.get("EFRS_LONG_TESTS"))
+LONG_ONLY = pytest.mark.skipif(not LONG, reason="long outage variant: set EFRS_LONG_TESTS=1 to run it")
 FAULT_MS = 100.0
 RECOVERY_S = 2.0
 
@@ -88,7 +89,7 @@ def test_baseline_is_valid_and_ready(rig: Rig) -> None:
     assert rig.get("/readyz").status_code == 200
 
 
-@pytest.mark.parametrize("outage_s", [1.0, pytest.param(30.0, marks=pytest.mark.skipif(not LONG, reason="EFRS_LONG_TESTS"))])
+@pytest.mark.parametrize("outage_s", [1.0, pytest.param(30.0, marks=LONG_ONLY)])
 def test_imu_unplugged_then_replugged(rig: Rig, outage_s: float) -> None:
     before = rig.status()["sensors"]["imu"]["reconnects"]
     t0 = time.monotonic_ns()
@@ -172,7 +173,7 @@ def test_both_sensors_down_at_once_then_back(rig: Rig) -> None:
     expect_recovery(rig, t1)
 
 
-@pytest.mark.parametrize("absent_s", [1.0, pytest.param(12.0, marks=pytest.mark.skipif(not LONG, reason="EFRS_LONG_TESTS"))])
+@pytest.mark.parametrize("absent_s", [1.0, pytest.param(12.0, marks=LONG_ONLY)])
 def test_a_start_with_both_sensors_absent_serves_and_picks_them_up_later(absent_s: float) -> None:
     with live_service(camera_present=False, imu_present=False) as rig:
         assert "EFRS" in rig.get("/").text
