@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from efrs_service.errors import ConfigError
 
@@ -64,20 +64,27 @@ class MountConfig(_Strict):
             raise ValueError("must be a proper rotation matrix (orthonormal rows, determinant +1)")
         return value
 
+    # The mount a calibration corrects: the config's own, before a calibration file replaced it.
+    _uncalibrated: Matrix3 | None = PrivateAttr(None)
+
     @model_validator(mode="after")
     def _apply_calibration(self) -> MountConfig:
+        self._uncalibrated = self.camera_to_imu
         if self.calibration is not None:
             calibrated = read_mount_calibration(self.calibration, self.camera_to_imu)
             object.__setattr__(self, "camera_to_imu", calibrated)  # frozen: set once, while validating
         return self
 
+    def with_rotation(self, camera_to_imu: Matrix3) -> MountConfig:
+        """This mount with another rotation in use (a calibration's result); what it corrects stays."""
+        mount = self.model_copy(update={"camera_to_imu": camera_to_imu})
+        mount._uncalibrated = self.uncalibrated
+        return mount
 
-def uncalibrated_mount(mount: MountConfig) -> Matrix3:
-    """The mount a calibration corrects: the config's own, or the one its calibration file corrected."""
-    if mount.calibration is None:
-        return mount.camera_to_imu
-    data = yaml.safe_load(mount.calibration.read_text(encoding="utf-8"))  # checked when the config loaded
-    return tuple(tuple(float(v) for v in row) for row in data["calibrated_from"])  # type: ignore[return-value]
+    @property
+    def uncalibrated(self) -> Matrix3:
+        """The mount a calibration corrects: the config's own, or the one its calibration file corrected."""
+        return self._uncalibrated if self._uncalibrated is not None else self.camera_to_imu
 
 
 def write_mount_calibration(path: Path, result: dict[str, Any], calibrated_from: Any, source: str) -> dict[str, Any]:
@@ -246,6 +253,10 @@ class PipelineConfig(_Strict):
     sync: SyncConfig = SyncConfig()
     classifier: ClassifierConfig = ClassifierConfig()
     frame_rate_hz: float = Field(25.0, gt=0.0, le=60.0, description="nominal camera rate, for delays in seconds")
+
+    def with_mount(self, camera_to_imu: Matrix3) -> PipelineConfig:
+        """This configuration with another mount rotation in use (a calibration's result)."""
+        return self.model_copy(update={"mount": self.mount.with_rotation(camera_to_imu)})
 
 
 class SimulatedSource(_Strict):

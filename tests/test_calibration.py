@@ -35,7 +35,7 @@ def _pairs(walk):
 
 def _with_mount(mount: np.ndarray):
     rows = tuple(tuple(float(v) for v in row) for row in mount)
-    return CONFIG.model_copy(update={"mount": CONFIG.mount.model_copy(update={"camera_to_imu": rows})})
+    return CONFIG.with_mount(rows)
 
 
 @pytest.mark.parametrize("error", [(4.0, -3.0), (-5.0, 5.0), (0.0, 0.0)])

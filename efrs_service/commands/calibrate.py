@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.config import Config, load_config, uncalibrated_mount, write_mount_calibration
+from efrs_service.config import Config, load_config, write_mount_calibration
 from efrs_service.errors import UsageError
 
 _FRAME_TIMEOUT_S = 1.0
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.force:
         raise UsageError(f"{args.out} exists; pass --force to overwrite it")
     # With a calibration already applied, correct the mount it was made from, afresh.
-    calibrated_from = np.asarray(uncalibrated_mount(config.pipeline.mount), dtype=float)
+    calibrated_from = np.asarray(config.pipeline.mount.uncalibrated, dtype=float)
     if args.input is not None:
         pairs, source = _from_input(args.input, config, args.skip, args.seconds), str(args.input)
     else:

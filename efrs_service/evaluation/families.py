@@ -58,7 +58,7 @@ def randomised_sequence(job: tuple) -> tuple[LabelledSequence, LabelledSequence,
     # A static start plays from where the wearer stands; an approach to its end (or duration_s).
     walk = simulate_walk(walk_scenario, seed, duration_s=duration_s, conditions=conditions, mount=nominal)
     rows = tuple(tuple(float(v) for v in row) for row in calibrated_mount(walk.mount, nominal, config, seed))
-    calibrated = config.model_copy(update={"mount": config.mount.model_copy(update={"camera_to_imu": rows})})
+    calibrated = config.with_mount(rows)  # type: ignore[arg-type]
     label = f"{name}_{environment}#{seed}"
     seqs = [run_labelled(label, merge_by_host_time(walk.frames, walk.imu), walk.truths, walk.transitions, c,
                          Pipeline(c), environment, walk_scenario.fps) for c in (config, calibrated)]  # fmt: skip

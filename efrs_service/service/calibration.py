@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.config import Config, Matrix3, uncalibrated_mount, write_mount_calibration
+from efrs_service.config import Config, Matrix3, write_mount_calibration
 from efrs_service.perception.calibration import CalibrationError, EvenSample, calibrate_mount
 from efrs_service.sensing.sync import Synchroniser
 
@@ -53,7 +53,7 @@ class LiveCalibration:
         self._config = config
         self._apply = apply
         self._clock = clock
-        self._base = uncalibrated_mount(config.pipeline.mount)
+        self._base = config.pipeline.mount.uncalibrated
         self.path = config.pipeline.mount.calibration or DEFAULT_FILE
         self.current: Matrix3 = config.pipeline.mount.camera_to_imu
         self.last: dict[str, Any] | None = None

@@ -176,8 +176,7 @@ class ProcessingLoop:
         if mount is None:
             return
         pipeline = self.step.pipeline
-        config = pipeline.config.model_copy(update={"mount": pipeline.config.mount.model_copy(
-            update={"camera_to_imu": mount})})  # fmt: skip
+        config = pipeline.config.with_mount(mount)
         pipeline.config = self.step.config = config
 
     # -- the thread ----------------------------------------------------------------------
