@@ -160,10 +160,10 @@ def calibrate_mount(
     rng = np.random.default_rng(seed)
     normals, ups, fits = [], [], []
     for k, (frame, imu) in enumerate(pairs):
-        rate = imu.rate_of_turn
-        if rate is not None and math.sqrt(sum(v * v for v in rate)) > MAX_RATE_OF_TURN:
-            raise CalibrationError(f"frame {k}: the IMU turns at {math.sqrt(sum(v * v for v in rate)):.2f} rad/s "
-                                   f"(> {MAX_RATE_OF_TURN}): stand still for the calibration")  # fmt: skip
+        turning = math.hypot(*imu.rate_of_turn) if imu.rate_of_turn is not None else 0.0
+        if turning > MAX_RATE_OF_TURN:
+            raise CalibrationError(f"frame {k}: the IMU turns at {turning:.2f} rad/s (> {MAX_RATE_OF_TURN}): "
+                                   "stand still for the calibration")  # fmt: skip
         fit = fit_floor(frame, max_range_m, rng)
         if fit is None:
             raise CalibrationError(f"frame {k}: too few valid points to find the floor")
@@ -188,7 +188,7 @@ def calibrate_mount(
                                "check the mount rotation in the config, or that the floor is level")  # fmt: skip
     # M_new^T up_imu must be the floor's up: M_new = M @ R(floor_up -> imu_up).
     correction = rotation_between(floor_up, imu_up)
-    rotvec = _rotation_vector(correction)
+    rotvec = rotation_vector(correction)
     return MountCalibration(
         camera_to_imu=mount @ correction, residual_deg=residual,
         pitch_deg=float(np.degrees(rotvec[0])), roll_deg=float(np.degrees(rotvec[2])),
@@ -197,7 +197,8 @@ def calibrate_mount(
     )  # fmt: skip
 
 
-def _rotation_vector(r: np.ndarray) -> np.ndarray:
+def rotation_vector(r: np.ndarray) -> np.ndarray:
+    """The axis times the angle (radians) of rotation matrix `r`."""
     angle = math.acos(float(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)))
     if angle < 1e-12:
         return np.zeros(3)

@@ -9,6 +9,7 @@ import itertools
 import numpy as np
 
 from drivers.types import ImuSample
+from efrs_service.perception.calibration import rotation_vector
 from efrs_service.perception.classes import Terrain
 from efrs_service.simulation.gait import attitude_error, camera_rotation, matrix_to_quaternion, rot_z
 from efrs_service.simulation.raycast import IDEAL, INDOOR, CameraPose, render_frame
@@ -47,7 +48,8 @@ def simulate_standing(
     r_cam = camera_at(imu_t)
     world_imu = rot_z(np.radians(heading_deg)) @ error @ r_cam @ m.T
     rate = np.zeros((len(imu_t), 3))
-    rate[1:] = np.array([_angle_rates(a, b) for a, b in itertools.pairwise(world_imu)]) * IMU_RATE_HZ
+    # One sample's turn, in the IMU's own frame, over the sample period.
+    rate[1:] = np.array([rotation_vector(a.T @ b) for a, b in itertools.pairwise(world_imu)]) * IMU_RATE_HZ
     imu = [ImuSample(_CAMERA_EPOCH_NS + 3 * 10**9 + round(t * 1e9), _HOST_EPOCH_NS + round(t * 1e9) + 2_000_000,
                      tuple(float(v) for v in matrix_to_quaternion(r)),  # type: ignore[arg-type]
                      tuple(float(v) for v in r.T @ np.array([0.0, 0.0, 9.81])),  # type: ignore[arg-type]
@@ -66,13 +68,3 @@ def simulate_standing(
             "imu_rate_hz": IMU_RATE_HZ, "pitch_deg": pitch_deg, "camera_height_m": camera_height_m,
             "mount": m.tolist()}  # fmt: skip
     return SimulatedWalk(scenario, frames, imu, truths, [], m.copy(), meta)
-
-
-def _angle_rates(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Rotation vector from a to b in a's frame (radians): one sample's turn."""
-    r = a.T @ b
-    angle = float(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)))
-    if angle < 1e-12:
-        return np.zeros(3)
-    return np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / (2 * np.sin(angle)) * angle
-
