@@ -13,8 +13,8 @@ import numpy as np
 from tqdm import tqdm
 
 from efrs_service.config import PipelineConfig
+from efrs_service.evaluation import metrics as M
 from efrs_service.evaluation.sequences import LabelledSequence, run_labelled
-from efrs_service.perception.classes import CLASS_NAMES
 from efrs_service.perception.filters import DecisionFilter, HmmForwardFilter, centred_median, run_filter
 
 RANDOMISED_SCENARIOS = ("level_stairs_up_level_ramp_down", "ramp_up_level_stairs_down", "random", "on_level_ground",
@@ -101,30 +101,21 @@ def _designs(hmm: HmmForwardFilter) -> dict[str, Callable[[LabelledSequence], np
     return designs
 
 
-def _accuracy(rows: list[tuple[LabelledSequence, np.ndarray]]) -> dict[str, Any]:
-    label = np.concatenate([s.label[s.pure] for s, _ in rows]) if rows else np.zeros(0, np.int64)
-    out = np.concatenate([o[s.pure] for s, o in rows]) if rows else np.zeros(0, np.int64)
-    per_class = {name: float(np.mean(out[label == c] == c)) for c, name in enumerate(CLASS_NAMES) if (label == c).any()}
-    return {"pure_frames": len(label), "accuracy": float(np.mean(out == label)) if len(label) else None,
-            "per_class": per_class,
-            "lowest_class": min(per_class.items(), key=lambda kv: kv[1]) if per_class else None}  # fmt: skip
-
-
 def compare_by_family(results: list[tuple[LabelledSequence, LabelledSequence, dict[str, Any]]],
                       hmm: HmmForwardFilter) -> dict[str, Any]:  # fmt: skip
     """Per design and family on the walks as they are (the config's mount, off by the walk's
     error), and overall with the mount calibrated as `efrs calibrate` would."""
     designs = _designs(hmm)
     outputs = {name: [(seq, fn(seq)) for seq, _, _ in results] for name, fn in designs.items()}
-    calibrated = {name: _accuracy([(seq, fn(seq)) for _, seq, _ in results]) for name, fn in designs.items()}
+    calibrated = {name: M.pure_accuracy([(seq, fn(seq)) for _, seq, _ in results]) for name, fn in designs.items()}
     tags = [families(c) for _, _, c in results]
     by_family: dict[str, dict[str, dict[str, Any]]] = {}
     for family in (tags[0] if tags else {}):
         for value in sorted({t[family] for t in tags}):
             chosen = [i for i, t in enumerate(tags) if t[family] == value]
             by_family.setdefault(family, {})[value] = {
-                name: _accuracy([rows[i] for i in chosen]) for name, rows in outputs.items()}  # fmt: skip
-    overall = {name: _accuracy(rows) for name, rows in outputs.items()}
+                name: M.pure_accuracy([rows[i] for i in chosen]) for name, rows in outputs.items()}  # fmt: skip
+    overall = {name: M.pure_accuracy(rows) for name, rows in outputs.items()}
     online = overall[hmm.name]
     return {
         "walks": len(results), "online_filter": hmm.name, "overall": overall, "by_family": by_family,

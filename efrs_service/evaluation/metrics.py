@@ -27,6 +27,7 @@ Definitions (the paper leaves some implicit; these are ours, used everywhere in 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -61,6 +62,17 @@ def per_class_accuracy(m: np.ndarray) -> dict[str, float | None]:
 
 def accuracy(truth: np.ndarray, predicted: np.ndarray) -> float | None:
     return float(np.mean(truth == predicted)) if len(truth) else None
+
+
+def pure_accuracy(rows: list[tuple[LabelledSequence, np.ndarray]]) -> dict[str, Any]:
+    """Over the pure frames of (sequence, output) pairs: their count, the accuracy, per class, and
+    the lowest class with its accuracy."""
+    label = np.concatenate([s.label[s.pure] for s, _ in rows]) if rows else np.zeros(0, np.int64)
+    out = np.concatenate([o[s.pure] for s, o in rows]) if rows else np.zeros(0, np.int64)
+    per_class = {name: float(np.mean(out[label == c] == c)) for c, name in enumerate(CLASS_NAMES) if (label == c).any()}
+    return {"pure_frames": len(label), "accuracy": float(np.mean(out == label)) if len(label) else None,
+            "per_class": per_class,
+            "lowest_class": min(per_class.items(), key=lambda kv: kv[1]) if per_class else None}  # fmt: skip
 
 
 @dataclass(frozen=True)

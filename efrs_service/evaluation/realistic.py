@@ -13,7 +13,6 @@ import numpy as np
 from efrs_service.evaluation import metrics as M
 from efrs_service.evaluation.classifier_model import REAL, realistic_probabilities
 from efrs_service.evaluation.sequences import LabelledSequence
-from efrs_service.perception.classes import CLASS_NAMES
 from efrs_service.perception.filters import HmmForwardFilter
 
 TUNING_SEEDS = range(0, 10)
@@ -44,14 +43,14 @@ def compare_on_model(sequences: list[LabelledSequence], hmm: HmmForwardFilter,
                            TUNING_SEEDS.stop - 1], "environments": {}}  # fmt: skip
     for environment in sorted(REAL):
         scored = [s for seed in seeds for s in scored_as_real(sequences, environment, seed)]
-        rows, _ = compare_filters(scored, hmm)
         outputs = [M.filter_outputs(seq, hmm) for seq in scored]
+        rows, _ = compare_filters(scored, hmm, outputs)
         table = []
         for name in ("raw", "median_causal_7", CENTRED, hmm.name):
             r = _row(rows, name)
-            per_class = _per_class(scored, [o[name] for o in outputs])
+            lowest = M.pure_accuracy([(seq, o[name]) for seq, o in zip(scored, outputs, strict=True)])["lowest_class"]
             table.append({"filter": name, "online": r["online"], "accuracy_pure": r["accuracy_pure"],
-                          "lowest_class": min(per_class.items(), key=lambda kv: kv[1]) if per_class else None,
+                          "lowest_class": lowest,
                           "added_delay_frames": r["added_delay_frames"],
                           "spurious_per_min": r["spurious_switches"] / minutes if minutes else None})  # fmt: skip
         centred, online = _row(table, CENTRED), _row(table, hmm.name)
@@ -60,13 +59,3 @@ def compare_on_model(sequences: list[LabelledSequence], hmm: HmmForwardFilter,
         out["environments"][environment] = {"filters": table, "online_filter": hmm.name, "passed": passed}
     return out
 
-
-def _per_class(sequences: list[LabelledSequence], outputs: list[np.ndarray]) -> dict[str, float]:
-    right: dict[str, int] = {}
-    total: dict[str, int] = {}
-    for seq, output in zip(sequences, outputs, strict=True):
-        for c, class_name in enumerate(CLASS_NAMES):
-            rows = seq.pure & (seq.label == c)
-            total[class_name] = total.get(class_name, 0) + int(rows.sum())
-            right[class_name] = right.get(class_name, 0) + int((output[rows] == c).sum())
-    return {k: right[k] / total[k] for k in total if total[k]}

@@ -90,9 +90,11 @@ def _mean(values: list[float]) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def compare_filters(sequences: list[LabelledSequence], hmm: HmmForwardFilter) -> tuple[list[dict], dict]:
-    """Per filter over all sequences: accuracy (pure / all), switch delay, lead times, spurious switches."""
-    outputs = [M.filter_outputs(seq, hmm) for seq in sequences]
+def compare_filters(sequences: list[LabelledSequence], hmm: HmmForwardFilter,
+                    outputs: list[dict[str, np.ndarray]] | None = None) -> tuple[list[dict], dict]:  # fmt: skip
+    """Per filter over all sequences: accuracy (pure / all), switch delay, lead times, spurious
+    switches. `outputs`: each sequence's `M.filter_outputs`, when the caller has them already."""
+    outputs = outputs if outputs is not None else [M.filter_outputs(seq, hmm) for seq in sequences]
     raw_switch = [dict(M.switch_frames(seq, o["raw"])) for seq, o in zip(sequences, outputs, strict=True)]
     rows, details = [], {}
     for spec in M.filter_specs(hmm):
