@@ -93,32 +93,62 @@ def test_set_use_case_survives_reconnect(camera):
     assert live[0].getCurrentUseCase() == "MODE_9_25FPS_450"
 
 
-def test_backoff_is_bounded(camera, roypy):
-    cam, hw = camera
-    bus = roypy.fake_bus
-    hw.unplug()
-    assert wait_for(lambda: cam.status.state is SensorState.RECONNECTING, 1.0)
-    lists, created = bus.camera_list_calls, hw.devices_created
-    time.sleep(1.0)
-    probes = bus.camera_list_calls - lists
-    # the camera list every min(0.1, 0.05) s: about 20 in a second; not a busy loop, not given up
-    assert 10 <= probes <= 25
-    assert hw.devices_created == created  # and nothing expensive while the camera is absent
-    # Listed but failing to start: opens 0.05, 0.1, 0.2 and 0.2 s (the cap) apart, then streaming.
-    hw.fail_next_starts(4)
-    hw.replug()
-    cam.wait_next(3.0)
-    gaps = [b - a for a, b in itertools.pairwise(hw.device_created_at[created:])]
-    assert len(gaps) == 4
-    for gap, expected in zip(gaps, (0.05, 0.1, 0.2, 0.2), strict=True):
-        assert expected * 0.9 <= gap <= expected + 0.1, gaps
-    hw.unplug()
-    assert wait_for(lambda: cam.status.state is SensorState.RECONNECTING, 1.0)
-    t0 = time.monotonic()
-    cam.close()
-    assert time.monotonic() - t0 < 1.0  # prompt even while reconnecting
-    assert cam.status.state is SensorState.CLOSED
-    assert not [t for t in threading.enumerate() if t.name.startswith(("royale-", "roypy-fake"))]
+class _WaitLog(threading.Event):
+    """The driver's stop event, noting each timeout the driver asks for and what had happened by then."""
+
+    def __init__(self, devices_created) -> None:
+        super().__init__()
+        self._devices_created = devices_created
+        self.requests: list[tuple[int, float]] = []
+
+    def wait(self, timeout: float | None = None) -> bool:
+        self.requests.append((self._devices_created(), timeout))
+        return super().wait(timeout)
+
+
+def test_backoff_is_bounded(roypy):
+    hw = roypy.fake_bus.add_camera()
+    cam = PicoFlexxCamera(roypy_module=roypy, **FAST)
+    # The delays are checked as the driver requests them: wall-clock gaps on a shared machine
+    # only bound them from below.
+    cam._stop = waits = _WaitLog(lambda: hw.devices_created)
+    try:
+        cam.connect()
+        cam.wait_next(2.0)
+        bus = roypy.fake_bus
+        hw.unplug()
+        assert wait_for(lambda: cam.status.state is SensorState.RECONNECTING, 1.0)
+        lists, created = bus.camera_list_calls, hw.devices_created
+        time.sleep(1.0)
+        probes = bus.camera_list_calls - lists
+        # the camera list every min(0.1, 0.05) s: about 20 in a second; not a busy loop, not given up
+        assert 10 <= probes <= 25
+        assert hw.devices_created == created  # and nothing expensive while the camera is absent
+        # Listed but failing to start: opens 0.05, 0.1, 0.2 and 0.2 s (the cap) apart, then streaming.
+        hw.fail_next_starts(4)
+        first_request = len(waits.requests)
+        hw.replug()
+        cam.wait_next(3.0)
+        gaps = [b - a for a, b in itertools.pairwise(hw.device_created_at[created:])]
+        assert len(gaps) == 4
+        for gap, expected in zip(gaps, (0.05, 0.1, 0.2, 0.2), strict=True):
+            assert gap >= expected * 0.9, gaps
+        # A wait that follows a new device is the backoff after that device failed to start.
+        backoffs, seen = [], created
+        for devices, timeout in waits.requests[first_request:]:
+            if devices != seen:
+                backoffs.append(timeout)
+                seen = devices
+        assert backoffs == [0.05, 0.1, 0.2, 0.2]
+        hw.unplug()
+        assert wait_for(lambda: cam.status.state is SensorState.RECONNECTING, 1.0)
+        t0 = time.monotonic()
+        cam.close()
+        assert time.monotonic() - t0 < 1.0  # prompt even while reconnecting
+        assert cam.status.state is SensorState.CLOSED
+        assert not [t for t in threading.enumerate() if t.name.startswith(("royale-", "roypy-fake"))]
+    finally:
+        cam.close()
 
 
 def test_sdk_error_event_triggers_reopen():
