@@ -84,7 +84,8 @@ def write_walk(walk: Walk, out_dir: Path) -> Path:
         sensors={"camera": {"model": "pmd CamBoard pico flexx (simulated)", **plan.meta["intrinsics"]},
                  "imu": {"model": "Xsens MTi 1-series (simulated)", "rate_hz": plan.meta["imu_rate_hz"]}},
         walk={"description": walk.description, "scenario": plan.scenario.to_dict(), "meta": plan.meta,
-              "transitions": [t.to_dict() for t in plan.transitions]},
+              "transitions": [t.to_dict() for t in plan.transitions],
+              "gait_events": [e.to_dict() for e in plan.gait_events]},
         unix_offset_ns=UNIX_OFFSET_NS,
         fsync_interval_s=None,
     ) as writer:

@@ -28,7 +28,8 @@ def make_sequence(labels: list[int], predicted: list[int] | None = None, transit
     return LabelledSequence(
         "hand", "indoor", FPS, np.arange(n) / FPS, p, np.asarray(predicted), np.asarray(labels),
         np.ones(n, bool) if pure is None else np.asarray(pure), *(np.full(n, np.nan) for _ in range(6)),
-        [TransitionTruth(*t) for t in transitions], frames=n, online_filter="raw",
+        [TransitionTruth(*t) if len(t) > 3 else TransitionTruth(*t, deadline_s=t[0]) for t in transitions],
+        frames=n, online_filter="raw",
     )  # fmt: skip
 
 
@@ -39,8 +40,8 @@ def test_confusion_and_per_class_accuracy() -> None:
     assert acc["level_ground"] == 0.5 and acc["up_stairs"] == 1.0 and acc["down_stairs"] is None
 
 
-def test_lead_time_is_from_first_stable_correct_output_to_the_transition() -> None:
-    # Truth switches at frame 50; the foot reaches the transition at frame 75 (3.0 s).
+def test_lead_time_is_from_first_stable_correct_output_to_the_deadline() -> None:
+    # Truth switches at frame 50; the deadline is at frame 75 (3.0 s).
     labels = [L] * 50 + [US] * 50
     predicted = [L] * 40 + [US] * 3 + [L] * 2 + [US] * 55  # an early blip, then stable from frame 45
     seq = make_sequence(labels, predicted, transitions=[(75 / FPS, L, US)])
@@ -49,7 +50,7 @@ def test_lead_time_is_from_first_stable_correct_output_to_the_transition() -> No
     assert (lead.from_class, lead.to_class) == ("level_ground", "up_stairs")
 
 
-def test_transition_missed_when_not_the_new_class_at_the_moment() -> None:
+def test_transition_missed_when_not_the_new_class_at_the_deadline() -> None:
     labels = [L] * 50 + [US] * 50
     predicted = [L] * 80 + [US] * 20
     seq = make_sequence(labels, predicted, transitions=[(75 / FPS, L, US)])
@@ -197,7 +198,7 @@ def test_forced_pure_errors_count_pure_old_frames_in_the_last_lead() -> None:
     seq = make_sequence(labels, transitions=[(60.5 / FPS, L, US)], pure=pure)
     # Frames 46-60 lie in the last 0.6 s; 46-49 of them are pure level ground.
     assert M.forced_pure_errors(seq, 0.6) == 4
-    seq.transitions = [TransitionTruth(75 / FPS, L, US)]
+    seq.transitions = [TransitionTruth(75 / FPS, L, US, 75 / FPS)]
     assert M.forced_pure_errors(seq, 0.6) == 0
 
 

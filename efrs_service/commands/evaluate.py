@@ -51,5 +51,10 @@ def run(args: argparse.Namespace) -> int:
         value = target["value"]
         value = f"{100 * value:.2f} %" if isinstance(value, float) else value
         print(f"{'PASS' if target['passed'] else 'FAIL'}  {target['target']}: {value}")
+    for f in (summary.get("walks") or {}).get("failing_transitions", []):
+        lead = "missed" if f["lead_s"] is None else f"lead {f['lead_s']:.2f} s"
+        sight = "n/a" if f["first_sight_s"] is None else f"{f['first_sight_s']:.2f} s"
+        print(f"  {'late' if f['counts'] else 'unseen'}  {f['sequence']} {f['deadline_s']:.2f} s "
+              f"{f['from_class']} -> {f['to_class']}: {lead}, first sight {sight} before the deadline ({f['reason']})")
     print(f"report: {args.out / 'report.md'}")
     return 0

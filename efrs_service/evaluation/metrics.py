@@ -7,14 +7,20 @@ Definitions (the paper leaves some implicit; these are ours, used everywhere in 
   frame j, from 1 s before k (not before the previous change), from which the output is b for
   `SETTLE_FRAMES` frames in a row (or until the next change). Switch delay = j - k; the delay a
   filter adds is its j minus the raw argmax's j for the same change.
-- Lead time (Fig. 13): for each transition (the moment the foot reaches it), the first stable
-  correct output is the first frame after the previous transition from which the filtered class
-  is the new class without a break up to the transition moment; lead time = transition time
-  minus that frame's time. Not the new class at the transition moment: missed (no lead time).
-- First sight (a ceiling on lead time): for each transition, the time from the first frame after
-  the previous transition in which the new class covers >= 10 % of the window's points in view
-  (simulator truth) to the transition. No causal system fed these windows can hold the new class
-  longer than that; below 0.6 s the view, not the classifier, limits the lead time.
+- Deadline (paper Sec. V): the gait event by which the prosthesis must have switched, from the
+  walk's truth (`simulation/gait_events.py`): the toe-off that starts the swing onto stairs or a
+  ramp, the first heel contact on level ground after them. Transitions without one (a recording
+  whose gait could not be recovered) are counted as unscored, not scored.
+- Lead time (Fig. 13): the switch is the first frame after the previous transition's deadline
+  from which the filtered class is the new class without a break up to this deadline; lead time
+  = deadline minus the switch's time. Not the new class at the deadline: missed (no lead time).
+- First sight (a ceiling on lead time): how long before the deadline the new class first covers
+  >= 10 % of the window's points in view (simulator truth), searched from the previous deadline
+  (holding the new class earlier would miss the previous transition); 0 if only at the deadline
+  or never. No causal system fed these windows can hold the new class longer than that.
+  Eligible transitions, on which the lead target is stated, are first in view >= 0.8 s before.
+- Sight to switch: switch time minus first-sight time, for detected transitions: how long the
+  classifier and filter take to commit once the terrain is in view (negative: committed earlier).
 - Label ceiling: the anticipating labels `efrs train` uses by default (the class of the next
   transition once it covers >= 20 % of a mixed window) fed to the HMM as if a classifier were sure
   of them (p = 0.999). What the filter makes of a perfect classifier of those labels.
@@ -31,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from efrs_service.evaluation.sequences import LabelledSequence
+from efrs_service.evaluation.sequences import LabelledSequence, TransitionTruth
 from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.filters import CausalMedianFilter, HmmForwardFilter, centred_median, run_filter
 from efrs_service.training.dataset import DataRecipe
@@ -40,6 +46,7 @@ SETTLE_FRAMES = 5
 SPURIOUS_WINDOW_S = 0.5
 IN_VIEW_FRACTION = 0.1
 EARLY_SEARCH_S = 1.0
+ELIGIBLE_SIGHT_S = 0.8  # in view this long before the deadline: the lead target applies
 # The true class itself run through the same measures: the ceiling a perfect classifier of the
 # window majority would reach (its lead time is what the window's reach allows).
 TRUTH = "truth (window majority)"
@@ -119,11 +126,11 @@ def _sure_of(labels: np.ndarray) -> np.ndarray:
 
 
 def forced_pure_errors(seq: LabelledSequence, lead_s: float) -> int:
-    """Pure frames within `lead_s` before a transition whose class is not the new one: any output
+    """Pure frames within `lead_s` before a deadline whose class is not the new one: any output
     that holds every new class for `lead_s` gets these wrong, and no other pure frame need be."""
     count = 0
-    for tr in seq.transitions:
-        last = (seq.t_s > tr.time_s - lead_s) & (seq.t_s <= tr.time_s)
+    for tr, _ in _scored(seq):
+        last = (seq.t_s > tr.deadline_s - lead_s) & (seq.t_s <= tr.deadline_s)  # type: ignore[operator]
         count += int(np.sum(last & seq.pure & (seq.label != tr.to_class)))
     return count
 
@@ -159,49 +166,104 @@ def switch_frames(seq: LabelledSequence, output: np.ndarray) -> list[tuple[int, 
     return result
 
 
+def round_s(value: float | None) -> float | None:
+    return None if value is None else round(float(value), 3)
+
+
 @dataclass
 class LeadTime:
+    """One transition scored against its deadline (times in s, rounded to the millisecond)."""
+
     sequence: str
-    time_s: float
+    deadline_s: float
     from_class: str
     to_class: str
-    lead_s: float | None  # None: not detected by the transition moment
+    lead_s: float | None  # None: missed (not the new class at the deadline)
+    first_sight_s: float | None = None  # how long before the deadline first in view; None: unknown
+    sight_to_switch_s: float | None = None
+    deadline_event: str = ""
+
+    @property
+    def eligible(self) -> bool:
+        return self.first_sight_s is not None and self.first_sight_s >= ELIGIBLE_SIGHT_S
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
 
 
-def lead_times(seq: LabelledSequence, output: np.ndarray) -> list[LeadTime]:
-    out = []
-    previous = -np.inf
+def _scored(seq: LabelledSequence) -> list[tuple[TransitionTruth, float]]:
+    """(transition, the previous deadline) for the transitions that have a deadline."""
+    out, previous = [], -np.inf
     for tr in seq.transitions:
-        inside = np.flatnonzero((seq.t_s > previous) & (seq.t_s <= tr.time_s))
-        lead = None
-        if inside.size and output[inside[-1]] == tr.to_class:
-            k = inside.size - 1
-            while k > 0 and output[inside[k - 1]] == tr.to_class:
-                k -= 1
-            lead = float(tr.time_s - seq.t_s[inside[k]])
-        out.append(LeadTime(seq.name, tr.time_s, CLASS_NAMES[tr.from_class], CLASS_NAMES[tr.to_class], lead))
-        previous = tr.time_s
+        if tr.deadline_s is None:
+            continue
+        out.append((tr, previous))
+        previous = tr.deadline_s
+    return out
+
+
+def unscored(seq: LabelledSequence) -> int:
+    return sum(1 for tr in seq.transitions if tr.deadline_s is None)
+
+
+def switch_time(seq: LabelledSequence, output: np.ndarray, to_class: int, after_s: float,
+                deadline_s: float) -> float | None:  # fmt: skip
+    """Time of the first frame after `after_s` from which the output is `to_class` without a break
+    up to the deadline; None when it is not that class at the deadline."""
+    inside = np.flatnonzero((seq.t_s > after_s) & (seq.t_s <= deadline_s))
+    if not inside.size or output[inside[-1]] != to_class:
+        return None
+    other = np.flatnonzero(output[inside] != to_class)
+    return float(seq.t_s[inside[other[-1] + 1 if other.size else 0]])
+
+
+def first_sight(seq: LabelledSequence, to_class: int, after_s: float, deadline_s: float) -> float | None:
+    """How long before the deadline `to_class` first came into view after `after_s` (module
+    definition); 0 if not before the deadline, None where the truth has no visible shares."""
+    visible = seq.visible_fractions
+    if visible is None or len(visible) != len(seq.t_s) or not np.isfinite(visible).any():
+        return None
+    inside = np.flatnonzero((seq.t_s > after_s) & (seq.t_s <= deadline_s))
+    seen = inside[np.nan_to_num(visible[inside, to_class]) >= IN_VIEW_FRACTION]
+    return float(deadline_s - seq.t_s[seen[0]]) if seen.size else 0.0
+
+
+def lead_times(seq: LabelledSequence, output: np.ndarray) -> list[LeadTime]:
+    """Every transition with a deadline: lead, first sight and sight to switch (module definitions)."""
+    out = []
+    for tr, previous in _scored(seq):
+        deadline_s = float(tr.deadline_s)  # type: ignore[arg-type]
+        switch = switch_time(seq, output, tr.to_class, previous, deadline_s)
+        sight = first_sight(seq, tr.to_class, previous, deadline_s)
+        lead = None if switch is None else deadline_s - switch
+        to_switch = None if switch is None or sight is None else switch - (deadline_s - sight)
+        out.append(LeadTime(seq.name, round_s(deadline_s), CLASS_NAMES[tr.from_class], CLASS_NAMES[tr.to_class],
+                            round_s(lead), round_s(sight), round_s(to_switch), tr.deadline_event))  # type: ignore[arg-type]
     return out
 
 
 def first_sight_leads(seq: LabelledSequence) -> list[float | None]:
-    """Per transition, its time minus the first frame since the previous one that shows the new
-    class in view (see the module's definition); 0 where it never came into view before the
-    transition, None where the truth has no visible shares."""
-    visible = seq.visible_fractions
-    if visible is None or len(visible) != len(seq.t_s) or not np.isfinite(visible).any():
-        return [None] * len(seq.transitions)
-    out: list[float | None] = []
-    previous = -np.inf
-    for tr in seq.transitions:
-        inside = np.flatnonzero((seq.t_s > previous) & (seq.t_s <= tr.time_s))
-        seen = inside[np.nan_to_num(visible[inside, tr.to_class]) >= IN_VIEW_FRACTION]
-        out.append(float(tr.time_s - seq.t_s[seen[0]]) if seen.size else 0.0)
-        previous = tr.time_s
-    return out
+    """Per transition with a deadline: how long before it the new class first came into view."""
+    return [first_sight(seq, tr.to_class, previous, float(tr.deadline_s))  # type: ignore[arg-type]
+            for tr, previous in _scored(seq)]  # fmt: skip
+
+
+def lead_summary(leads: list[LeadTime], target_s: float) -> dict[str, Any]:
+    """The lead-time figures the targets are stated on, over scored transitions."""
+    detected = [x.lead_s for x in leads if x.lead_s is not None]
+    eligible = [x for x in leads if x.eligible]
+    to_switch = [x.sight_to_switch_s for x in leads if x.sight_to_switch_s is not None]
+    return {
+        "transitions": len(leads), "detected": len(detected),
+        "min_lead_s": min(detected) if detected else None,
+        "median_lead_s": round_s(float(np.median(detected))) if detected else None,
+        "mean_lead_s": round_s(float(np.mean(detected))) if detected else None,
+        "lead_at_target": sum(1 for x in detected if x >= target_s),
+        "eligible": len(eligible),
+        "eligible_at_target": sum(1 for x in eligible if x.lead_s is not None and x.lead_s >= target_s),
+        "sight_to_switch_p95_s": round_s(float(np.percentile(to_switch, 95))) if to_switch else None,
+        "sight_to_switch_median_s": round_s(float(np.median(to_switch))) if to_switch else None,
+    }  # fmt: skip
 
 
 def spurious_switches(seq: LabelledSequence, output: np.ndarray) -> list[float]:

@@ -56,16 +56,16 @@ def plot_timeline(seq: LabelledSequence, filtered: np.ndarray, filter_name: str,
     ax.plot(t, seq.raw + 0.08, ".", ms=2.5, color="C3", label="predicted (CNN argmax)")
     ax.step(t, filtered - 0.08, where="post", color="C0", lw=1.2, label=f"filtered ({filter_name})")
     for lead in leads:
-        ax.axvline(lead.time_s, color="C2", lw=0.8, ls="--")
+        ax.axvline(lead.deadline_s, color="C2", lw=0.8, ls="--")
         if lead.lead_s is not None:
             y = CLASS_NAMES.index(lead.to_class)
-            ax.annotate("", xy=(lead.time_s - lead.lead_s, y + 0.3), xytext=(lead.time_s, y + 0.3),
+            ax.annotate("", xy=(lead.deadline_s - lead.lead_s, y + 0.3), xytext=(lead.deadline_s, y + 0.3),
                         arrowprops={"arrowstyle": "<->", "color": "C2", "lw": 0.8})  # fmt: skip
-            ax.text(lead.time_s - lead.lead_s / 2, y + 0.38, f"{lead.lead_s:.2f} s", fontsize=6, ha="center",
+            ax.text(lead.deadline_s - lead.lead_s / 2, y + 0.38, f"{lead.lead_s:.2f} s", fontsize=6, ha="center",
                     color="C2")  # fmt: skip
     ax.set_yticks(range(len(CLASS_NAMES)), CLASS_NAMES, fontsize=7)
     ax.set_ylim(-0.5, len(CLASS_NAMES) - 0.3)
-    ax.set_xlabel("time (s); dashed: the foot reaches a transition")
+    ax.set_xlabel("time (s); dashed: a transition's deadline (toe-off onto stairs / ramp, heel contact off)")
     ax.set_title(f"{seq.name}: classification over time (cf. paper Fig. 13)", fontsize=9)
     ax.legend(fontsize=7, loc="upper right", ncol=3)
     fig.tight_layout()

@@ -29,7 +29,9 @@ log = logging.getLogger(__name__)
 TARGET_PAPER = 1.0
 TARGET_WALK_FILTERED = 0.99
 TARGET_WALK_RAW = 0.97
-TARGET_LEAD_S = 0.6
+TARGET_LEAD_S = 0.6  # on transitions in view >= M.ELIGIBLE_SIGHT_S before their deadline
+TARGET_MEDIAN_LEAD_S = 1.0
+TARGET_SIGHT_TO_SWITCH_P95_S = 0.2
 
 
 @dataclass
@@ -116,21 +118,19 @@ def compare_filters(sequences: list[LabelledSequence], hmm: HmmForwardFilter,
                     added.append(j - raw_sw[k])
             leads += M.lead_times(seq, o)
             spurious += [(seq.name, t) for t in M.spurious_switches(seq, o)]
-        detected = [lead.lead_s for lead in leads if lead.lead_s is not None]
         row = {
             "filter": spec.name, "online": spec.online, "nominal_delay_frames": spec.nominal_delay_frames,
             "accuracy_pure": correct_pure / total_pure if total_pure else None,
             "accuracy_all": correct_all / total_all if total_all else None,
             "switch_delay_frames": _mean(delays), "added_delay_frames": _mean(added),
             "switches_not_settled": missed_switch,
-            "transitions": len(leads), "detected": len(detected),
-            "min_lead_s": min(detected) if detected else None, "mean_lead_s": _mean(detected),
-            "lead_at_target": sum(1 for x in detected if x >= TARGET_LEAD_S),
+            **M.lead_summary(leads, TARGET_LEAD_S),
+            "unscored_transitions": sum(M.unscored(seq) for seq in sequences),
             "spurious_switches": len(spurious),
         }  # fmt: skip
         rows.append(row)
         details[spec.name] = {"lead_times": [lead.to_dict() for lead in leads],
-                              "spurious": [{"sequence": n, "t_s": t} for n, t in spurious]}  # fmt: skip
+                              "spurious": [{"sequence": n, "t_s": round(t, 3)} for n, t in spurious]}  # fmt: skip
     return rows, details
 
 
@@ -139,13 +139,11 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
     hmm = build_hmm(config.filter)
     rows, details = compare_filters(sequences, hmm)
     sight = [lead for seq in sequences for lead in M.first_sight_leads(seq)]
-    for name in details:
-        for lead, first in zip(details[name]["lead_times"], sight, strict=True):
-            lead["first_sight_s"] = first
     known = [x for x in sight if x is not None]
     first_sight = {"transitions": len(sight), "known": len(known),
+                   "eligible": sum(1 for x in known if x >= M.ELIGIBLE_SIGHT_S),
                    "below_target": sum(1 for x in known if x < TARGET_LEAD_S),
-                   "min_s": min(known) if known else None}  # fmt: skip
+                   "min_s": M.round_s(min(known)) if known else None}  # fmt: skip
     forced = sum(M.forced_pure_errors(seq, TARGET_LEAD_S) for seq in sequences)
     plot_filter_comparison(rows, out / "filter_comparison.png")
     label = np.concatenate([s.label for s in sequences]) if sequences else np.zeros(0, np.int64)
@@ -182,8 +180,50 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
         "per_class_accuracy_filtered": M.per_class_accuracy(m_online),
         "confusion_raw": m_raw.tolist(), "confusion_filtered": m_online.tolist(),
         "filters": rows, "filter_details": details, "timelines": timelines, "first_sight": first_sight,
+        "failing_transitions": failing_transitions(details.get(online_name, {}).get("lead_times", [])),
         "pure_frames_forced_by_lead": forced,
     }  # fmt: skip
+
+
+def failing_transitions(leads: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The transitions that miss their deadline or switch less than 0.6 s before it, with whether
+    that counts against the target (in view >= 0.8 s before the deadline) or the view forbade it."""
+    out = []
+    for lead in leads:
+        if lead["lead_s"] is not None and lead["lead_s"] >= TARGET_LEAD_S:
+            continue
+        sight = lead.get("first_sight_s")
+        eligible = sight is not None and sight >= M.ELIGIBLE_SIGHT_S
+        out.append({**lead, "counts": lead["lead_s"] is None or eligible,
+                    "reason": "missed" if lead["lead_s"] is None else
+                    ("classifier or filter late" if eligible else "new class in view too late")})  # fmt: skip
+    return out
+
+
+def _lead_targets(online: dict[str, Any], failing: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Issue 12's lead-time targets on the online filter's row."""
+    unscored = online.get("unscored_transitions") or 0
+    note = f" ({unscored} without a deadline, not scored)" if unscored else ""
+    late = [f for f in failing if f["lead_s"] is not None and f["counts"]]
+    eligible = online["eligible"]
+    return [
+        {"target": "every transition detected before its deadline",
+         "value": f"{online['detected']}/{online['transitions']}{note}",
+         "passed": online["transitions"] > 0 and online["detected"] == online["transitions"]},
+        {"target": f"lead >= {TARGET_LEAD_S} s where the new class is in view >= {M.ELIGIBLE_SIGHT_S} s before the "
+                   "deadline",
+         "value": f"{online['eligible_at_target']}/{eligible} (of {online['transitions']}); "
+                  f"{len(late)} late, min lead {_num(online['min_lead_s'], '.3f')} s",
+         "passed": online["eligible_at_target"] == eligible},
+        {"target": f"median lead >= {TARGET_MEDIAN_LEAD_S} s (detected transitions)",
+         "value": f"{_num(online['median_lead_s'], '.3f')} s",
+         "passed": online["median_lead_s"] is not None and online["median_lead_s"] >= TARGET_MEDIAN_LEAD_S},
+        {"target": f"first sight to stable switch, p95 <= {TARGET_SIGHT_TO_SWITCH_P95_S} s",
+         "value": f"{_num(online['sight_to_switch_p95_s'], '.3f')} s "
+                  f"(median {_num(online['sight_to_switch_median_s'], '.3f')} s)",
+         "passed": online["sight_to_switch_p95_s"] is not None
+         and online["sight_to_switch_p95_s"] <= TARGET_SIGHT_TO_SWITCH_P95_S},
+    ]  # fmt: skip
 
 
 def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
@@ -201,14 +241,7 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
         out.append({"target": "walks, pure frames, raw >= 97 %", "value": walks["accuracy_pure_raw"],
                     "passed": (walks["accuracy_pure_raw"] or 0) >= TARGET_WALK_RAW})
         if online is not None:
-            sight = walks.get("first_sight") or {}
-            ceiling = (f"; new class first in view < 0.6 s before the transition on {sight['below_target']}/"
-                       f"{sight['known']}" if sight.get("known") else "")
-            out.append({"target": "every transition detected, lead time >= 0.6 s",
-                        "value": f"{online['detected']}/{online['transitions']}, "
-                                 f"{online['lead_at_target']} with lead >= 0.6 s, min {online['min_lead_s']}{ceiling}",
-                        "passed": online["detected"] == online["transitions"]
-                        and (online["min_lead_s"] is None or online["min_lead_s"] >= TARGET_LEAD_S)})
+            out += _lead_targets(online, walks.get("failing_transitions", []))
             out.append({"target": "no spurious switch", "value": online["spurious_switches"],
                         "passed": online["spurious_switches"] == 0})
             centred = next(r for r in walks["filters"] if r["filter"] == "median_centred_7")
@@ -310,6 +343,23 @@ def _realistic_md(realistic: dict[str, Any] | None) -> list[str]:
     return [*L, ""]
 
 
+def _failing_md(walks: dict[str, Any]) -> list[str]:
+    failing = walks.get("failing_transitions") or []
+    L = ["", f"### Transitions that fail the lead target ({walks['online_filter']})", ""]
+    if not failing:
+        return [*L, f"None: every transition switched >= {TARGET_LEAD_S} s before its deadline."]
+    L += [f"Missed, or switched less than {TARGET_LEAD_S} s before the deadline. First sight says why: a new class "
+          f"in view less than {M.ELIGIBLE_SIGHT_S} s before the deadline leaves no room to switch in time and does "
+          "not count against the lead target (it still must be detected).", "",
+          "| walk | deadline (s) | from -> to | first sight (s before deadline) | lead (s) | sight to switch (s) | "
+          "counts | why |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for f in failing:
+        L.append(f"| {f['sequence']} | {f['deadline_s']:.2f} | {f['from_class']} -> {f['to_class']} | "
+                 f"{_num(f['first_sight_s'])} | {'missed' if f['lead_s'] is None else _num(f['lead_s'])} | "
+                 f"{_num(f['sight_to_switch_s'])} | {'yes' if f['counts'] else 'no'} | {f['reason']} |")  # fmt: skip
+    return L
+
+
 def write_markdown(summary: dict[str, Any], path: Path) -> Path:
     L = ["# EFRS CNN evaluation", "", f"Model: `{summary['model']}` (sha256 `{summary['model_sha256'][:16]}...`)", ""]
     L += ["## Targets", "", "| target | value | passed |", "|---|---|---|"]
@@ -342,17 +392,20 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
               "![raw](confusion_walks_raw.png) ![filtered](confusion_walks_filtered.png)", "",
               "### Decision filters", "",
               "Switch delay: frames from the true class change to the first of 5 consecutive frames of the new "
-              "class; added delay: the same minus the raw argmax's. Lead time: from the first stable correct "
-              "filtered output (the new class without a break up to the transition) to the moment the foot "
-              "reaches the transition (paper Fig. 13).", "",
+              "class; added delay: the same minus the raw argmax's. Lead time (paper Fig. 13, Sec. V): from the "
+              "first filtered output of the new class that holds until the deadline to the deadline, the gait "
+              "event by which the prosthesis must have switched (toe-off of the swing onto stairs or a ramp, heel "
+              "contact on level ground after them; `simulation/gait_events.py`). Eligible: the new class in view "
+              f">= {M.ELIGIBLE_SIGHT_S} s before the deadline. Sight to switch: from first sight of the new class "
+              "to that switch.", "",
               "| filter | online | acc. pure | acc. all | switch delay (fr) | added delay (fr) | detected | "
-              "lead >= 0.6 s | min lead (s) | mean lead (s) | spurious |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+              "lead >= 0.6 s (eligible) | min lead (s) | median lead (s) | sight to switch p95 (s) | spurious |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for r in walks["filters"]:
             L.append(f"| {r['filter']} | {'yes' if r['online'] else 'no'} | {_pct(r['accuracy_pure'])} | "
                      f"{_pct(r['accuracy_all'])} | {_num(r['switch_delay_frames'])} | {_num(r['added_delay_frames'])} | "
-                     f"{r['detected']}/{r['transitions']} | {r.get('lead_at_target', '')} | {_num(r['min_lead_s'])} | "
-                     f"{_num(r['mean_lead_s'])} | "
+                     f"{r['detected']}/{r['transitions']} | {r['eligible_at_target']}/{r['eligible']} | "
+                     f"{_num(r['min_lead_s'])} | {_num(r['median_lead_s'])} | {_num(r['sight_to_switch_p95_s'])} | "
                      f"{r['spurious_switches']} |")  # fmt: skip
         forced = walks.get("pure_frames_forced_by_lead")
         if forced is not None and walks["pure_frames"]:
@@ -377,13 +430,17 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
         L += ["### Timelines (cf. Fig. 13)", ""] + [f"![{t}]({t})" for t in walks["timelines"]]
         lead_rows = walks["filter_details"][walks["online_filter"]]["lead_times"] if walks["online_filter"] in \
             walks["filter_details"] else []  # fmt: skip
+        L += _failing_md(walks)
         L += ["", f"### Lead time per transition ({walks['online_filter']})", "",
-              "First sight: how long before the transition the new class first covered >= 10 % of the "
+              "First sight: how long before the deadline the new class first covered >= 10 % of the "
               "window's points in view (simulator truth), the most any classifier of these windows could reach.",
-              "", "| sequence | t (s) | from | to | lead (s) | first sight (s) |", "|---|---|---|---|---|---|"]
+              "", "| sequence | deadline (s) | event | from | to | first sight (s before) | lead (s) | "
+              "sight to switch (s) |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for lead in lead_rows:
-            L.append(f"| {lead['sequence']} | {lead['time_s']:.2f} | {lead['from_class']} | {lead['to_class']} | "
-                     f"{_num(lead['lead_s'])} | {_num(lead.get('first_sight_s'))} |")  # fmt: skip
+            L.append(f"| {lead['sequence']} | {lead['deadline_s']:.2f} | {lead['deadline_event']} | "
+                     f"{lead['from_class']} | {lead['to_class']} | {_num(lead['first_sight_s'])} | "
+                     f"{_num(lead['lead_s']) if lead['lead_s'] is not None else 'missed'} | "
+                     f"{_num(lead['sight_to_switch_s'])} |")  # fmt: skip
     path.write_text("\n".join(L) + "\n")
     return path
 
@@ -404,9 +461,22 @@ def evaluate(config: PipelineConfig, out: Path, options: EvaluationOptions) -> d
         jobs = randomised_jobs(options.randomised_walks, options.randomised_seed, options.walk_duration_s, config)
         summary["randomised"] = compare_by_family(run_jobs(jobs, options.workers), build_hmm(config.filter))
     summary["targets"] = _targets(summary)
+    summary = _rounded(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
     write_markdown(summary, out / "report.md")
     return summary
+
+
+def _rounded(value: Any, digits: int = 6) -> Any:
+    """Floats to `digits` significant digits, through dicts and lists: nothing in the report is
+    measured better, and 0.24942576429255325 reads worse than 0.249426."""
+    if isinstance(value, float | np.floating):
+        return float(f"{float(value):.{digits}g}")
+    if isinstance(value, dict):
+        return {k: _rounded(v, digits) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_rounded(v, digits) for v in value]
+    return value
 
 
 def _json_default(value: Any) -> Any:

@@ -20,9 +20,11 @@ from efrs_service.sensing.sync import Synchroniser
 
 @dataclass(frozen=True)
 class TransitionTruth:
-    time_s: float
+    time_s: float  # the camera passes the change: what the training labels look ahead to
     from_class: int
     to_class: int
+    deadline_s: float | None = None  # the gait event the lead time is measured to; None: not scored
+    deadline_event: str = ""
 
 
 @dataclass
@@ -58,6 +60,9 @@ class LabelledSequence:
 
 
 
+_EVENTS = ("", "toe_off", "heel_contact")  # a transition's deadline event, as its column in the npz
+
+
 def save_sequences(sequences: list[LabelledSequence], path: Path) -> Path:
     """All sequences in one npz (arrays per sequence, prefixed by its index), for re-analysis."""
     arrays: dict[str, np.ndarray] = {"count": np.array(len(sequences))}
@@ -67,7 +72,9 @@ def save_sequences(sequences: list[LabelledSequence], path: Path) -> Path:
             if value is None:
                 value = np.zeros(0)
             if f.name == "transitions":
-                value = np.array([[t.time_s, t.from_class, t.to_class] for t in value], float).reshape(-1, 3)
+                value = np.array([[t.time_s, t.from_class, t.to_class, np.nan if t.deadline_s is None else t.deadline_s,
+                                   _EVENTS.index(t.deadline_event) if t.deadline_event in _EVENTS else 0]
+                                  for t in value], float).reshape(-1, 5)  # fmt: skip
             arrays[f"{i}/{f.name}"] = np.asarray(value)
     np.savez_compressed(path, **arrays)
     return path
@@ -80,7 +87,11 @@ def load_sequences(path: Path) -> list[LabelledSequence]:
             # Files written before a field existed lack it: an empty array stands for None.
             values = {f.name: data[f"{i}/{f.name}"] if f"{i}/{f.name}" in data else np.zeros(0)
                       for f in dataclasses.fields(LabelledSequence)}  # fmt: skip
-            values["transitions"] = [TransitionTruth(float(t), int(a), int(b)) for t, a, b in values["transitions"]]
+            # Files written before deadlines have three columns: their transitions are not scored.
+            values["transitions"] = [TransitionTruth(float(row[0]), int(row[1]), int(row[2]),
+                                                     float(row[3]) if len(row) > 3 and np.isfinite(row[3]) else None,
+                                                     _EVENTS[int(row[4])] if len(row) > 4 else "")
+                                     for row in values["transitions"]]  # fmt: skip
             for key in ("fractions", "visible_fractions"):
                 if values[key].ndim != 2:
                     values[key] = None
@@ -115,8 +126,13 @@ def _fractions(value: Any) -> tuple[float, ...]:
 
 
 def _transitions(items: Iterable[Any]) -> list[TransitionTruth]:
-    return [TransitionTruth(float(_get(t, "time_s")), _terrain(_get(t, "from_class")), _terrain(_get(t, "to_class")))
-            for t in items]  # fmt: skip
+    out = []
+    for t in items:
+        deadline = _get(t, "deadline_s")
+        out.append(TransitionTruth(float(_get(t, "time_s")), _terrain(_get(t, "from_class")),
+                                   _terrain(_get(t, "to_class")), None if deadline is None else float(deadline),
+                                   str(_get(t, "deadline_event") or "")))  # fmt: skip
+    return out
 
 
 def run_labelled(

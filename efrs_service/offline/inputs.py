@@ -58,11 +58,16 @@ def _read_through(path: Path, items: Iterator[DepthFrame | ImuSample]) -> Iterat
 
 def _open_recording(path: Path) -> SensorStream:
     from efrs_service.recording import RecordingReader
+    from efrs_service.simulation.gait_events import derive_deadlines
     from efrs_service.simulation.walk import FrameTruth, Transition
 
     reader = RecordingReader(path)
     truths = [FrameTruth.from_dict(t) for t in reader.truths()]
     transitions = [Transition.from_dict(t) for t in reader.transitions()]
+    walk = reader.metadata().get("efrs.walk") or {}
+    if transitions and isinstance(walk.get("scenario"), dict) and isinstance(walk.get("meta"), dict):
+        # Recorded before the simulator wrote gait events: the deadlines from its gait, integrated again.
+        transitions, _ = derive_deadlines(transitions, walk["scenario"], walk["meta"])
     return SensorStream(path, _read_through(path, reader.sensor_stream()), truths, transitions, reader.metadata())
 
 

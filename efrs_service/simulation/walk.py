@@ -16,8 +16,11 @@ Conventions:
   at the camera), among the noise-free visible points with |y| < 0.1 m the nearest in x starts
   the window, which spans 1.0 m along the walking distance from that point's s. The label is
   the class covering most of the window; `pure` if one class covers >= 90 % of it.
-- Transitions: the time the foot, taken at the camera's horizontal position, reaches the s at
-  which the terrain class changes (the first riser of a flight, the start of a ramp, ...).
+- Transitions: where the terrain class changes (the first riser of a flight, the start of a
+  ramp, ...), with the deadline the gait sets the prosthesis (`gait_events.py`: the toe-off that
+  starts the swing onto stairs or a ramp, the heel contact on level ground after them) and the
+  time the camera passes the change (`time_s`, which the frame truth's `next_transition` and the
+  training labels count from). The walk's heel contacts and toe-offs are in `gait_events`.
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ from efrs_service.simulation.gait import (
     matrix_to_quaternion,
     rot_z,
 )
+from efrs_service.simulation.gait_events import MODEL as GAIT_EVENT_MODEL
+from efrs_service.simulation.gait_events import GaitEvent, deadline, gait_events
 from efrs_service.simulation.raycast import (
     IDEAL,
     INDOOR,
@@ -168,19 +173,29 @@ def scenario(
 
 @dataclass(frozen=True)
 class Transition:
-    time_s: float
+    time_s: float  # the camera passes distance_m
     distance_m: float
     from_class: Terrain
     to_class: Terrain
+    # The gait event by which the prosthesis must have switched; None in recordings made before
+    # the simulator wrote them (`offline.inputs` derives them again from the walk's gait).
+    deadline_s: float | None = None
+    deadline_event: str | None = None  # "toe_off" or "heel_contact"
+    deadline_leg: str | None = None  # "camera" (the prosthesis) or "other"
 
     def to_dict(self) -> dict:
         return {"time_s": self.time_s, "distance_m": self.distance_m,
-                "from_class": self.from_class.label, "to_class": self.to_class.label}
+                "from_class": self.from_class.label, "to_class": self.to_class.label,
+                "deadline_s": self.deadline_s, "deadline_event": self.deadline_event,
+                "deadline_leg": self.deadline_leg}
 
     @classmethod
     def from_dict(cls, d: dict) -> Transition:
+        deadline_s = d.get("deadline_s")
         return cls(float(d["time_s"]), float(d["distance_m"]),
-                   Terrain[d["from_class"].upper()], Terrain[d["to_class"].upper()])
+                   Terrain[d["from_class"].upper()], Terrain[d["to_class"].upper()],
+                   float(deadline_s) if deadline_s is not None else None, d.get("deadline_event"),
+                   d.get("deadline_leg"))
 
 
 @dataclass(frozen=True)
@@ -238,17 +253,21 @@ class SimulatedWalk:
     transitions: list[Transition]
     mount: np.ndarray
     meta: dict = field(default_factory=dict)
+    gait_events: list[GaitEvent] = field(default_factory=list)
 
 
-def _transitions(profile: TerrainProfile, traj: Trajectory, t_last: float) -> list[Transition]:
+def _transitions(profile: TerrainProfile, traj: Trajectory, events: list[GaitEvent], t_last: float
+                 ) -> list[Transition]:  # fmt: skip
+    """The class changes whose deadline falls within the frames (0 to t_last)."""
     out = []
     real = [p for p in profile.placed if 0 <= p.index < len(profile.segments)]
     for before, after in itertools.pairwise(real):
         if before.kind == after.kind:
             continue
         t = traj.time_at_distance(after.start_s)
-        if t is not None and t <= t_last:
-            out.append(Transition(t, after.start_s, before.kind, after.kind))
+        due = deadline(events, after.start_s, after.kind)
+        if t is not None and due is not None and 0.0 <= due.t_s <= t_last:
+            out.append(Transition(t, after.start_s, before.kind, after.kind, due.t_s, due.event.kind, due.event.leg))
     return out
 
 
@@ -356,7 +375,8 @@ class WalkPlan:
             attitude_error_deg=self.noise.attitude_error_deg, gyro_sigma=self.noise.gyro_sigma_rad_s,
             accel_sigma=self.noise.accel_sigma_m_s2, rng=r_imu,
         )
-        self.transitions = _transitions(self.profile, self.trajectory, float(self.frame_times[-1]))
+        self.gait_events = gait_events(self.trajectory, float(self.frame_times[-1]))
+        self.transitions = _transitions(self.profile, self.trajectory, self.gait_events, float(self.frame_times[-1]))
         self._transition_times = [tr.time_s for tr in self.transitions]
         self.frame_host_ns = self._host_ns(self.frame_times) + self.frame_latency_ns
         self.imu_host_ns = self._host_ns(self.imu_times) + self.imu_latency_ns
@@ -377,7 +397,7 @@ class WalkPlan:
             "intrinsics": {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
             "max_range_m": MAX_RANGE_M, "noise": self.noise.to_dict(), "gait": self.gait.to_dict(),
             "walls_m": list(self.profile.walls_m), "segments": [p.to_dict() for p in self.profile.placed],
-            "transition_foot": "foot taken at the camera's horizontal position",
+            "gait_event_model": GAIT_EVENT_MODEL,
             "conditions": self.conditions.to_dict(),
         }
 
@@ -453,7 +473,8 @@ def simulate_walk(
         frames.append(step.frame)
         truths.append(step.truth)
         imu.extend(step.imu)
-    return SimulatedWalk(scenario, frames, imu, truths, list(plan.transitions), plan.mount.copy(), plan.meta)
+    return SimulatedWalk(scenario, frames, imu, truths, list(plan.transitions), plan.mount.copy(), plan.meta,
+                         list(plan.gait_events))  # fmt: skip
 
 
 def render_static(

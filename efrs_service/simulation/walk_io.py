@@ -15,7 +15,10 @@ Format (`np.savez_compressed`, loadable with `allow_pickle=False`), N frames, M 
     imu_packet_counter    int64   (M,)          -1 where the sample had none
     mount                 float64 (3, 3)        R_imu_cam
     document              str (0-d)             JSON: {"format": "efrs-simulated-walk", "version": 1,
-                                                "scenario", "truths", "transitions", "meta"}
+                                                "scenario", "truths", "transitions", "meta",
+                                                "gait_events"}; files written before gait events
+                                                have no "gait_events" and no transition deadlines:
+                                                both are derived again from the walk's gait on load
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
+from efrs_service.simulation.gait_events import GaitEvent, derive_deadlines
 from efrs_service.simulation.walk import FrameTruth, SimulatedWalk, Transition, WalkScenario
 
 FORMAT = "efrs-simulated-walk"
@@ -55,6 +59,7 @@ def save_walk(walk: SimulatedWalk, path: str | Path) -> Path:
         "truths": [t.to_dict() for t in walk.truths],
         "transitions": [t.to_dict() for t in walk.transitions],
         "meta": walk.meta,
+        "gait_events": [e.to_dict() for e in walk.gait_events],
     }
     imu = walk.imu
     np.savez_compressed(
@@ -128,12 +133,17 @@ def load_walk(path: str | Path) -> SimulatedWalk:
         )
         for j in range(m)
     ]
+    transitions = [Transition.from_dict(t) for t in document["transitions"]]
+    events = [GaitEvent.from_dict(e) for e in document.get("gait_events", [])]
+    if not events:
+        transitions, events = derive_deadlines(transitions, document["scenario"], document["meta"])
     return SimulatedWalk(
         scenario=WalkScenario.from_dict(document["scenario"]),
         frames=frames,
         imu=imu,
         truths=[FrameTruth.from_dict(t) for t in document["truths"]],
-        transitions=[Transition.from_dict(t) for t in document["transitions"]],
+        transitions=transitions,
         mount=arrays["mount"],
         meta=document["meta"],
+        gait_events=events,
     )
