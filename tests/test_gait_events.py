@@ -195,6 +195,11 @@ def test_lead_summary_and_failing_transitions() -> None:
     assert [(f["lead_s"], f["counts"], f["reason"]) for f in failing] == [
         (pytest.approx(0.4), True, "classifier or filter late"), (pytest.approx(0.2), False, "new class in view too late"),
         (None, True, "missed")]  # fmt: skip
+    # A recording whose truth has no visible shares: late or not, the view cannot say.
+    unknown = M.lead_times(sequence([L] * 55 + [US] * 45, 60), sequence([L] * 55 + [US] * 45, 60).online)
+    assert unknown[0].first_sight_s is None and M.lead_summary(unknown, 0.6)["sight_unknown"] == 1
+    (row,) = failing_transitions([unknown[0].to_dict()])
+    assert not row["counts"] and "unknown" in row["reason"]
 
 
 def test_transitions_without_a_deadline_are_not_scored(tmp_path) -> None:
@@ -210,3 +215,12 @@ def test_transitions_without_a_deadline_are_not_scored(tmp_path) -> None:
     np.savez_compressed(tmp_path / "old.npz", **arrays)
     (old,) = load_sequences(tmp_path / "old.npz")
     assert [tr.deadline_s for tr in old.transitions] == [None, None] and M.lead_times(old, old.online) == []
+
+
+def test_lead_by_kind_of_transition() -> None:
+    rows = [M.lead_times(s, s.online)[0] for s in (sequence([L] * 30 + [US] * 70, 60, sight_frame=20),
+                                                    sequence([L] * 100, 60, sight_frame=50))]  # fmt: skip
+    (kind,) = M.lead_by_kind(rows).items()
+    assert kind[0] == "level_ground -> up_stairs"
+    assert kind[1]["transitions"] == 2 and kind[1]["missed"] == 1 and kind[1]["lead_median_s"] == pytest.approx(1.2)
+    assert kind[1]["first_sight_median_s"] == pytest.approx((1.6 + 0.4) / 2)

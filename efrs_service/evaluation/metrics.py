@@ -248,6 +248,24 @@ def first_sight_leads(seq: LabelledSequence) -> list[float | None]:
             for tr, previous in _scored(seq)]  # fmt: skip
 
 
+def _median(values: list[float | None]) -> float | None:
+    known = [v for v in values if v is not None]
+    return round_s(float(np.median(known))) if known else None
+
+
+def lead_by_kind(leads: list[LeadTime]) -> dict[str, dict[str, Any]]:
+    """Per kind of transition (from -> to): count, missed, median first sight, lead and sight to switch."""
+    kinds: dict[str, list[LeadTime]] = {}
+    for x in leads:
+        kinds.setdefault(f"{x.from_class} -> {x.to_class}", []).append(x)
+    return {kind: {"transitions": len(rows), "missed": sum(1 for x in rows if x.lead_s is None),
+                   "first_sight_median_s": _median([x.first_sight_s for x in rows]),
+                   "lead_median_s": _median([x.lead_s for x in rows]),
+                   "lead_min_s": min((x.lead_s for x in rows if x.lead_s is not None), default=None),
+                   "sight_to_switch_median_s": _median([x.sight_to_switch_s for x in rows])}
+            for kind, rows in sorted(kinds.items())}  # fmt: skip
+
+
 def lead_summary(leads: list[LeadTime], target_s: float) -> dict[str, Any]:
     """The lead-time figures the targets are stated on, over scored transitions."""
     detected = [x.lead_s for x in leads if x.lead_s is not None]
@@ -260,6 +278,7 @@ def lead_summary(leads: list[LeadTime], target_s: float) -> dict[str, Any]:
         "mean_lead_s": round_s(float(np.mean(detected))) if detected else None,
         "lead_at_target": sum(1 for x in detected if x >= target_s),
         "eligible": len(eligible),
+        "sight_unknown": sum(1 for x in leads if x.first_sight_s is None),
         "eligible_at_target": sum(1 for x in eligible if x.lead_s is not None and x.lead_s >= target_s),
         "sight_to_switch_p95_s": round_s(float(np.percentile(to_switch, 95))) if to_switch else None,
         "sight_to_switch_median_s": round_s(float(np.median(to_switch))) if to_switch else None,

@@ -181,6 +181,7 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
         "confusion_raw": m_raw.tolist(), "confusion_filtered": m_online.tolist(),
         "filters": rows, "filter_details": details, "timelines": timelines, "first_sight": first_sight,
         "failing_transitions": failing_transitions(details.get(online_name, {}).get("lead_times", [])),
+        "lead_by_kind": M.lead_by_kind([lead for seq in sequences for lead in M.lead_times(seq, seq.online)]),
         "pure_frames_forced_by_lead": forced,
     }  # fmt: skip
 
@@ -194,9 +195,13 @@ def failing_transitions(leads: list[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         sight = lead.get("first_sight_s")
         eligible = sight is not None and sight >= M.ELIGIBLE_SIGHT_S
-        out.append({**lead, "counts": lead["lead_s"] is None or eligible,
-                    "reason": "missed" if lead["lead_s"] is None else
-                    ("classifier or filter late" if eligible else "new class in view too late")})  # fmt: skip
+        if lead["lead_s"] is None:
+            reason = "missed"
+        elif sight is None:
+            reason = "first sight unknown (truth without visible shares): not counted"
+        else:
+            reason = "classifier or filter late" if eligible else "new class in view too late"
+        out.append({**lead, "counts": lead["lead_s"] is None or eligible, "reason": reason})
     return out
 
 
@@ -206,13 +211,15 @@ def _lead_targets(online: dict[str, Any], failing: list[dict[str, Any]]) -> list
     note = f" ({unscored} without a deadline, not scored)" if unscored else ""
     late = [f for f in failing if f["lead_s"] is not None and f["counts"]]
     eligible = online["eligible"]
+    unknown = online.get("sight_unknown") or 0
+    unseen = f", {unknown} with first sight unknown" if unknown else ""
     return [
         {"target": "every transition detected before its deadline",
          "value": f"{online['detected']}/{online['transitions']}{note}",
          "passed": online["transitions"] > 0 and online["detected"] == online["transitions"]},
         {"target": f"lead >= {TARGET_LEAD_S} s where the new class is in view >= {M.ELIGIBLE_SIGHT_S} s before the "
                    "deadline",
-         "value": f"{online['eligible_at_target']}/{eligible} (of {online['transitions']}); "
+         "value": f"{online['eligible_at_target']}/{eligible} (of {online['transitions']}{unseen}); "
                   f"{len(late)} late, min lead {_num(online['min_lead_s'], '.3f')} s",
          "passed": online["eligible_at_target"] == eligible},
         {"target": f"median lead >= {TARGET_MEDIAN_LEAD_S} s (detected transitions)",
@@ -343,9 +350,22 @@ def _realistic_md(realistic: dict[str, Any] | None) -> list[str]:
     return [*L, ""]
 
 
+def _by_kind_md(walks: dict[str, Any]) -> list[str]:
+    kinds = walks.get("lead_by_kind") or {}
+    if not kinds:
+        return []
+    L = ["", f"Per kind of transition ({walks['online_filter']}; medians, s):", "",
+         "| transition | n | missed | first sight before deadline | lead | min lead | sight to switch |",
+         "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for kind, r in kinds.items():
+        L.append(f"| {kind} | {r['transitions']} | {r['missed']} | {_num(r['first_sight_median_s'])} | "
+                 f"{_num(r['lead_median_s'])} | {_num(r['lead_min_s'])} | {_num(r['sight_to_switch_median_s'])} |")
+    return L
+
+
 def _failing_md(walks: dict[str, Any]) -> list[str]:
     failing = walks.get("failing_transitions") or []
-    L = ["", f"### Transitions that fail the lead target ({walks['online_filter']})", ""]
+    L = [*_by_kind_md(walks), "", f"### Transitions that fail the lead target ({walks['online_filter']})", ""]
     if not failing:
         return [*L, f"None: every transition switched >= {TARGET_LEAD_S} s before its deadline."]
     L += [f"Missed, or switched less than {TARGET_LEAD_S} s before the deadline. First sight says why: a new class "

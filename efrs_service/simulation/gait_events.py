@@ -4,9 +4,9 @@ Model (chosen here; the gait in `gait.py` has a phase but no feet):
 
 - Legs: "camera" is the instrumented (prosthetic) leg, "other" the contralateral one.
 - Timing: heel contact of the camera leg at gait phase 0 (whole cycles), its toe-off at
-  `TOE_OFF_PHASE` = 0.6 (the textbook 60 % stance / 40 % swing of level walking; stair and ramp
-  gait differ by a few percent, below the 40 ms frame period). The other leg runs half a cycle
-  later: heel contact at 0.5, toe-off at 0.1.
+  `TOE_OFF_PHASE` = 0.6 (the textbook 60 % stance / 40 % swing of level walking, kept on stairs
+  and ramps, whose stance share differs by a few percent of a cycle: about one frame). The other
+  leg runs half a cycle later: heel contact at 0.5, toe-off at 0.1.
 - Foot position: the gait's walking distance s(t) stands for the body's progression. At heel
   contact the heel lands `HEEL_REACH` = half a step length ahead of it (symmetric double support:
   the trailing foot is as far behind), and the foot stays put until its toe-off. Step length =

@@ -178,7 +178,7 @@ class Transition:
     from_class: Terrain
     to_class: Terrain
     # The gait event by which the prosthesis must have switched; None in recordings made before
-    # the simulator wrote them (`offline.inputs` derives them again from the walk's gait).
+    # the simulator wrote them (their readers derive them again from the walk's gait).
     deadline_s: float | None = None
     deadline_event: str | None = None  # "toe_off" or "heel_contact"
     deadline_leg: str | None = None  # "camera" (the prosthesis) or "other"
