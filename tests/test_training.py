@@ -169,3 +169,55 @@ def test_anticipate_label_is_the_class_ahead_once_it_covers_the_share() -> None:
         == Terrain.UP_STAIRS
     with pytest.raises(ValueError, match="walk_label"):
         DataRecipe(walk_label="latest")
+
+
+def test_randomised_walks_are_the_evaluation_family_with_the_mount_left_off() -> None:
+    from efrs_service.evaluation.families import RANDOMISED_SCENARIOS
+    from efrs_service.simulation.conditions import sample_conditions
+    from efrs_service.training.dataset import RANDOMISED_SCENARIOS as TRAINING_SCENARIOS
+    from efrs_service.training.dataset import randomised_walk_specs, simulate_spec
+
+    assert TRAINING_SCENARIOS == RANDOMISED_SCENARIOS
+    specs = randomised_walk_specs(16, 20000, 2.0)
+    assert [s.seed for s in specs] == list(range(20000, 20016)) and all(s.randomised for s in specs)
+    assert {s.scenario.rsplit("_", 1)[0] for s in specs} == set(RANDOMISED_SCENARIOS)
+    assert any(s.scenario.startswith("on_") for s in specs)
+    config = PipelineConfig()
+    walk = simulate_spec(specs[1], config)
+    conditions = sample_conditions(np.random.default_rng([20001, 12]))
+    assert walk.scenario.fps == conditions.fps and walk.meta["conditions"] == conditions.to_dict()
+    nominal = np.asarray(config.mount.camera_to_imu, dtype=float)
+    off = math.degrees(math.acos(np.clip((np.trace(walk.mount.T @ nominal) - 1) / 2, -1, 1)))
+    assert off == pytest.approx(math.hypot(*conditions.mount_error_deg), abs=0.05) and off > 0.1
+
+
+def test_recipe_key_covers_the_randomised_walks_and_keeps_old_names() -> None:
+    config = PipelineConfig()
+    assert DataRecipe(randomised_walk_seed=30000).key(config) == DataRecipe().key(config)  # none drawn: unchanged
+    keys = {DataRecipe(randomised_walks=n, randomised_walk_seed=s).key(config) for n, s in ((0, 0), (8, 20000),
+                                                                                       (16, 20000), (8, 21000))}
+    assert len(keys) == 4
+    assert "randomised_walks" in DataRecipe(randomised_walks=8).to_dict()
+    assert "randomised_walks" not in DataRecipe().to_dict()  # the shipped metadata of older models reads back
+
+
+@pytest.fixture(scope="module")
+def randomised_dataset(tmp_path_factory) -> Dataset:
+    # Module scope, as `tiny_dataset`: tqdm's monitor thread outlives the build.
+    recipe = DataRecipe(paper_per_class=4, paper_augmented_copies=0, train_walks=0, clean_walks=0, val_walks=0,
+                        walk_duration_s=2.0, randomised_walks=1, randomised_walk_seed=20001)
+    return build_dataset(recipe, PipelineConfig(), tmp_path_factory.mktemp("randomised"), workers=1)
+
+
+def test_tiny_dataset_with_a_randomised_walk(randomised_dataset: Dataset) -> None:
+    data = randomised_dataset
+    walk = data.train.source == 1
+    assert walk.any() and set(data.train.group[walk].tolist()) == {20001}
+    assert data.train.augmented[walk].any() and not data.train.augmented[walk].all()
+
+
+def test_train_command_refuses_held_out_randomised_seeds(capsys) -> None:
+    assert main(["train", "--randomised-walks", "4", "--randomised-seed", "11030"]) == 2
+    assert "overlap the evaluation's held-out randomised seeds 11000-11031" in capsys.readouterr().err
+    assert main(["train", "--randomised-walks", "40", "--randomised-seed", "11990"]) == 2
+    assert "12000-12031" in capsys.readouterr().err

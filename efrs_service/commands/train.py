@@ -28,6 +28,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--paper-augmented", type=int, default=2, help="augmented copies of each paper training image")
     p.add_argument("--train-walks", type=int, default=48, help="simulated training walks")
     p.add_argument("--clean-walks", type=int, default=12, help="extra training walks without sensor noise")
+    p.add_argument("--randomised-walks", type=int, default=0, metavar="N",
+                   help="extra training walks drawn from the randomised family of conditions (camera pitch and "
+                        "height, speed, fps, noise, a mount seated up to 3 deg off and not corrected, static starts)")
+    p.add_argument("--randomised-seed", type=int, default=20000,
+                   help="first seed of the randomised training walks (must miss the evaluation's held-out seeds)")
     p.add_argument("--val-walks", type=int, default=12, help="simulated validation walks (other seeds)")
     p.add_argument("--walk-duration", type=float, default=30.0, help="seconds per walk")
     p.add_argument("--walk-augmented", type=int, default=1, help="augmented passes over each training walk")
@@ -45,6 +50,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)  # fmt: skip
 
 
+# Seeds `efrs evaluate --randomised` reports on (12000+) or its filters were tuned on (11000+);
+# randomised training walks must not share them.
+HELD_OUT_RANDOMISED_SEEDS = (range(11000, 11032), range(12000, 12032))
+
+
 def _positive(name: str, value: float | int | None, allow_zero: bool = False) -> None:
 
     if value is not None and (value < 0 or (value == 0 and not allow_zero)):
@@ -56,8 +66,14 @@ def run(args: argparse.Namespace) -> int:
     for name in ("epochs", "lr", "batch_size", "threads", "max_batches", "workers", "walk_duration",
                  "transition_weight"):
         _positive(f"--{name.replace('_', '-')}", getattr(args, name))
-    for name in ("paper_per_class", "paper_augmented", "train_walks", "clean_walks", "val_walks", "walk_augmented"):
+    for name in ("paper_per_class", "paper_augmented", "train_walks", "clean_walks", "val_walks", "walk_augmented",
+                 "randomised_walks"):
         _positive(f"--{name.replace('_', '-')}", getattr(args, name), allow_zero=True)
+    seeds = range(args.randomised_seed, args.randomised_seed + args.randomised_walks)
+    for held in HELD_OUT_RANDOMISED_SEEDS:
+        if seeds and max(seeds.start, held.start) < min(seeds.stop, held.stop):
+            raise UsageError(f"--randomised-seed: walks {seeds.start}-{seeds.stop - 1} overlap the evaluation's "
+                             f"held-out randomised seeds {held.start}-{held.stop - 1}")
     if not 0.0 < args.anticipate <= 0.5:
         raise UsageError(f"--anticipate must lie in (0, 0.5], got {args.anticipate}")
     if not 0.0 <= args.momentum < 1.0:
@@ -73,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
         paper_per_class=args.paper_per_class, paper_augmented_copies=args.paper_augmented,
         train_walks=args.train_walks, clean_walks=args.clean_walks, val_walks=args.val_walks, walk_duration_s=args.walk_duration,
         walk_augmented_passes=args.walk_augmented, paper_seed=args.seed, walk_label=args.walk_label,
-        anticipate_fraction=args.anticipate,
+        anticipate_fraction=args.anticipate, randomised_walks=args.randomised_walks,
+        randomised_walk_seed=args.randomised_seed,
     )  # fmt: skip
     options = TrainOptions(epochs=args.epochs, learning_rate=args.lr, momentum=args.momentum,
                            batch_size=args.batch_size, seed=args.seed, threads=args.threads,

@@ -35,6 +35,10 @@ log = logging.getLogger(__name__)
 
 SOURCE_PAPER, SOURCE_WALK = 0, 1
 WALK_SCENARIOS = ("random", "random", "random", "level_stairs_up_level_ramp_down", "ramp_up_level_stairs_down")
+# Walks of the randomised family (`simulation/conditions.py`), in turn as `efrs evaluate --randomised`
+# draws them: approaches and static starts on every terrain.
+RANDOMISED_SCENARIOS = ("level_stairs_up_level_ramp_down", "ramp_up_level_stairs_down", "random", "on_level_ground",
+                        "on_up_stairs", "on_down_stairs", "on_up_ramp", "on_down_ramp")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -45,6 +49,9 @@ class WalkSpec:
     seed: int
     duration_s: float | None = None
     noise: bool = True  # False: exact depth, no dropouts, exact IMU (the look of hand-made test scenes)
+    # True: conditions drawn by `sample_conditions` from the seed (camera pitch and height, speed,
+    # frame rate, camera noise, a mount seated off and not corrected), as `efrs evaluate --randomised`.
+    randomised: bool = False
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -58,6 +65,28 @@ def walk_specs(count: int, seed_base: int, duration_s: float | None, noise: bool
         name = WALK_SCENARIOS[(i // 2) % len(WALK_SCENARIOS)]
         out.append(WalkSpec(f"{name}_{environment}", seed_base + i, duration_s, noise))
     return out
+
+
+def randomised_walk_specs(count: int, seed_base: int, duration_s: float | None) -> list[WalkSpec]:
+    """`count` walks of the randomised family, scenarios in turn, indoor / outdoor alternating."""
+    return [WalkSpec(f"{RANDOMISED_SCENARIOS[(i // 2) % len(RANDOMISED_SCENARIOS)]}_{'indoor' if i % 2 == 0 else 'outdoor'}",
+                     seed_base + i, duration_s, randomised=True) for i in range(count)]  # fmt: skip
+
+
+def simulate_spec(spec: WalkSpec, config: PipelineConfig):
+    """The walk of `spec`; a randomised one has its mount seated off the config's by its conditions'
+    error, which the pipeline (run with the config's mount) does not know: the field before calibration."""
+    from efrs_service.simulation.conditions import sample_conditions
+    from efrs_service.simulation.walk import scenario, simulate_walk
+
+    if not spec.randomised:
+        return simulate_walk(scenario(spec.scenario, np.random.default_rng(spec.seed)), spec.seed,
+                             duration_s=spec.duration_s, noise=spec.noise)  # fmt: skip
+    # The same draws as `evaluation.families.randomised_sequence` (its seeds are held out).
+    conditions = sample_conditions(np.random.default_rng([spec.seed, 12]))
+    walk_scenario = scenario(spec.scenario, np.random.default_rng(spec.seed), fps=conditions.fps)
+    return simulate_walk(walk_scenario, spec.seed, duration_s=spec.duration_s, noise=spec.noise,
+                         conditions=conditions, mount=np.asarray(config.mount.camera_to_imu, dtype=float))  # fmt: skip
 
 
 WALK_LABELS = ("majority", "anticipate", "anticipate_visible")
@@ -83,6 +112,10 @@ class DataRecipe:
     # out of view (a landing hidden above the camera) gives way to the class the image shows.
     walk_label: str = "anticipate"
     anticipate_fraction: float = 0.2
+    # Training walks drawn from the randomised family of conditions (seeds disjoint from the
+    # evaluation's), each once as simulated and `walk_augmented_passes` times augmented.
+    randomised_walks: int = 0
+    randomised_walk_seed: int = 20000
     augment: AugmentParams = field(default_factory=AugmentParams)
 
     def __post_init__(self) -> None:
@@ -92,6 +125,9 @@ class DataRecipe:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["augment"] = self.augment.to_dict()
+        if self.randomised_walks == 0:
+            # Recipes from before the randomised walks read and hash (cache names) as they did.
+            del d["randomised_walks"], d["randomised_walk_seed"]
         return d
 
     def key(self, config: PipelineConfig) -> str:
@@ -239,11 +275,8 @@ def frame_label(truth, transitions, policy: str, anticipate_fraction: float) -> 
 
 
 def _walk_worker(args: tuple[WalkSpec, PipelineConfig, int, AugmentParams, str, float]) -> ImageSet:
-    from efrs_service.simulation.walk import scenario, simulate_walk
-
     spec, config, passes, augment, policy, fraction = args
-    walk = simulate_walk(scenario(spec.scenario, np.random.default_rng(spec.seed)), spec.seed,
-                         duration_s=spec.duration_s, noise=spec.noise)
+    walk = simulate_spec(spec, config)
     rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(77,)))
     images, labels, pure, aug = [], [], [], []
     for p in range(passes + 1):
@@ -291,6 +324,7 @@ def build_dataset(recipe: DataRecipe, config: PipelineConfig, cache_dir: Path | 
     paper_train, paper_val = paper_images(recipe, config)
     specs = walk_specs(recipe.train_walks, recipe.train_walk_seed, recipe.walk_duration_s)
     specs += walk_specs(recipe.clean_walks, recipe.clean_walk_seed, recipe.walk_duration_s, noise=False)
+    specs += randomised_walk_specs(recipe.randomised_walks, recipe.randomised_walk_seed, recipe.walk_duration_s)
     walk_train = walk_images(specs, config, recipe.walk_augmented_passes, recipe.augment, workers, "training walks",
                              recipe.walk_label, recipe.anticipate_fraction)
     walk_val = walk_images(walk_specs(recipe.val_walks, recipe.val_walk_seed, recipe.walk_duration_s),
