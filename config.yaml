@@ -61,6 +61,18 @@ pipeline:
     # 0.15 m riser; +-0.02 m holds one tread under ToF noise.
     inlier_distance_m: 0.02
     min_line_points: 10
+  unknown:
+    # "unknown" instead of a class where the view is none of them (perception/unknown.py);
+    # the filter then holds its mode, published as held_mode. Tuned on scene seeds 31000+.
+    enabled: true
+    max_face_m: 0.26           # a vertical face taller than any riser: a wall, a door, legs
+    min_floor_depth_m: 0.15    # nothing this far below the camera near the window's start: no floor
+    min_window_m: 0.2          # horizontal window shorter than this: too little to judge
+    max_fall_m: 0.08           # up stairs / level never fall this far below a step they rose
+    min_step_run_m: 0.5        # one step, then this much flat without a second: a curb
+    stairs_memory_s: 3.0       # ... unless stairs were published this recently: then it is their last step
+    min_belief: 0.25           # the filter's belief in its class below this: low confidence
+    release_frames: 10         # clean frames before a seen obstacle's unknown is lifted
   filter:
     # raw | median_causal | hmm (online) | median_centred (offline only, `efrs evaluate`)
     kind: hmm

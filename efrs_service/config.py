@@ -142,6 +142,26 @@ class StairsConfig(_Strict):
     min_line_points: int = Field(10, ge=2, le=100_000, description="fewer inliers than this -> no stair estimate")
 
 
+class UnknownConfig(_Strict):
+    """When to answer `unknown` instead of a class (perception/unknown.py)."""
+
+    enabled: bool = True
+    max_face_m: float = Field(0.26, gt=0.0, le=2.0, description="a vertical face taller than this is no riser")
+    min_floor_depth_m: float = Field(
+        0.15, ge=0.0, le=2.0, description="the window's nearest points must lie at least this far below the camera"
+    )
+    min_window_m: float = Field(0.2, ge=0.0, le=2.0, description="a window shorter than this (horizontally) is too little")
+    max_fall_m: float = Field(0.08, gt=0.0, le=1.0, description="up stairs never fall this far below a height reached")
+    min_step_run_m: float = Field(
+        0.5, gt=0.0, le=2.0, description="one step and then this much flat with no second one: a curb, not stairs"
+    )
+    stairs_memory_s: float = Field(
+        3.0, ge=0.0, le=60.0, description="seconds after stairs were published in which a single step is their last"
+    )
+    min_belief: float = Field(0.25, ge=0.0, le=1.0, description="the filter's belief in its class below this: unknown")
+    release_frames: int = Field(10, ge=1, le=100, description="clean frames before an unknown is lifted")
+
+
 class FilterConfig(_Strict):
     kind: Literal["raw", "median_causal", "median_centred", "hmm"] = Field(
         "hmm", description="hmm: causal Bayesian forward filter (default); median_centred is offline only"
@@ -252,6 +272,7 @@ class PipelineConfig(_Strict):
     filter: FilterConfig = FilterConfig()
     sync: SyncConfig = SyncConfig()
     classifier: ClassifierConfig = ClassifierConfig()
+    unknown: UnknownConfig = UnknownConfig()
     frame_rate_hz: float = Field(25.0, gt=0.0, le=60.0, description="nominal camera rate, for delays in seconds")
 
     def with_mount(self, camera_to_imu: Matrix3) -> PipelineConfig:

@@ -59,7 +59,13 @@ def client(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[TestClie
 def test_estimate_is_a_fresh_valid_schema_1_message(client: TestClient) -> None:
     body = client.get("/api/v1/estimate").json()
     message = EstimateMessage.model_validate(body)
-    assert body["schema"] == 1 and message.valid and message.mode in body["probabilities"]
+    assert body["schema"] == 1 and message.valid
+    # The first frames can be "unknown" (the filter has no belief yet): then a reason and the mode held.
+    if message.mode == "unknown":
+        assert message.unknown_reason and message.held_mode in body["probabilities"]
+    else:
+        assert message.mode in body["probabilities"] and message.unknown_reason is None
+        assert message.held_mode == message.mode
     assert 0 <= message.age_ms <= 100 and message.sensors.camera.state.value == "streaming"
     assert set(body) == set(client.get("/api/v1/schema/estimate").json()["properties"])
 

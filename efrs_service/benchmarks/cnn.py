@@ -77,7 +77,7 @@ def run(quick: bool) -> list[BenchResult]:
             for precision, classifier in order:
                 samples[precision].extend(time_calls(lambda c=classifier, im=image: c(im), 1, warmup=0))
             order.reverse()  # neither model always runs just after the other's cache traffic
-    pipeline.filter.reset()
+    pipeline.reset()
     whole = []
     for _ in range(max(1, repeat // 3)):
         for frame, imu, _ in pairs:
@@ -88,7 +88,7 @@ def run(quick: bool) -> list[BenchResult]:
         for precision, values in samples.items()
     ]  # fmt: skip
     results.append(summarize_ms("pipeline: whole, with CNN", np.asarray(whole), median_max=1.5, p99_max=4.0))
-    pipeline.filter.reset()
+    pipeline.reset()
     paced_pairs = pairs[: 60 if quick else 300]
     paced = paced_ms(lambda p: pipeline.process(p[0], p[1]), paced_pairs, CAMERA_PERIOD_S)
     cold = summarize_ms("pipeline: whole, with CNN, frames 22 ms apart", paced)

@@ -23,6 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--randomised", type=int, default=0, metavar="N",
                    help="also N walks of the randomised family of conditions, reported per family")
     p.add_argument("--randomised-seed", type=int, default=11000, help="first seed of the randomised walks")
+    p.add_argument("--scenes", type=int, default=0, metavar="N",
+                   help="also N obstacle scenes of each kind (wall, door, box, legs, curbs) for the unknown answer")
+    p.add_argument("--scene-seed", type=int, default=13000, help="first seed of the obstacle scenes")
     p.set_defaults(func=run)
 
 
@@ -30,17 +33,18 @@ def run(args: argparse.Namespace) -> int:
     from efrs_service.evaluation.report import EvaluationOptions, evaluate
     from efrs_service.offline.inputs import InputError
 
-    if args.walks < 0 or args.workers < 1 or args.timelines < 0 or args.randomised < 0:
-        raise UsageError("--walks, --randomised and --timelines must be >= 0, --workers >= 1")
+    if args.walks < 0 or args.workers < 1 or args.timelines < 0 or args.randomised < 0 or args.scenes < 0:
+        raise UsageError("--walks, --randomised, --scenes and --timelines must be >= 0, --workers >= 1")
     if args.walk_duration is not None and args.walk_duration <= 0:
         raise UsageError(f"--walk-duration must be > 0, got {args.walk_duration}")
-    if args.no_paper and args.walks == 0 and not args.inputs and args.randomised == 0:
-        raise UsageError("nothing to evaluate: give inputs, --walks > 0, --randomised > 0 or drop --no-paper")
+    if args.no_paper and args.walks == 0 and not args.inputs and args.randomised == 0 and args.scenes == 0:
+        raise UsageError("nothing to evaluate: give inputs, --walks, --randomised or --scenes > 0, or drop --no-paper")
     config = load_config(args.config).pipeline
     options = EvaluationOptions(walks=args.walks, walk_seed=args.walk_seed, walk_duration_s=args.walk_duration,
                                 paper=not args.no_paper, inputs=list(args.inputs), workers=args.workers,
                                 timelines=args.timelines, randomised_walks=args.randomised,
-                                randomised_seed=args.randomised_seed)  # fmt: skip
+                                randomised_seed=args.randomised_seed, scenes_per_kind=args.scenes,
+                                scene_seed=args.scene_seed)  # fmt: skip
     try:
         summary = evaluate(config, args.out, options)
     except ConfigError:

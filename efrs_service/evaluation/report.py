@@ -18,6 +18,13 @@ from efrs_service.evaluation.families import compare_by_family, randomised_jobs,
 from efrs_service.evaluation.plots import plot_confusion, plot_filter_comparison, plot_timeline
 from efrs_service.evaluation.realistic import MIN_CLASS_ACCURACY, compare_on_model
 from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
+from efrs_service.evaluation.unknown_scenes import (
+    TARGET_PURE_UNKNOWN,
+    TARGET_SCENE_UNKNOWN,
+    run_scenes,
+    scene_jobs,
+    unknown_section,
+)
 from efrs_service.perception.classes import CLASS_NAMES, Terrain
 from efrs_service.perception.classifier import OnnxClassifier, load_classifier
 from efrs_service.perception.filters import HmmForwardFilter
@@ -45,6 +52,8 @@ class EvaluationOptions:
     timelines: int = 4
     randomised_walks: int = 0  # walks of the randomised family of conditions (`families.py`)
     randomised_seed: int = 11000
+    scenes_per_kind: int = 0  # obstacle scenes of each kind (`simulation/scenes.py`) for the unknown answer
+    scene_seed: int = 13000
 
 
 def _paper_db(classifier: OnnxClassifier, config: PipelineConfig, out: Path) -> dict[str, Any]:
@@ -270,6 +279,9 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
         out.append({"target": "randomised conditions, mount calibrated: filtered >= 99.5 %, no class below 98 %",
                     "value": f"{100 * (calibrated['accuracy'] or 0):.2f} %, lowest {low[0]} {100 * low[1]:.2f} %"
                     if low else "n/a", "passed": bool(low) and calibrated["accuracy"] >= 0.995 and low[1] >= 0.98})
+    unknown = summary.get("unknown")
+    if unknown:
+        out += _unknown_targets(unknown)
     realistic = summary.get("realistic")
     for environment, part in (realistic or {}).get("environments", {}).items():
         online, centred = (next(r for r in part["filters"] if r["filter"] == name)
@@ -285,6 +297,46 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
                     "value": f"{lowest[0]} {lowest[1]:.4f}" if lowest else "n/a",
                     "passed": bool(lowest) and lowest[1] >= MIN_CLASS_ACCURACY})  # fmt: skip
     return out
+
+
+def _unknown_targets(unknown: dict[str, Any]) -> list[dict[str, Any]]:
+    pure = unknown["pure"]
+    lowest = min((r for r in unknown["scenes"] if r["unknown"] is not None), key=lambda r: r["unknown"], default=None)
+    return [
+        {"target": f">= {TARGET_SCENE_UNKNOWN:.0%} of obstacle-scene frames answered unknown (>= "
+                   f"{unknown['blocked_share']:.0%} of the window beyond the obstacle; seeds from {unknown['seed']})",
+         "value": f"{_pct(unknown['unknown'])} of {unknown['frames']}; lowest {lowest['kind']} {_pct(lowest['unknown'])}"
+         if lowest else "n/a", "passed": (unknown["unknown"] or 0) >= TARGET_SCENE_UNKNOWN},
+        {"target": f"<= {TARGET_PURE_UNKNOWN:.1%} of pure-class frames answered unknown (walks and randomised)",
+         "value": f"{_pct(pure['share'])} ({pure['unknown']} of {pure['pure_frames']})",
+         "passed": pure["share"] is not None and pure["share"] <= TARGET_PURE_UNKNOWN},
+        {"target": "no transition's lead time lost to the unknown answer", "value": len(unknown["lead_lost"]),
+         "passed": not unknown["lead_lost"]},
+    ]  # fmt: skip
+
+
+def _unknown_md(unknown: dict[str, Any] | None) -> list[str]:
+    if not unknown:
+        return []
+    L = ["", f"## The unknown answer (obstacle scenes, seeds from {unknown['seed']})", "",
+         "Each scene: a level walk towards the obstacle, under the randomised conditions, ending 0.3-0.5 m "
+         f"short of it. Scored frames: >= {unknown['blocked_share']:.0%} of the window beyond the obstacle's "
+         "near face; entering: less than that but more than none.", "",
+         "| scene | scenes | scored frames | unknown | entering frames | unknown while entering | why | answered |",
+         "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in unknown["scenes"]:
+        reasons = ", ".join(f"{k} {v}" for k, v in sorted(r["reasons"].items()))
+        answers = ", ".join(f"{k} {v}" for k, v in sorted(r["answers"].items(), key=lambda kv: -kv[1]))
+        L.append(f"| {r['kind']} | {r['scenes']} | {r['frames']} | {_pct(r['unknown'])} | {r['entering_frames']} | "
+                 f"{_pct(r['entering_unknown'])} | {reasons} | {answers} |")
+    pure = unknown["pure"]
+    L += ["", f"Pure frames of the walks answered unknown: {pure['unknown']} of {pure['pure_frames']} "
+              f"({_pct(pure['share'])}). Transitions whose published lead is shorter than the filter's: "
+              f"{len(unknown['lead_lost'])}."]  # fmt: skip
+    for lost in unknown["lead_lost"]:
+        L.append(f"- {lost['sequence']} {lost['deadline_s']:.2f} s {lost['from_class']} -> {lost['to_class']}: "
+                 f"{_num(lost['lead_s'])} s -> {_num(lost['published_lead_s'])} s")
+    return L
 
 
 def _pct(v: float | None) -> str:
@@ -398,6 +450,7 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
             L.append(f"| {key} | {row['max_pct']:.3f} | {row['median_pct']:.3f} | {row['p90_pct']:.3f} | "
                      f"{row['count']} | {row['failures']} |")  # fmt: skip
     L += _randomised_md(summary.get("randomised"))
+    L += _unknown_md(summary.get("unknown"))
     walks = summary.get("walks")
     if walks:
         n = len(walks["sequences"])
@@ -477,9 +530,15 @@ def evaluate(config: PipelineConfig, out: Path, options: EvaluationOptions) -> d
         summary["walks"] = _walk_section(sequences, config, out, options)
         summary["realistic"] = compare_on_model(sequences, build_hmm(config.filter))
         save_sequences(sequences, out / "sequences.npz")
+    randomised: list[LabelledSequence] = []
     if options.randomised_walks:
         jobs = randomised_jobs(options.randomised_walks, options.randomised_seed, options.walk_duration_s, config)
-        summary["randomised"] = compare_by_family(run_jobs(jobs, options.workers), build_hmm(config.filter))
+        results = run_jobs(jobs, options.workers)
+        randomised = [r[0] for r in results]
+        summary["randomised"] = compare_by_family(results, build_hmm(config.filter))
+    if options.scenes_per_kind:
+        scenes = run_scenes(scene_jobs(options.scenes_per_kind, options.scene_seed, config), options.workers)
+        summary["unknown"] = unknown_section(scenes, sequences + randomised, options.scene_seed)
     summary["targets"] = _targets(summary)
     summary = _rounded(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")

@@ -53,6 +53,14 @@ class LabelledSequence:
     window_near_m: np.ndarray | None = None  # (N,) how far ahead the window starts and ends (m); NaN where unknown
     window_far_m: np.ndarray | None = None
     camera_pitch_deg: np.ndarray | None = None  # (N,) the camera's pitch below the horizon by the IMU
+    unknown: np.ndarray | None = None  # (N,) bool: the pipeline answered "unknown" (holding `online`)
+
+    @property
+    def published(self) -> np.ndarray:
+        """The mode the service publishes per frame: `online`, or -1 where the terrain is unknown."""
+        if self.unknown is None or len(self.unknown) != len(self.online):
+            return self.online
+        return np.where(self.unknown, -1, self.online)
 
     @property
     def raw(self) -> np.ndarray:
@@ -95,7 +103,7 @@ def load_sequences(path: Path) -> list[LabelledSequence]:
             for key in ("fractions", "visible_fractions"):
                 if values[key].ndim != 2:
                     values[key] = None
-            for key in ("window_near_m", "window_far_m"):
+            for key in ("window_near_m", "window_far_m", "camera_pitch_deg", "unknown"):
                 if values[key].shape != values["t_s"].shape:
                     values[key] = None
             for key in ("name", "environment", "online_filter"):
@@ -146,7 +154,7 @@ def run_labelled(
     fps: float = 0.0,
 ) -> LabelledSequence:
     """Runs the pipeline (with Synchroniser pairing, as online) over one stream with per-frame truth."""
-    pipeline.filter.reset()
+    pipeline.reset()
     rows: list[tuple] = []
     k = 0
     t0_ns: int | None = None
@@ -166,7 +174,7 @@ def run_labelled(
             _nan(_get(truth, "stair_height_m")), _nan(estimate.slope_deg), _nan(estimate.stair_width_m),
             _nan(estimate.stair_height_m), _fractions(_get(truth, "class_fractions")),
             _fractions(_get(truth, "visible_fractions")), _nan(estimate.window_near_m), _nan(estimate.window_far_m),
-            _nan(estimate.camera_pitch_deg),
+            _nan(estimate.camera_pitch_deg), estimate.unknown_reason is not None,
         ))  # fmt: skip
     if rows:
         cols = list(zip(*rows, strict=True))
@@ -176,16 +184,18 @@ def run_labelled(
         visible = np.asarray(cols[12], float).reshape(-1, NUM_CLASSES)
         window_near_m, window_far_m = np.asarray(cols[13], float), np.asarray(cols[14], float)
         camera_pitch = np.asarray(cols[15], float)
+        unknown = np.asarray(cols[16], bool)
     else:
         arrays = [np.zeros(0), np.zeros((0, NUM_CLASSES), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64),
                   np.zeros(0, bool)] + [np.zeros(0) for _ in range(6)]
         fractions = np.zeros((0, NUM_CLASSES))
         window_near_m, window_far_m, camera_pitch = np.zeros(0), np.zeros(0), np.zeros(0)
         visible = np.zeros((0, NUM_CLASSES))
+        unknown = np.zeros(0, bool)
     return LabelledSequence(name, environment, fps, *arrays, transitions=_transitions(transitions), frames=k,
                             online_filter=getattr(pipeline.filter, "name", ""), fractions=fractions,
                             visible_fractions=visible, window_near_m=window_near_m,
-                            window_far_m=window_far_m, camera_pitch_deg=camera_pitch)  # fmt: skip
+                            window_far_m=window_far_m, camera_pitch_deg=camera_pitch, unknown=unknown)  # fmt: skip
 
 
 def from_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline) -> LabelledSequence:

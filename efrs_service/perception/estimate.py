@@ -21,7 +21,8 @@ class Estimate:
     valid: bool
     reason: InvalidReason | None = None
     raw_class: str | None = None
-    filtered_class: str | None = None
+    filtered_class: str | None = None  # the filter's class: the mode to hold while the terrain is unknown
+    unknown_reason: str | None = None  # set: the terrain ahead is none of the classes (perception/unknown.py)
     probabilities: tuple[float, ...] | None = None
     slope_deg: float | None = None
     stair_width_m: float | None = None
@@ -34,6 +35,11 @@ class Estimate:
     window_far_m: float | None = None
     camera_pitch_deg: float | None = None  # the optical axis below the horizon, by the IMU
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def mode(self) -> str | None:
+        """What to publish as the terrain ahead: the filtered class, or "unknown"."""
+        return "unknown" if self.unknown_reason is not None else self.filtered_class
 
     def to_dict(self) -> dict:
         out = asdict(self)

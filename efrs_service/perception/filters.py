@@ -31,6 +31,11 @@ class DecisionFilter(Protocol):
 
     def reset(self) -> None: ...
 
+    @property
+    def current(self) -> int | None:
+        """The class it last gave, without new evidence (None before any)."""
+        ...
+
 
 def _check(probabilities: np.ndarray) -> np.ndarray:
     p = np.asarray(probabilities, dtype=np.float64)
@@ -50,12 +55,20 @@ class RawArgmax:
     name = "raw"
     delay_frames = 0.0
 
+    def __init__(self) -> None:
+        self._last: int | None = None
+
     def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
                camera_pitch_deg: float | None = None) -> int:  # fmt: skip
-        return int(np.argmax(_check(probabilities)))
+        self._last = int(np.argmax(_check(probabilities)))
+        return self._last
 
     def reset(self) -> None:
-        pass
+        self._last = None
+
+    @property
+    def current(self) -> int | None:
+        return self._last
 
 
 class CausalMedianFilter:
@@ -79,6 +92,10 @@ class CausalMedianFilter:
 
     def reset(self) -> None:
         self._labels.clear()
+
+    @property
+    def current(self) -> int | None:
+        return _median_label(self._labels) if self._labels else None
 
 
 def centred_median(labels: Sequence[int], window: int) -> np.ndarray:
@@ -208,6 +225,10 @@ class HmmForwardFilter:
 
     def reset(self) -> None:
         self._belief = None
+
+    @property
+    def current(self) -> int | None:
+        return None if self._belief is None else int(np.argmax(self._belief))
 
 
 def _per_frame(values: np.ndarray | None, n: int) -> list[float | None]:

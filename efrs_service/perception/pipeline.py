@@ -18,6 +18,7 @@ from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, 
 from efrs_service.perception.projection import Window, window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
+from efrs_service.perception.unknown import UnknownGate, class_reason, view_reason, window_shape
 
 
 class FrameError(ValueError):
@@ -121,9 +122,17 @@ class Pipeline:
         self.config = config
         self.classifier = classifier if classifier is not None else load_classifier(config)
         self.filter = decision_filter if decision_filter is not None else build_filter(config.filter)
+        self.unknown = UnknownGate(config.unknown)
+        self._stairs_at_ns: int | None = None  # device time of the last frame published as stairs
         self._sequence = 0
         # Stages 1-3 of the last frame processed (None if it gave no image), for a live view.
         self.last_view: SideView | None = None
+
+    def reset(self) -> None:
+        """Forget the past (a new walk, or a gap in the stream): the filter's belief and any held unknown."""
+        self.filter.reset()
+        self.unknown.reset()
+        self._stairs_at_ns = None
 
     def process(self, frame: DepthFrame, imu: ImuSample | None) -> Estimate:
         sequence = self._sequence
@@ -150,13 +159,32 @@ class Pipeline:
         t3 = clock()
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = view.window_far_m if view.window_far_m is not None else float(window.points[:, 0].max())
-        filtered = self.filter.update(probabilities, window_far_m, view.camera_pitch_deg)
+        checks = self.config.unknown
+        shape = window_shape(window.points) if checks.enabled else None
+        # A view no class describes is no evidence about the terrain: the filter holds its mode.
+        seen = view_reason(shape, checks) if shape is not None else None
+        if seen is None:
+            filtered = self.filter.update(probabilities, window_far_m, view.camera_pitch_deg)
+        else:
+            held = self.filter.current
+            filtered = int(Terrain.LEVEL_GROUND) if held is None else held  # a prosthesis starts in level walking
+        decided = Terrain(filtered)
+        unknown = None
+        if shape is not None:
+            belief = getattr(self.filter, "belief", None)
+            since = self._stairs_at_ns
+            lately = since is not None and 0 <= frame.device_time_ns - since < checks.stairs_memory_s * 1e9
+            verdict = class_reason(shape, decided, checks, lately) if seen is None else None
+            unknown = self.unknown.update(seen, verdict, float(belief[filtered]) if belief is not None else None)
+        if decided.is_stairs and unknown is None:
+            self._stairs_at_ns = frame.device_time_ns
         t4 = clock()
         timings["filter"] = (t4 - t3) / 1e6
 
-        decided = Terrain(filtered)
         slope = width = height = None
-        if decided.is_stairs:
+        if unknown is not None:
+            pass  # the geometry of a wall is no slope and no stair
+        elif decided.is_stairs:
             stairs = estimate_stairs(window.points, self.config.stairs.inlier_distance_m,
                                      self.config.stairs.min_line_points)  # fmt: skip
             if stairs is not None:
@@ -173,6 +201,7 @@ class Pipeline:
             valid=True,
             raw_class=CLASS_NAMES[raw],
             filtered_class=CLASS_NAMES[filtered],
+            unknown_reason=unknown,
             probabilities=tuple(probabilities.tolist()),
             slope_deg=slope,
             stair_width_m=width,

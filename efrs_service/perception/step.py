@@ -44,5 +44,5 @@ class PerceptionStep:
 
     def reset(self) -> None:
         """Forget everything seen: the stream restarted, and no decision may span the seam."""
-        self.pipeline.filter.reset()
+        self.pipeline.reset()
         self.synchroniser = Synchroniser(self.config.sync)

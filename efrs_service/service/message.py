@@ -66,7 +66,14 @@ class EstimateMessage(BaseModel):
     )
     valid: bool = Field(description="false: do not act on mode or features; `reason` says why")
     reason: Reason | None = None
-    mode: str | None = Field(None, description=f"filtered terrain class ahead, one of {list(CLASS_NAMES)}")
+    mode: str | None = Field(
+        None, description=f"filtered terrain class ahead, one of {list(CLASS_NAMES)}, or \"unknown\": the "
+        "terrain ahead is none of them (a wall, an obstacle, no floor); hold `held_mode` then"
+    )
+    unknown_reason: str | None = Field(
+        None, description="why `mode` is unknown: out_of_distribution, no_floor, short_window or low_confidence"
+    )
+    held_mode: str | None = Field(None, description="the filter's class, the mode to hold while `mode` is unknown")
     raw_mode: str | None = Field(None, description="the CNN's own class for this frame, before the filter")
     confidence: float | None = Field(None, ge=0.0, le=1.0, description="the filter's belief in `mode`")
     probabilities: dict[str, float] | None = Field(None, description="the CNN's class probabilities")
@@ -96,7 +103,8 @@ def from_estimate(
         return EstimateMessage(
             seq=seq, capture_device_ns=estimate.frame_device_time_ns, capture_host_ns=estimate.frame_host_time_ns,
             publish_host_ns=now_ns, age_ms=round((now_ns - estimate.frame_host_time_ns) / 1e6, 3), valid=True,
-            mode=estimate.filtered_class, raw_mode=estimate.raw_class, confidence=confidence,
+            mode=estimate.mode, unknown_reason=estimate.unknown_reason, held_mode=estimate.filtered_class,
+            raw_mode=estimate.raw_class, confidence=confidence,
             probabilities=probabilities, slope_deg=estimate.slope_deg, stair_width_m=estimate.stair_width_m,
             stair_height_m=estimate.stair_height_m, sensors=sensors,
         )  # fmt: skip
@@ -123,7 +131,8 @@ def as_sent(message: EstimateMessage, now_ns: int, max_age_ms: float) -> Estimat
     age_ms = round((now_ns - since) / 1e6, 1)
     if message.valid and age_ms > max_age_ms:
         return message.model_copy(update={
-            "age_ms": age_ms, "valid": False, "reason": Reason.STALE, "mode": None, "raw_mode": None,
+            "age_ms": age_ms, "valid": False, "reason": Reason.STALE, "mode": None, "unknown_reason": None,
+            "held_mode": None, "raw_mode": None,
             "confidence": None, "probabilities": None, "slope_deg": None, "stair_width_m": None,
             "stair_height_m": None,
         })  # fmt: skip

@@ -17,6 +17,7 @@ from functools import lru_cache
 import numpy as np
 
 from drivers.types import PICO_FLEXX_HEIGHT, PICO_FLEXX_WIDTH, DepthFrame
+from efrs_service.simulation.obstacles import intersect_boxes
 from efrs_service.simulation.terrain import TerrainProfile
 
 MAX_RANGE_M = 4.0
@@ -172,6 +173,11 @@ def raycast(profile: TerrainProfile, pose: CameraPose, intrinsics: Intrinsics = 
         closer = (t_wall > 0) & (t_wall < t)
         t[closer] = t_wall[closer]
         cos[closer] = np.abs(du[closer])
+    if profile.obstacles:
+        t_box, cos_box = intersect_boxes(np.array([cs, cu, cz]), d, profile.obstacles)
+        closer = t_box < t
+        t[closer] = t_box[closer]
+        cos[closer] = cos_box[closer]
     cos = np.clip(cos / norms, 0.0, 1.0)
     with np.errstate(invalid="ignore"):
         points = pose.position[None, :] + np.where(np.isfinite(t), t, 0.0)[:, None] * d

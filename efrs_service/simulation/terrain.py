@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
+from efrs_service.simulation.obstacles import Box
 
 LEAD_IN_M = 10.0
 RUN_OUT_M = 12.0
@@ -167,11 +168,23 @@ def _stair_vertices(p: PlacedSegment) -> tuple[np.ndarray, np.ndarray]:
     return s, z
 
 
+def _with_curbs(s: np.ndarray, z: np.ndarray, curbs: tuple[tuple[float, float], ...]) -> tuple[np.ndarray, ...]:
+    for at, dz in curbs:
+        if not (math.isfinite(at) and math.isfinite(dz) and 0.0 < abs(dz) <= 0.5):
+            raise ValueError(f"a curb is (s, dz) with 0 < |dz| <= 0.5 m, got {(at, dz)}")
+        i = int(np.searchsorted(s, at, side="right"))
+        z_at = float(np.interp(at, s, z))
+        s = np.concatenate([s[:i], [at, at], s[i:]])
+        z = np.concatenate([z[:i], [z_at, z_at + dz], z[i:] + dz])
+    return s, z
+
+
 class TerrainProfile:
     """The polyline z(s) (vertices with non-decreasing s; equal s = a vertical riser) plus side walls.
 
     `walls_m` = (left, right): distance of the wall planes from the walking line (u = +left,
-    u = -right), None for no wall.
+    u = -right), None for no wall. `obstacles`: boxes standing in the way. `curbs`: (s, dz), a
+    single vertical step of dz at s that raises or lowers everything beyond it.
     """
 
     def __init__(
@@ -181,6 +194,8 @@ class TerrainProfile:
         walls_m: tuple[float | None, float | None] = (None, None),
         unevenness_m: float = 0.0,
         rng: np.random.Generator | None = None,
+        obstacles: tuple[Box, ...] = (),
+        curbs: tuple[tuple[float, float], ...] = (),
     ) -> None:
         segments = tuple(segments)
         if not segments:
@@ -190,6 +205,8 @@ class TerrainProfile:
                 raise ValueError(f"{side} wall distance must lie in [0.05, 20] m or be None, got {wall!r}")
         self.segments = segments
         self.walls_m = (walls_m[0], walls_m[1])
+        self.obstacles = tuple(obstacles)
+        self.curbs = tuple((float(at), float(dz)) for at, dz in curbs)
         self.placed = tuple(_place(segments))
         self.end_s = self.placed[-1].start_s
         bump = _bump_function(rng, unevenness_m)
@@ -198,7 +215,7 @@ class TerrainProfile:
             s, z = _stair_vertices(p) if p.kind.is_stairs else _road_vertices(p, bump)
             parts_s.append(s)
             parts_z.append(z)
-        s_all, z_all = np.concatenate(parts_s), np.concatenate(parts_z)
+        s_all, z_all = _with_curbs(np.concatenate(parts_s), np.concatenate(parts_z), self.curbs)
         keep = np.ones(len(s_all), dtype=bool)
         keep[1:] = (np.abs(np.diff(s_all)) > 1e-12) | (np.abs(np.diff(z_all)) > 1e-12)
         self.s = s_all[keep]

@@ -26,6 +26,10 @@
     internal_error: "Pipeline error",
     starting: "Starting",
     stale: "Estimate too old",
+    out_of_distribution: "something no terrain class describes",
+    no_floor: "no floor in view",
+    short_window: "too little ground in view",
+    low_confidence: "filter unsure",
   };
   // Reasons that mean the data itself is missing or old, as opposed to one frame the pipeline
   // could not read (e.g. too few points when the camera looks at the sky): only these raise the banner.
@@ -238,7 +242,7 @@
       el.mode.dataset.mode = "";
       for (const node of [el.confidence, el.slope, el.stairWidth, el.stairHeight, el.rawMode]) setText(node, "—");
     } else {
-      setText(el.mode, label(msg.mode));
+      setText(el.mode, msg.mode === "unknown" ? `Unknown: ${reasonText(msg.unknown_reason)} (holding ${label(msg.held_mode)})` : label(msg.mode));
       setClass(el.mode, `mode mode-${CLASSES.includes(msg.mode) ? msg.mode : "none"}`);
       el.mode.dataset.mode = msg.mode;
       setText(el.confidence, fmtPct(msg.confidence));

@@ -1,0 +1,151 @@
+"""When the terrain ahead is none of the five classes: a wall, a door, a box, legs, no floor.
+
+The CNN has to pick one of five classes for any image, and a wall seen from the knee looks
+like a riser to it. These checks use what no wrong class can fake: no stair has a riser taller
+than `max_face_m`, a window with nothing lower than `min_floor_depth_m` below the camera holds
+no floor, a window only `min_window_m` long says nothing, and up stairs never fall away again
+behind a step, and a single step with no second one beyond a tread's depth is a curb, not a
+flight. `UnknownGate` adds the filter's belief and holds `unknown` until the view has
+been clean for `release_frames` frames, since the gait's pitch swing hides a wall's top every
+other frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from efrs_service.config import UnknownConfig
+from efrs_service.perception.classes import Terrain
+
+_COLUMN_M = 0.02  # a riser's points fall within one column; a ramp rises < 1 cm across one
+_MIN_COLUMN_POINTS = 3  # fewer points in a column are too few to call its span a face
+_NEAR_M = 0.05  # the nearest strip of the window, where the floor under the next step lies
+_STEP_M = 0.05  # a height change this large between columns is a step, not noise or a ramp's rise
+
+
+class UnknownReason(StrEnum):
+    OUT_OF_DISTRIBUTION = "out_of_distribution"  # a face taller than any riser, or a step that falls away
+    NO_FLOOR = "no_floor"
+    SHORT_WINDOW = "short_window"
+    LOW_CONFIDENCE = "low_confidence"
+
+
+@dataclass(frozen=True)
+class WindowShape:
+    extent_m: float  # the window's horizontal length
+    tallest_face_m: float  # the largest height span within one 2 cm column
+    floor_depth_m: float  # how far below the camera the window's nearest strip lies (median)
+    fall_after_rise_m: float  # how far the profile drops below a height it rose to from the nearest
+    single_step_m: float  # two levels only, one step between them: how far the far level runs (else 0)
+
+
+def window_shape(points_xz: np.ndarray) -> WindowShape:
+    """The window's shape, from its (N, 2) x-ahead, z-up points (N >= 1)."""
+    x = np.ascontiguousarray(points_xz[:, 0], dtype=np.float32)
+    z = np.ascontiguousarray(points_xz[:, 1], dtype=np.float32)
+    x0 = float(x.min())
+    columns = ((x - x0) * (1.0 / _COLUMN_M)).astype(np.intp)
+    n = int(columns.max()) + 1
+    counts = np.bincount(columns, minlength=n)
+    top = np.full(n, -np.inf, dtype=np.float32)
+    bottom = np.full(n, np.inf, dtype=np.float32)
+    np.maximum.at(top, columns, z)
+    np.minimum.at(bottom, columns, z)
+    filled = counts >= _MIN_COLUMN_POINTS
+    spans = np.where(filled, top - bottom, 0.0)
+    # Up stairs seen from below show their lowest surface first: the lowest point of each column
+    # never falls below one nearer to the camera. A platform (a box) or a person's legs, with
+    # the floor behind them, do.
+    lowest = bottom[filled]
+    fall = 0.0
+    if lowest.size:
+        highest_yet = np.maximum.accumulate(lowest)
+        risen = highest_yet - lowest[0] >= _STEP_M
+        fall = float((highest_yet - lowest)[risen].max()) if risen.any() else 0.0
+    near = z[x < x0 + _NEAR_M]
+    single = _single_step_m(lowest, np.flatnonzero(filled) * _COLUMN_M)
+    return WindowShape(float(x.max()) - x0, float(spans.max()), float(-np.median(near)), fall, single)
+
+
+def _single_step_m(lowest: np.ndarray, column_x: np.ndarray) -> float:
+    """If the columns' lowest points form exactly two height levels, the near one before the far
+    one (a curb, up or down), how far the far level runs; 0 otherwise. A flight shows a third
+    level within a tread, a ramp no gap between levels at all."""
+    if lowest.size < 2:
+        return 0.0
+    ordered = np.sort(lowest)
+    gaps = np.flatnonzero(np.diff(ordered) >= _STEP_M)
+    if gaps.size != 1:
+        return 0.0
+    high = lowest > ordered[gaps[0]]
+    changes = np.flatnonzero(np.diff(high.astype(np.int8)))
+    if changes.size != 1:
+        return 0.0  # the levels interleave: a box with floor behind it, or noise
+    return float(column_x[-1] - column_x[changes[0] + 1])
+
+
+def view_reason(shape: WindowShape, config: UnknownConfig) -> UnknownReason | None:
+    """Why no class can describe this view, whatever the classifier says; else None."""
+    if shape.floor_depth_m < config.min_floor_depth_m:
+        return UnknownReason.NO_FLOOR
+    if shape.extent_m < config.min_window_m:
+        return UnknownReason.SHORT_WINDOW
+    if shape.tallest_face_m > config.max_face_m:
+        return UnknownReason.OUT_OF_DISTRIBUTION
+    return None
+
+
+def class_reason(
+    shape: WindowShape, decided: Terrain, config: UnknownConfig, stairs_lately: bool = True
+) -> UnknownReason | None:
+    """Why the view cannot be the `decided` class; else None.
+
+    A single step with flat beyond it is no flight (a flight shows its next step within a
+    tread), and on level ground it is a curb, unless stairs were published within
+    `config.stairs_memory_s` (`stairs_lately`): then it is the flight's last step, and the
+    filter's switch to level ground must not be hidden.
+    """
+    if decided in (Terrain.UP_STAIRS, Terrain.LEVEL_GROUND) and shape.fall_after_rise_m > config.max_fall_m:
+        return UnknownReason.OUT_OF_DISTRIBUTION
+    if shape.single_step_m >= config.min_step_run_m and (
+        decided.is_stairs or (decided is Terrain.LEVEL_GROUND and not stairs_lately)
+    ):
+        return UnknownReason.OUT_OF_DISTRIBUTION
+    return None
+
+
+class UnknownGate:
+    """The frame's verdict, with hysteresis for what the view shows: once a face, no floor or too
+    short a window, unknown until `release_frames` clean frames. A low belief or a check of the
+    decided class is the frame's alone: holding those would hide the filter's switch."""
+
+    def __init__(self, config: UnknownConfig) -> None:
+        self.config = config
+        self._held: UnknownReason | None = None
+        self._clean = 0
+
+    def reset(self) -> None:
+        self._held, self._clean = None, 0
+
+    def update(self, seen: UnknownReason | None, decided: UnknownReason | None,
+               belief: float | None) -> UnknownReason | None:  # fmt: skip
+        """`seen`: the view's own reason; `decided`: the decided class's check; `belief`: the filter's."""
+        if seen is not None:
+            self._held, self._clean = seen, 0
+            return seen
+        if self._held is not None:
+            self._clean += 1
+            if self._clean < self.config.release_frames:
+                return self._held
+            self._held = None
+        if decided is not None:
+            return decided
+        if belief is not None and belief < self.config.min_belief:
+            return UnknownReason.LOW_CONFIDENCE
+        return None
+
+
+__all__ = ["UnknownGate", "UnknownReason", "WindowShape", "class_reason", "view_reason", "window_shape"]

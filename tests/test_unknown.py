@@ -1,0 +1,183 @@
+"""The `unknown` answer: window shapes no class has, the gate's hysteresis, the simulator's
+obstacle scenes through the real pipeline, and what the service publishes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from efrs_service.config import UnknownConfig, load_config
+from efrs_service.offline.inputs import merge_by_host_time
+from efrs_service.perception.classes import Terrain
+from efrs_service.perception.estimate import Estimate
+from efrs_service.perception.pipeline import Pipeline
+from efrs_service.perception.step import paired_frames
+from efrs_service.perception.unknown import UnknownGate, UnknownReason, class_reason, view_reason, window_shape
+from efrs_service.sensing.sync import Synchroniser
+from efrs_service.simulation.obstacles import Box
+from efrs_service.simulation.raycast import CameraPose, raycast
+from efrs_service.simulation.scenes import BLOCKED_SHARE, SCENE_KINDS, ScenePlan, blocked_share, draw_scene
+from efrs_service.simulation.terrain import TerrainProfile, TerrainSegment
+from efrs_service.simulation.walk import camera_rotation
+
+CHECKS = UnknownConfig()
+RNG = np.random.default_rng(5)
+
+
+def profile_points(xs: np.ndarray, zs: np.ndarray, noise_m: float = 0.004) -> np.ndarray:
+    """Window points along a hand-made side profile, a few per sample, with range-like noise."""
+    x = np.repeat(xs, 4) + RNG.normal(0, noise_m, 4 * len(xs))
+    z = np.repeat(zs, 4) + RNG.normal(0, noise_m, 4 * len(zs))
+    return np.stack([x, z], axis=1).astype(np.float32)
+
+
+def floor(x0: float, x1: float, z: float = -0.5) -> tuple[np.ndarray, np.ndarray]:
+    xs = np.arange(x0, x1, 0.005)
+    return xs, np.full(len(xs), z)
+
+
+def face(x: float, z0: float, z1: float) -> tuple[np.ndarray, np.ndarray]:
+    zs = np.arange(z0, z1, 0.005)
+    return np.full(len(zs), x), zs
+
+
+def join(*parts: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    return profile_points(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
+
+
+def up_stairs(x0: float, tread: float, riser: float, n: int, z0: float = -0.5) -> list:
+    parts, z = [floor(0.3, x0, z0)], z0
+    for k in range(n):
+        x = x0 + k * tread
+        parts += [face(x, z, z + riser), floor(x, x + tread, z + riser)]
+        z += riser
+    return parts
+
+
+def shape_reason(shape, decided: Terrain, checks: UnknownConfig, stairs_lately: bool = True):
+    return view_reason(shape, checks) or class_reason(shape, decided, checks, stairs_lately)
+
+
+def test_level_floor_stairs_and_ramps_are_known() -> None:
+    assert shape_reason(window_shape(join(floor(0.3, 1.3))), Terrain.LEVEL_GROUND, CHECKS) is None
+    stairs = join(*up_stairs(0.5, 0.28, 0.2, 3))  # the tallest riser the classes allow
+    assert window_shape(stairs).tallest_face_m < CHECKS.max_face_m
+    assert shape_reason(window_shape(stairs), Terrain.UP_STAIRS, CHECKS) is None
+    xs = np.arange(0.3, 1.3, 0.005)
+    ramp = profile_points(xs, -0.5 + np.tan(np.radians(16)) * (xs - 0.3))
+    assert shape_reason(window_shape(ramp), Terrain.UP_RAMP, CHECKS) is None
+    down = profile_points(xs, -0.5 - np.tan(np.radians(16)) * (xs - 0.3))
+    assert shape_reason(window_shape(down), Terrain.DOWN_RAMP, CHECKS) is None
+
+
+def test_a_face_taller_than_any_riser_is_out_of_distribution() -> None:
+    wall = join(floor(0.3, 0.7), face(0.7, -0.5, -0.15))
+    shape = window_shape(wall)
+    assert shape.tallest_face_m == pytest.approx(0.35, abs=0.02)
+    assert shape_reason(shape, Terrain.UP_STAIRS, CHECKS) is UnknownReason.OUT_OF_DISTRIBUTION
+    assert shape_reason(shape, Terrain.LEVEL_GROUND, CHECKS) is UnknownReason.OUT_OF_DISTRIBUTION
+
+
+def test_a_step_that_falls_away_again_is_no_up_stairs() -> None:
+    box = join(floor(0.3, 0.6), face(0.6, -0.5, -0.3), floor(0.6, 0.9, -0.3), floor(1.1, 1.4))
+    shape = window_shape(box)
+    assert shape.fall_after_rise_m == pytest.approx(0.2, abs=0.03)
+    assert shape_reason(shape, Terrain.UP_STAIRS, CHECKS) is UnknownReason.OUT_OF_DISTRIBUTION
+    # Only up stairs cannot fall: the same profile decided as down stairs is the class's business.
+    assert shape_reason(shape, Terrain.DOWN_STAIRS, CHECKS) is None
+
+
+def test_a_single_step_is_no_flight_and_on_level_ground_a_curb() -> None:
+    curb = join(floor(0.3, 0.6), face(0.6, -0.5, -0.35), floor(0.6, 1.3, -0.35))
+    shape = window_shape(curb)
+    assert shape.single_step_m == pytest.approx(0.7, abs=0.03)
+    ood = UnknownReason.OUT_OF_DISTRIBUTION
+    assert shape_reason(shape, Terrain.LEVEL_GROUND, CHECKS, stairs_lately=False) is ood
+    assert shape_reason(shape, Terrain.UP_STAIRS, CHECKS, stairs_lately=True) is ood
+    # The same view at the top of a flight is its last step: the switch to level must show.
+    assert shape_reason(shape, Terrain.LEVEL_GROUND, CHECKS, stairs_lately=True) is None
+    kerb_down = join(floor(0.3, 0.6), floor(0.66, 1.3, -0.65))
+    assert window_shape(kerb_down).single_step_m == pytest.approx(0.64, abs=0.03)
+    # A flight shows its next riser within a tread's depth: never a single step.
+    assert window_shape(join(*up_stairs(0.5, 0.4, 0.15, 2))).single_step_m == 0.0
+
+
+def test_no_floor_and_too_little_window() -> None:
+    canopy = join(floor(0.3, 1.0, -0.05))
+    assert shape_reason(window_shape(canopy), Terrain.LEVEL_GROUND, CHECKS) is UnknownReason.NO_FLOOR
+    strip = join(floor(0.3, 0.45))
+    assert shape_reason(window_shape(strip), Terrain.UP_STAIRS, CHECKS) is UnknownReason.SHORT_WINDOW
+
+
+def test_the_gate_holds_what_it_saw_but_not_a_belief_or_a_class_check() -> None:
+    gate = UnknownGate(UnknownConfig(release_frames=3))
+    seen = UnknownReason.OUT_OF_DISTRIBUTION
+    assert gate.update(seen, None, 0.99) is seen
+    assert [gate.update(None, None, 0.99) for _ in range(3)] == [seen, seen, None]
+    assert gate.update(None, UnknownReason.OUT_OF_DISTRIBUTION, 0.99) is UnknownReason.OUT_OF_DISTRIBUTION
+    assert gate.update(None, None, 0.99) is None  # a class check is the frame's alone
+    assert gate.update(None, None, 0.1) is UnknownReason.LOW_CONFIDENCE
+    assert gate.update(None, None, 0.9) is None
+    gate.update(seen, None, 0.9)
+    gate.reset()
+    assert gate.update(None, None, 0.9) is None
+
+
+def test_boxes_are_hit_where_they_stand() -> None:
+    with pytest.raises(ValueError, match="z_max must exceed z_min"):
+        Box(1.0, 1.2, -1.0, 1.0, 0.5, 0.5)
+    wall = Box(2.0, 2.2, -4.0, 4.0, -0.1, 2.5)
+    profile = TerrainProfile((TerrainSegment(Terrain.LEVEL_GROUND, 6.0),), obstacles=(wall,))
+    pose = CameraPose(np.array([0.5, 0.0, 0.5]), camera_rotation(0.0, 0.0, 0.0))  # looking level ahead
+    hits = raycast(profile, pose)
+    centre = hits.range_m.reshape(171, 224)[85, 112]
+    assert centre == pytest.approx(1.5, abs=0.01)
+    # A curb raises everything beyond it.
+    curbed = TerrainProfile((TerrainSegment(Terrain.LEVEL_GROUND, 6.0),), curbs=((2.0, 0.15),))
+    assert curbed.height_at(1.9)[0] == pytest.approx(0.0) and curbed.height_at(2.1)[0] == pytest.approx(0.15)
+    with pytest.raises(ValueError, match="curb"):
+        TerrainProfile((TerrainSegment(Terrain.LEVEL_GROUND, 6.0),), curbs=((2.0, 0.0),))
+
+
+def run_scene(kind: str, seed: int, enabled: bool = True) -> list[tuple[Estimate, float, float]]:
+    """Per frame: the estimate, the share of the window blocked, and how far beyond the window's
+    end the obstacle stands (negative: inside)."""
+    config = load_config(None).pipeline
+    config = config.model_copy(update={"unknown": config.unknown.model_copy(update={"enabled": enabled})})
+    scene = draw_scene(kind, np.random.default_rng(seed))
+    plan = ScenePlan(scene, seed)
+    steps = list(plan.steps())
+    truths = {s.frame.sequence: s.truth for s in steps}
+    pipeline = Pipeline(config)
+    pairs = paired_frames(merge_by_host_time([s.frame for s in steps], [i for s in steps for i in s.imu]),
+                          Synchroniser(config.sync))  # fmt: skip
+    return [(pipeline.process(f, i), blocked_share(truths[f.sequence], scene.face_s),
+             scene.face_s - truths[f.sequence].window_end_s) for f, i in pairs]  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", ["wall", "legs"])
+def test_a_wall_or_legs_ahead_are_unknown_not_a_class(kind: str) -> None:
+    rows = run_scene(kind, 3)
+    blocked = [e for e, share, _ in rows if e.valid and share >= BLOCKED_SHARE]
+    # Before the obstacle first comes within 0.2 m of the window's end (the camera's heading is not
+    # quite the walk's; after a sighting the answer is held unknown a while); the filter's first frames aside.
+    first_sight = next(k for k, (_, _, beyond) in enumerate(rows) if beyond < 0.2)
+    clear = [e for e, _, _ in rows[:first_sight] if e.valid][5:]
+    assert len(blocked) >= 10 and len(clear) >= 10
+    assert np.mean([e.mode == "unknown" for e in blocked]) >= 0.9
+    assert all(e.filtered_class in {t.label for t in Terrain} for e in blocked)  # a mode to hold
+    assert all(e.slope_deg is None and e.stair_height_m is None for e in blocked if e.mode == "unknown")
+    assert np.mean([e.mode == "level_ground" for e in clear]) >= 0.9
+    # Without the checks the same frames get a class: the test can tell the two apart.
+    without = [e for e, share, _ in run_scene(kind, 3, enabled=False) if e.valid and share >= BLOCKED_SHARE]
+    assert not any(e.mode == "unknown" for e in without)
+
+
+def test_every_scene_kind_draws_and_renders() -> None:
+    for kind in SCENE_KINDS:
+        scene = draw_scene(kind, np.random.default_rng(1))
+        plan = ScenePlan(scene, 1)
+        last = plan.render(len(plan.frame_times) - 1)[1]
+        assert scene.face_s - last.camera_s_m == pytest.approx(scene.stop_m, abs=0.05), kind
+    with pytest.raises(ValueError, match="unknown scene kind"):
+        draw_scene("piano", np.random.default_rng(1))
