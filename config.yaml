@@ -69,8 +69,8 @@ pipeline:
     min_floor_depth_m: 0.15    # nothing this far below the camera near the window's start: no floor
     min_window_m: 0.2          # horizontal window shorter than this: too little to judge
     max_fall_m: 0.08           # up stairs / level never fall this far below a step they rose
-    min_step_run_m: 0.5        # one step, then this much flat without a second: a curb
-    stairs_memory_s: 3.0       # ... unless stairs were published this recently: then it is their last step
+    min_step_run_m: 0.45       # one step, then this much flat without a second (treads are <= 0.40): a curb
+    stairs_memory_s: 3.0       # ... unless a flight was in view this recently: then it is its last step
     min_belief: 0.25           # the filter's belief in its class below this: low confidence
     release_frames: 10         # clean frames before a seen obstacle's unknown is lifted
   filter:

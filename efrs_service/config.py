@@ -153,10 +153,10 @@ class UnknownConfig(_Strict):
     min_window_m: float = Field(0.2, ge=0.0, le=2.0, description="a window shorter than this (horizontally) is too little")
     max_fall_m: float = Field(0.08, gt=0.0, le=1.0, description="up stairs never fall this far below a height reached")
     min_step_run_m: float = Field(
-        0.5, gt=0.0, le=2.0, description="one step and then this much flat with no second one: a curb, not stairs"
+        0.45, gt=0.0, le=2.0, description="one step and then this much flat with no second one: a curb, not stairs"
     )
     stairs_memory_s: float = Field(
-        3.0, ge=0.0, le=60.0, description="seconds after stairs were published in which a single step is their last"
+        3.0, ge=0.0, le=60.0, description="seconds after a flight was in view in which a single step is its last"
     )
     min_belief: float = Field(0.25, ge=0.0, le=1.0, description="the filter's belief in its class below this: unknown")
     release_frames: int = Field(10, ge=1, le=100, description="clean frames before an unknown is lifted")

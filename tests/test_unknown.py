@@ -54,8 +54,8 @@ def up_stairs(x0: float, tread: float, riser: float, n: int, z0: float = -0.5) -
     return parts
 
 
-def shape_reason(shape, decided: Terrain, checks: UnknownConfig, stairs_lately: bool = True):
-    return view_reason(shape, checks) or class_reason(shape, decided, checks, stairs_lately)
+def shape_reason(shape, decided: Terrain, checks: UnknownConfig, flight_lately: bool = True):
+    return view_reason(shape, checks) or class_reason(shape, decided, checks, flight_lately)
 
 
 def test_level_floor_stairs_and_ramps_are_known() -> None:
@@ -92,14 +92,17 @@ def test_a_single_step_is_no_flight_and_on_level_ground_a_curb() -> None:
     shape = window_shape(curb)
     assert shape.single_step_m == pytest.approx(0.7, abs=0.03)
     ood = UnknownReason.OUT_OF_DISTRIBUTION
-    assert shape_reason(shape, Terrain.LEVEL_GROUND, CHECKS, stairs_lately=False) is ood
-    assert shape_reason(shape, Terrain.UP_STAIRS, CHECKS, stairs_lately=True) is ood
+    assert shape.levels == 2
+    assert shape_reason(shape, Terrain.LEVEL_GROUND, CHECKS, flight_lately=False) is ood
+    assert shape_reason(shape, Terrain.UP_STAIRS, CHECKS, flight_lately=False) is ood
     # The same view at the top of a flight is its last step: the switch to level must show.
-    assert shape_reason(shape, Terrain.LEVEL_GROUND, CHECKS, stairs_lately=True) is None
+    assert shape_reason(shape, Terrain.LEVEL_GROUND, CHECKS, flight_lately=True) is None
+    assert shape_reason(shape, Terrain.UP_STAIRS, CHECKS, flight_lately=True) is None
     kerb_down = join(floor(0.3, 0.6), floor(0.66, 1.3, -0.65))
     assert window_shape(kerb_down).single_step_m == pytest.approx(0.64, abs=0.03)
     # A flight shows its next riser within a tread's depth: never a single step.
-    assert window_shape(join(*up_stairs(0.5, 0.4, 0.15, 2))).single_step_m == 0.0
+    flight = window_shape(join(*up_stairs(0.5, 0.4, 0.15, 2)))
+    assert flight.single_step_m == 0.0 and flight.levels == 3
 
 
 def test_no_floor_and_too_little_window() -> None:
@@ -151,7 +154,7 @@ def run_scene(kind: str, seed: int, enabled: bool = True) -> list[tuple[Estimate
     pipeline = Pipeline(config)
     pairs = paired_frames(merge_by_host_time([s.frame for s in steps], [i for s in steps for i in s.imu]),
                           Synchroniser(config.sync))  # fmt: skip
-    return [(pipeline.process(f, i), blocked_share(truths[f.sequence], scene.face_s),
+    return [(pipeline.process(f, i), blocked_share(truths[f.sequence], scene.face_s) or 0.0,
              scene.face_s - truths[f.sequence].window_end_s) for f, i in pairs]  # fmt: skip
 
 

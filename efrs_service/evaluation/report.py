@@ -321,14 +321,15 @@ def _unknown_md(unknown: dict[str, Any] | None) -> list[str]:
     L = ["", f"## The unknown answer (obstacle scenes, seeds from {unknown['seed']})", "",
          "Each scene: a level walk towards the obstacle, under the randomised conditions, ending 0.3-0.5 m "
          f"short of it. Scored frames: >= {unknown['blocked_share']:.0%} of the window beyond the obstacle's "
-         "near face; entering: less than that but more than none.", "",
-         "| scene | scenes | scored frames | unknown | entering frames | unknown while entering | why | answered |",
-         "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+         "near face; entering: less than that but more than none; past: the window starts beyond the face "
+         "(on a curb's top: level ground in view, not scored).", "",
+         "| scene | scenes | scored frames | unknown | entering frames | unknown while entering | past | why | "
+         "answered |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in unknown["scenes"]:
         reasons = ", ".join(f"{k} {v}" for k, v in sorted(r["reasons"].items()))
         answers = ", ".join(f"{k} {v}" for k, v in sorted(r["answers"].items(), key=lambda kv: -kv[1]))
         L.append(f"| {r['kind']} | {r['scenes']} | {r['frames']} | {_pct(r['unknown'])} | {r['entering_frames']} | "
-                 f"{_pct(r['entering_unknown'])} | {reasons} | {answers} |")
+                 f"{_pct(r['entering_unknown'])} | {r.get('past_frames', 0)} | {reasons} | {answers} |")
     pure = unknown["pure"]
     L += ["", f"Pure frames of the walks answered unknown: {pure['unknown']} of {pure['pure_frames']} "
               f"({_pct(pure['share'])}). Transitions whose published lead is shorter than the filter's: "

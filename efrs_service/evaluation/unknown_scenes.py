@@ -63,17 +63,20 @@ def run_scenes(jobs: list[tuple], workers: int) -> list[dict[str, Any]]:
 
 def scene_table(results: list[dict[str, Any]], blocked: float) -> list[dict[str, Any]]:
     """Per scene kind: frames with >= `blocked` of the window beyond the obstacle, the share of
-    them answered unknown and why; frames the obstacle is only entering; what the rest got."""
+    them answered unknown and why; frames the obstacle is only entering; frames whose window
+    starts past it (a curb's top, level ground: not scored)."""
     out = []
     for kind in sorted({r["kind"] for r in results}, key=[r["kind"] for r in results].index):
         rows = [row for r in results if r["kind"] == kind for row in r["rows"]]
-        scored = [row for row in rows if row[0] >= blocked]
-        entering = [row for row in rows if 0.0 < row[0] < blocked]
+        scored = [row for row in rows if row[0] is not None and row[0] >= blocked]
+        entering = [row for row in rows if row[0] is not None and 0.0 < row[0] < blocked]
+        past = sum(1 for row in rows if row[0] is None)
         answered = Counter(row[2] if row[1] is None else "unknown" for row in scored)
         out.append({"kind": kind, "scenes": sum(1 for r in results if r["kind"] == kind), "frames": len(scored),
                     "unknown": _share(sum(1 for row in scored if row[1] is not None), len(scored)),
                     "entering_frames": len(entering),
                     "entering_unknown": _share(sum(1 for row in entering if row[1] is not None), len(entering)),
+                    "past_frames": past,
                     "reasons": dict(Counter(str(row[1]) for row in scored if row[1] is not None)),
                     "answers": dict(answered)})  # fmt: skip
     return out

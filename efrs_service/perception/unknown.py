@@ -21,8 +21,10 @@ from efrs_service.config import UnknownConfig
 from efrs_service.perception.classes import Terrain
 
 _COLUMN_M = 0.02  # a riser's points fall within one column; a ramp rises < 1 cm across one
+_ROW_M = 0.01
 _MIN_COLUMN_POINTS = 3  # fewer points in a column are too few to call its span a face
 _NEAR_M = 0.05  # the nearest strip of the window, where the floor under the next step lies
+_MIN_LEVEL_COLUMNS = 3
 _STEP_M = 0.05  # a height change this large between columns is a step, not noise or a ramp's rise
 
 
@@ -37,54 +39,62 @@ class UnknownReason(StrEnum):
 class WindowShape:
     extent_m: float  # the window's horizontal length
     tallest_face_m: float  # the largest height span within one 2 cm column
-    floor_depth_m: float  # how far below the camera the window's nearest strip lies (median)
+    floor_depth_m: float  # how far below the camera the lowest points of the window's nearest columns lie
     fall_after_rise_m: float  # how far the profile drops below a height it rose to from the nearest
     single_step_m: float  # two levels only, one step between them: how far the far level runs (else 0)
+    levels: int = 1  # height levels with a step between them: three or more is a flight in view
 
 
 def window_shape(points_xz: np.ndarray) -> WindowShape:
-    """The window's shape, from its (N, 2) x-ahead, z-up points (N >= 1)."""
+    """The window's shape, from its (N, 2) x-ahead, z-up points (N >= 1).
+
+    The points go onto a 1 cm (z) by 2 cm (x) occupancy grid, where a column's lowest and highest
+    occupied rows cost one argmax each: several times cheaper than per-point scatter reductions.
+    """
     x = np.ascontiguousarray(points_xz[:, 0], dtype=np.float32)
     z = np.ascontiguousarray(points_xz[:, 1], dtype=np.float32)
-    x0 = float(x.min())
+    x0, z0 = float(x.min()), float(z.min())
     columns = ((x - x0) * (1.0 / _COLUMN_M)).astype(np.intp)
-    n = int(columns.max()) + 1
-    counts = np.bincount(columns, minlength=n)
-    top = np.full(n, -np.inf, dtype=np.float32)
-    bottom = np.full(n, np.inf, dtype=np.float32)
-    np.maximum.at(top, columns, z)
-    np.minimum.at(bottom, columns, z)
+    rows = ((z - z0) * (1.0 / _ROW_M)).astype(np.intp)
+    n_cols, n_rows = int(columns.max()) + 1, int(rows.max()) + 1
+    grid = np.zeros((n_rows, n_cols), dtype=bool)
+    grid.reshape(-1)[rows * n_cols + columns] = True
+    counts = np.bincount(columns, minlength=n_cols)
     filled = counts >= _MIN_COLUMN_POINTS
-    spans = np.where(filled, top - bottom, 0.0)
+    bottom_row = grid.argmax(axis=0)
+    top_row = n_rows - 1 - grid[::-1].argmax(axis=0)
+    spans = np.where(filled, top_row - bottom_row, 0) * _ROW_M
     # Up stairs seen from below show their lowest surface first: the lowest point of each column
     # never falls below one nearer to the camera. A platform (a box) or a person's legs, with
     # the floor behind them, do.
-    lowest = bottom[filled]
+    lowest = z0 + bottom_row[filled] * _ROW_M
     fall = 0.0
     if lowest.size:
         highest_yet = np.maximum.accumulate(lowest)
         risen = highest_yet - lowest[0] >= _STEP_M
         fall = float((highest_yet - lowest)[risen].max()) if risen.any() else 0.0
-    near = z[x < x0 + _NEAR_M]
-    single = _single_step_m(lowest, np.flatnonzero(filled) * _COLUMN_M)
-    return WindowShape(float(x.max()) - x0, float(spans.max()), float(-np.median(near)), fall, single)
+    near = lowest[: max(1, round(_NEAR_M / _COLUMN_M))] if lowest.size else np.array([z0])
+    levels, single = _levels(lowest, np.flatnonzero(filled) * _COLUMN_M)
+    return WindowShape(float(x.max()) - x0, float(spans.max()), float(-near.mean()), fall, single, levels)
 
 
-def _single_step_m(lowest: np.ndarray, column_x: np.ndarray) -> float:
-    """If the columns' lowest points form exactly two height levels, the near one before the far
-    one (a curb, up or down), how far the far level runs; 0 otherwise. A flight shows a third
-    level within a tread, a ramp no gap between levels at all."""
+def _levels(lowest: np.ndarray, column_x: np.ndarray) -> tuple[int, float]:
+    """How many height levels the columns' lowest points form (gaps of a step between them), and,
+    if they form exactly two with the near one before the far one (a curb, up or down), how far
+    the far level runs (else 0). A flight shows a third level within a tread, a ramp no gap."""
     if lowest.size < 2:
-        return 0.0
+        return int(lowest.size), 0.0
     ordered = np.sort(lowest)
     gaps = np.flatnonzero(np.diff(ordered) >= _STEP_M)
+    # A level is a surface only if several columns share it: a stray low point makes no tread.
+    sizes = np.diff(np.concatenate(([0], gaps + 1, [ordered.size])))
     if gaps.size != 1:
-        return 0.0
+        return int((sizes >= _MIN_LEVEL_COLUMNS).sum()), 0.0
     high = lowest > ordered[gaps[0]]
     changes = np.flatnonzero(np.diff(high.astype(np.int8)))
     if changes.size != 1:
-        return 0.0  # the levels interleave: a box with floor behind it, or noise
-    return float(column_x[-1] - column_x[changes[0] + 1])
+        return 2, 0.0  # the levels interleave: a box with floor behind it, or noise
+    return 2, float(column_x[-1] - column_x[changes[0] + 1])
 
 
 def view_reason(shape: WindowShape, config: UnknownConfig) -> UnknownReason | None:
@@ -99,20 +109,19 @@ def view_reason(shape: WindowShape, config: UnknownConfig) -> UnknownReason | No
 
 
 def class_reason(
-    shape: WindowShape, decided: Terrain, config: UnknownConfig, stairs_lately: bool = True
+    shape: WindowShape, decided: Terrain, config: UnknownConfig, flight_lately: bool = True
 ) -> UnknownReason | None:
     """Why the view cannot be the `decided` class; else None.
 
     A single step with flat beyond it is no flight (a flight shows its next step within a
-    tread), and on level ground it is a curb, unless stairs were published within
-    `config.stairs_memory_s` (`stairs_lately`): then it is the flight's last step, and the
-    filter's switch to level ground must not be hidden.
+    tread): on level ground or as "up stairs" it is a curb or a platform, unless a flight (three
+    levels or more) was in view within `config.stairs_memory_s` (`flight_lately`): then it is
+    the flight's last step, and the filter's switch to level ground must not be hidden.
     """
     if decided in (Terrain.UP_STAIRS, Terrain.LEVEL_GROUND) and shape.fall_after_rise_m > config.max_fall_m:
         return UnknownReason.OUT_OF_DISTRIBUTION
-    if shape.single_step_m >= config.min_step_run_m and (
-        decided.is_stairs or (decided is Terrain.LEVEL_GROUND and not stairs_lately)
-    ):
+    if (shape.single_step_m >= config.min_step_run_m and not flight_lately
+            and decided in (Terrain.UP_STAIRS, Terrain.LEVEL_GROUND)):  # fmt: skip
         return UnknownReason.OUT_OF_DISTRIBUTION
     return None
 

@@ -4,7 +4,8 @@ curb. The wearer walks towards the thing on level ground and stops short of it.
 A wall is no up stairs and a single curb is no flight: for these the pipeline should answer
 `unknown`. The truth per frame is how much of the window lies beyond the obstacle's near face
 (`blocked_share`); frames with half or more of the window blocked are the ones that must be
-answered unknown, frames with none are level ground.
+answered unknown, frames with none are level ground, and frames whose window starts past the
+face (on top of a curb) see level ground and are not scored.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ SCENE_KINDS = ("wall", "closed_door", "box", "legs", "curb_up", "curb_down")
 OBSTACLE_S = 3.0  # where the obstacle's near face stands on the walk
 STOP_M = (0.3, 0.5)  # the camera stops this far (horizontally) short of the face
 BLOCKED_SHARE = 0.5  # at least this share of the window beyond the face: the frame must be unknown
+_FACE_TOLERANCE_M = -0.05  # with less than 5 cm of floor before the face the step is not in view
 
 
 @dataclass(frozen=True)
@@ -87,8 +89,12 @@ class ScenePlan(WalkPlan):
                                       curbs=scene.curbs)  # fmt: skip
 
 
-def blocked_share(truth: FrameTruth, face_s: float) -> float:
-    """The share of the frame's window that lies beyond the obstacle's near face."""
+def blocked_share(truth: FrameTruth, face_s: float) -> float | None:
+    """The share of the frame's window that lies beyond the obstacle's near face; None where the
+    window starts past the face or less than 5 cm before it (on a curb's top: level ground, the
+    step itself not in view)."""
+    if face_s < truth.window_start_s - _FACE_TOLERANCE_M:
+        return None
     return float(np.clip((truth.window_start_s + WINDOW_M - face_s) / WINDOW_M, 0.0, 1.0))
 
 
