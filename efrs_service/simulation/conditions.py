@@ -17,6 +17,7 @@ import numpy as np
 
 from efrs_service.simulation.gait import GaitParams, rot_x, rot_z
 from efrs_service.simulation.raycast import NoiseModel
+from efrs_service.simulation.terrain import TerrainSegment
 
 PITCH_MEAN_DEG = (32.0, 48.0)
 HEIGHT_M = (0.42, 0.56)
@@ -25,6 +26,7 @@ FPS = (15.0, 25.0)
 RANGE_NOISE = (0.01, 0.02)
 DROPOUT = (0.03, 0.10)
 MOUNT_ERROR_DEG = 3.0
+TREAD_SLOPE_DEG = (1.0, 2.0)  # magnitude; either way along the walk
 
 
 def mount_with_error(mount: np.ndarray, pitch_deg: float, roll_deg: float) -> np.ndarray:
@@ -44,6 +46,7 @@ class WalkConditions:
     range_sigma_frac: float | None = None
     dropout_prob: float | None = None
     mount_error_deg: tuple[float, float] = (0.0, 0.0)  # (pitch, roll) of the true mount off the given one
+    tread_slope_deg: float = 0.0  # every stair tread tilts this much along the walk (drainage)
 
     def gait(self, params: GaitParams) -> GaitParams:
         changes = {"pitch_mean_deg": self.pitch_mean_deg, "height_m": self.height_m,
@@ -55,6 +58,12 @@ class WalkConditions:
             return model
         changes = {"range_sigma_frac": self.range_sigma_frac, "dropout_prob": self.dropout_prob}
         return dataclasses.replace(model, **{k: v for k, v in changes.items() if v is not None})
+
+    def slope_treads(self, segments: tuple[TerrainSegment, ...]) -> tuple[TerrainSegment, ...]:
+        if not self.tread_slope_deg:
+            return tuple(segments)
+        return tuple(dataclasses.replace(s, tread_slope_deg=self.tread_slope_deg) if s.kind.is_stairs else s
+                     for s in segments)  # fmt: skip
 
     def seat(self, mount: np.ndarray) -> np.ndarray:
         if self.mount_error_deg == (0.0, 0.0):
@@ -77,8 +86,11 @@ def sample_conditions(rng: np.random.Generator, *, mount_error: bool = True) -> 
     """One draw of the randomised family (uniform within each range; fps one of FPS)."""
     u = rng.uniform
     error = (float(u(-MOUNT_ERROR_DEG, MOUNT_ERROR_DEG)), float(u(-MOUNT_ERROR_DEG, MOUNT_ERROR_DEG)))
-    return WalkConditions(
+    conditions = WalkConditions(
         pitch_mean_deg=float(u(*PITCH_MEAN_DEG)), height_m=float(u(*HEIGHT_M)), speed_mps=float(u(*SPEED_MPS)),
         fps=float(rng.choice(FPS)), range_sigma_frac=float(u(*RANGE_NOISE)), dropout_prob=float(u(*DROPOUT)),
         mount_error_deg=error if mount_error else (0.0, 0.0),
     )  # fmt: skip
+    # Drawn last, so every earlier draw of a seed stays what it was before treads sloped.
+    slope = float(u(*TREAD_SLOPE_DEG)) * (1.0 if rng.random() < 0.5 else -1.0)
+    return dataclasses.replace(conditions, tread_slope_deg=slope)

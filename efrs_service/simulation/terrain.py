@@ -38,6 +38,9 @@ class TerrainSegment:
     slope_deg: float = 0.0
     tread_m: float = 0.0
     riser_m: float = 0.0
+    # Stairs: each tread tilts this much along the walking direction (outdoor treads drain 1-2
+    # deg); the nosings keep their heights, so a riser is shorter or taller by tread * tan.
+    tread_slope_deg: float = 0.0
 
     def __post_init__(self) -> None:
         try:
@@ -47,6 +50,8 @@ class TerrainSegment:
         if not (math.isfinite(self.length_m) and self.length_m > 0):
             raise ValueError(f"TerrainSegment.length_m must be a positive number, got {self.length_m!r}")
         kind = self.kind
+        if self.tread_slope_deg and not kind.is_stairs:
+            raise ValueError(f"a {kind.label} segment takes no tread_slope_deg")
         if kind is Terrain.LEVEL_GROUND:
             if self.slope_deg or self.tread_m or self.riser_m:
                 raise ValueError("a level_ground segment takes no slope_deg, tread_m or riser_m")
@@ -66,6 +71,10 @@ class TerrainSegment:
                 raise ValueError(f"{kind.label}: tread_m must lie in [0.05, 2.0] m, got {self.tread_m!r}")
             if not (0.0 < self.riser_m <= 0.5):
                 raise ValueError(f"{kind.label}: riser_m must lie in (0, 0.5] m, got {self.riser_m!r}")
+            if not (math.isfinite(self.tread_slope_deg) and abs(self.tread_slope_deg) <= 5.0):
+                raise ValueError(f"{kind.label}: tread_slope_deg must lie in [-5, 5], got {self.tread_slope_deg!r}")
+            if self.tread_m * math.tan(math.radians(abs(self.tread_slope_deg))) >= self.riser_m:
+                raise ValueError(f"{kind.label}: a tread sloping {self.tread_slope_deg} deg would swallow its riser")
             if self.n_treads < 1:
                 raise ValueError(
                     f"{kind.label}: length_m {self.length_m} is shorter than half a tread ({self.tread_m} m)"
@@ -102,6 +111,7 @@ class PlacedSegment:
     slope_deg: float | None
     tread_m: float | None
     riser_m: float | None
+    tread_slope_deg: float = 0.0
 
     def to_dict(self) -> dict:
         return {
@@ -114,6 +124,7 @@ class PlacedSegment:
             "slope_deg": self.slope_deg,
             "tread_m": self.tread_m,
             "riser_m": self.riser_m,
+            "tread_slope_deg": self.tread_slope_deg,
         }
 
 
@@ -126,7 +137,7 @@ def _place(segments: tuple[TerrainSegment, ...]) -> list[PlacedSegment]:
             geometry: tuple = (None, seg.tread_m, seg.riser_m)
         else:
             geometry = (float(seg.slope_deg), None, None)
-        placed.append(PlacedSegment(i, seg.kind, s, end, z, z_end, *geometry))
+        placed.append(PlacedSegment(i, seg.kind, s, end, z, z_end, *geometry, tread_slope_deg=seg.tread_slope_deg))
         s, z = end, z_end
     placed.append(PlacedSegment(len(segments), Terrain.LEVEL_GROUND, s, s + RUN_OUT_M, z, z, 0.0, None, None))
     return placed
@@ -164,7 +175,11 @@ def _stair_vertices(p: PlacedSegment) -> tuple[np.ndarray, np.ndarray]:
     sign = 1.0 if p.kind is Terrain.UP_STAIRS else -1.0
     k = np.arange(n + 1)
     s = np.repeat(p.start_s + k * p.tread_m, 2)
-    z = p.z_start + sign * p.riser_m * np.stack([k, k + 1], axis=1).ravel()
+    tops = p.z_start + sign * p.riser_m * (k + 1)
+    # A sloping tread ends higher or lower than its nosing: the next riser starts from there.
+    drift = p.tread_m * math.tan(math.radians(p.tread_slope_deg))
+    bottoms = np.concatenate(([p.z_start], tops[:-1] + drift))
+    z = np.stack([bottoms, tops], axis=1).ravel()
     return s, z
 
 

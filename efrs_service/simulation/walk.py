@@ -129,7 +129,7 @@ class WalkScenario:
             "walls_m": list(self.walls_m),
             "segments": [
                 {"kind": s.kind.label, "length_m": s.length_m, "slope_deg": s.slope_deg,
-                 "tread_m": s.tread_m, "riser_m": s.riser_m}
+                 "tread_m": s.tread_m, "riser_m": s.riser_m, "tread_slope_deg": s.tread_slope_deg}
                 for s in self.segments
             ],
         }
@@ -137,7 +137,8 @@ class WalkScenario:
     @classmethod
     def from_dict(cls, d: dict) -> WalkScenario:
         segments = tuple(
-            TerrainSegment(Terrain[s["kind"].upper()], s["length_m"], s["slope_deg"], s["tread_m"], s["riser_m"])
+            TerrainSegment(Terrain[s["kind"].upper()], s["length_m"], s["slope_deg"], s["tread_m"], s["riser_m"],
+                           s.get("tread_slope_deg", 0.0))
             for s in d["segments"]
         )
         return cls(d["name"], segments, d["environment"], float(d["fps"]), tuple(d["walls_m"]))
@@ -346,7 +347,7 @@ class WalkPlan:
             (OUTDOOR if scenario.environment == "outdoor" else INDOOR) if noise else IDEAL)  # fmt: skip
         r_terrain, r_gait, r_clock, r_imu = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
         self.profile = TerrainProfile(
-            scenario.segments, walls_m=scenario.walls_m, unevenness_m=self.noise.unevenness_m, rng=r_terrain
+            self.conditions.slope_treads(scenario.segments), walls_m=scenario.walls_m, unevenness_m=self.noise.unevenness_m, rng=r_terrain
         )
         self.gait = self.conditions.gait(GaitParams.sample(r_gait))
         drawn_heading = float(r_clock.uniform(0.0, 360.0))

@@ -1,0 +1,48 @@
+"""Stairs whose treads slope (outdoor drainage): the simulator keeps the nosings where they were."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from efrs_service.perception.classes import Terrain
+from efrs_service.simulation.conditions import WalkConditions, sample_conditions
+from efrs_service.simulation.terrain import TerrainProfile, TerrainSegment
+
+
+def flight(slope_deg: float, kind: Terrain = Terrain.UP_STAIRS) -> TerrainProfile:
+    stairs = TerrainSegment(kind, 1.2, tread_m=0.3, riser_m=0.15, tread_slope_deg=slope_deg)
+    return TerrainProfile((TerrainSegment(Terrain.LEVEL_GROUND, 2.0), stairs, TerrainSegment(Terrain.LEVEL_GROUND, 2.0)))
+
+
+@pytest.mark.parametrize("kind", [Terrain.UP_STAIRS, Terrain.DOWN_STAIRS])
+def test_a_sloping_tread_tilts_between_nosings_that_keep_their_heights(kind: Terrain) -> None:
+    flat, sloped = flight(0.0, kind), flight(2.0, kind)
+    nosings = 2.0 + 0.3 * np.arange(5) + 1e-6  # just past each riser
+    assert sloped.height_at(nosings) == pytest.approx(flat.height_at(nosings), abs=1e-6)
+    mid = nosings[:-1] + 0.15
+    assert sloped.height_at(mid) - flat.height_at(mid) == pytest.approx(0.15 * math.tan(math.radians(2.0)), abs=1e-6)
+    assert sloped.placed[1].tread_slope_deg == 2.0 and sloped.placed[1].to_dict()["tread_slope_deg"] == 2.0
+
+
+def test_tread_slopes_are_checked() -> None:
+    with pytest.raises(ValueError, match="takes no tread_slope_deg"):
+        TerrainSegment(Terrain.LEVEL_GROUND, 2.0, tread_slope_deg=1.0)
+    with pytest.raises(ValueError, match=r"tread_slope_deg must lie in \[-5, 5\]"):
+        TerrainSegment(Terrain.UP_STAIRS, 1.2, tread_m=0.3, riser_m=0.15, tread_slope_deg=6.0)
+    with pytest.raises(ValueError, match="swallow its riser"):
+        TerrainSegment(Terrain.UP_STAIRS, 4.0, tread_m=2.0, riser_m=0.1, tread_slope_deg=5.0)
+
+
+def test_the_randomised_family_slopes_its_treads_and_keeps_earlier_draws() -> None:
+    drawn = [sample_conditions(np.random.default_rng([seed, 12])) for seed in range(20)]
+    assert all(1.0 <= abs(c.tread_slope_deg) <= 2.0 for c in drawn)
+    assert {c.tread_slope_deg > 0 for c in drawn} == {True, False}
+    segments = (TerrainSegment(Terrain.LEVEL_GROUND, 2.0), TerrainSegment(Terrain.DOWN_STAIRS, 1.2, tread_m=0.3,
+                                                                            riser_m=0.15))  # fmt: skip
+    sloped = WalkConditions(tread_slope_deg=1.5).slope_treads(segments)
+    assert sloped[0] == segments[0] and sloped[1].tread_slope_deg == 1.5
+    assert WalkConditions.from_dict(WalkConditions(tread_slope_deg=1.5).to_dict()).tread_slope_deg == 1.5
+    assert WalkConditions.from_dict({"mount_error_deg": [1.0, 0.0]}).tread_slope_deg == 0.0
