@@ -24,7 +24,8 @@ def test_a_sloping_tread_tilts_between_nosings_that_keep_their_heights(kind: Ter
     assert sloped.height_at(nosings) == pytest.approx(flat.height_at(nosings), abs=1e-6)
     mid = nosings[:-1] + 0.15
     assert sloped.height_at(mid) - flat.height_at(mid) == pytest.approx(0.15 * math.tan(math.radians(2.0)), abs=1e-6)
-    assert sloped.placed[1].tread_slope_deg == 2.0 and sloped.placed[1].to_dict()["tread_slope_deg"] == 2.0
+    stairs = sloped.placed[2]  # after the lead-in and the level approach
+    assert stairs.kind is kind and stairs.tread_slope_deg == 2.0 and stairs.to_dict()["tread_slope_deg"] == 2.0
 
 
 def test_tread_slopes_are_checked() -> None:
