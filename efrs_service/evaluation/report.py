@@ -307,12 +307,13 @@ def _unknown_targets(unknown: dict[str, Any]) -> list[dict[str, Any]]:
                    f"{unknown['blocked_share']:.0%} of the window beyond the obstacle; seeds from {unknown['seed']})",
          "value": f"{_pct(unknown['unknown'])} of {unknown['frames']}; lowest {lowest['kind']} {_pct(lowest['unknown'])}"
          if lowest else "n/a", "passed": (unknown["unknown"] or 0) >= TARGET_SCENE_UNKNOWN},
+    ] + ([] if not pure["pure_frames"] else [  # without walks there is nothing to judge these on
         {"target": f"<= {TARGET_PURE_UNKNOWN:.1%} of pure-class frames answered unknown (walks and randomised)",
          "value": f"{_pct(pure['share'])} ({pure['unknown']} of {pure['pure_frames']})",
          "passed": pure["share"] is not None and pure["share"] <= TARGET_PURE_UNKNOWN},
         {"target": "no transition's lead time lost to the unknown answer", "value": len(unknown["lead_lost"]),
          "passed": not unknown["lead_lost"]},
-    ]  # fmt: skip
+    ])  # fmt: skip
 
 
 def _unknown_md(unknown: dict[str, Any] | None) -> list[str]:

@@ -22,6 +22,7 @@ from efrs_service.perception.classes import Terrain
 
 _COLUMN_M = 0.02  # a riser's points fall within one column; a ramp rises < 1 cm across one
 _ROW_M = 0.01
+_MAX_POINTS = 2000
 _MIN_COLUMN_POINTS = 3  # fewer points in a column are too few to call its span a face
 _NEAR_M = 0.05  # the nearest strip of the window, where the floor under the next step lies
 _MIN_LEVEL_COLUMNS = 3
@@ -51,6 +52,10 @@ def window_shape(points_xz: np.ndarray) -> WindowShape:
     The points go onto a 1 cm (z) by 2 cm (x) occupancy grid, where a column's lowest and highest
     occupied rows cost one argmax each: several times cheaper than per-point scatter reductions.
     """
+    if points_xz.shape[0] > _MAX_POINTS:
+        # Near the camera a window holds several times the points a 2 cm column needs: an even
+        # stride over the raster order thins them uniformly.
+        points_xz = points_xz[:: -(-points_xz.shape[0] // _MAX_POINTS)]
     x = np.ascontiguousarray(points_xz[:, 0], dtype=np.float32)
     z = np.ascontiguousarray(points_xz[:, 1], dtype=np.float32)
     x0, z0 = float(x.min()), float(z.min())
