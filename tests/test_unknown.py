@@ -124,6 +124,13 @@ def test_the_gate_holds_what_it_saw_but_not_a_belief_or_a_class_check() -> None:
     gate.update(seen, None, 0.9)
     gate.reset()
     assert gate.update(None, None, 0.9) is None
+    # Too short a window is no sighting: it neither starts nor lifts an unknown.
+    short = UnknownReason.SHORT_WINDOW
+    assert gate.update(short, None, 0.9) is None
+    assert gate.update(short, None, None, holding=False) is short  # nothing to hold yet
+    gate.update(seen, None, 0.9)
+    assert [gate.update(short, None, 0.9) for _ in range(5)] == [seen] * 5
+    assert [gate.update(None, None, 0.9) for _ in range(3)] == [seen, seen, None]
 
 
 def test_boxes_are_hit_where_they_stand() -> None:

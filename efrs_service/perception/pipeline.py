@@ -177,7 +177,8 @@ class Pipeline:
             since = self._flight_at_ns
             lately = since is not None and 0 <= frame.device_time_ns - since < checks.stairs_memory_s * 1e9
             verdict = class_reason(shape, decided, checks, lately) if seen is None else None
-            unknown = self.unknown.update(seen, verdict, float(belief[filtered]) if belief is not None else None)
+            unknown = self.unknown.update(seen, verdict, float(belief[filtered]) if belief is not None else None,
+                                          holding=self.filter.current is not None)  # fmt: skip
         t4 = clock()
         timings["filter"] = (t4 - t3) / 1e6
 

@@ -123,7 +123,9 @@ def class_reason(
     levels or more) was in view within `config.stairs_memory_s` (`flight_lately`): then it is
     the flight's last step, and the filter's switch to level ground must not be hidden.
     """
-    if decided in (Terrain.UP_STAIRS, Terrain.LEVEL_GROUND) and shape.fall_after_rise_m > config.max_fall_m:
+    # With a flight in view (three levels or more) a fall is a stray low point below a tread.
+    if (decided in (Terrain.UP_STAIRS, Terrain.LEVEL_GROUND) and shape.levels < 3
+            and shape.fall_after_rise_m > config.max_fall_m):  # fmt: skip
         return UnknownReason.OUT_OF_DISTRIBUTION
     if (shape.single_step_m >= config.min_step_run_m and not flight_lately
             and decided in (Terrain.UP_STAIRS, Terrain.LEVEL_GROUND)):  # fmt: skip
@@ -132,9 +134,14 @@ def class_reason(
 
 
 class UnknownGate:
-    """The frame's verdict, with hysteresis for what the view shows: once a face, no floor or too
-    short a window, unknown until `release_frames` clean frames. A low belief or a check of the
-    decided class is the frame's alone: holding those would hide the filter's switch."""
+    """The frame's verdict, with hysteresis for what the view shows: once a face or no floor,
+    unknown until `release_frames` clean frames. A low belief or a check of the decided class is
+    the frame's alone: holding those would hide the filter's switch.
+
+    Too short a window is a frame without evidence, not a sighting: a knee camera swung level at
+    the top of a flight, or down at the feet, sees a few centimetres of slab for a frame or two
+    while the terrain is what the filter holds. It neither starts nor lifts an unknown, and is
+    unknown itself only when the filter has nothing to hold yet."""
 
     def __init__(self, config: UnknownConfig) -> None:
         self.config = config
@@ -144,9 +151,12 @@ class UnknownGate:
     def reset(self) -> None:
         self._held, self._clean = None, 0
 
-    def update(self, seen: UnknownReason | None, decided: UnknownReason | None,
-               belief: float | None) -> UnknownReason | None:  # fmt: skip
-        """`seen`: the view's own reason; `decided`: the decided class's check; `belief`: the filter's."""
+    def update(self, seen: UnknownReason | None, decided: UnknownReason | None, belief: float | None,
+               holding: bool = True) -> UnknownReason | None:  # fmt: skip
+        """`seen`: the view's own reason; `decided`: the decided class's check; `belief`: the
+        filter's in its class (None: it has none); `holding`: the filter has a class to hold."""
+        if seen is UnknownReason.SHORT_WINDOW:
+            return self._held if self._held is not None else (None if holding else seen)
         if seen is not None:
             self._held, self._clean = seen, 0
             return seen
