@@ -21,6 +21,7 @@ from efrs_service.perception.pipeline import Pipeline
 from efrs_service.perception.projection import window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
+from efrs_service.perception.unknown import window_shape
 
 
 def _constant_classifier(image: np.ndarray) -> np.ndarray:
@@ -77,6 +78,18 @@ def _versus_reference(
     return result
 
 
+def _unknown_checks(windows: Sequence, repeat: int) -> BenchResult:
+    """The unknown answer's window shape (perception/unknown.py), which runs on every frame."""
+    clock = time.perf_counter_ns
+    samples = []
+    for _ in range(repeat):
+        for w in windows:
+            t0 = clock()
+            window_shape(w.points)
+            samples.append(clock() - t0)
+    return summarize_ms("pipeline: unknown checks (window shape)", np.asarray(samples) / 1e6)
+
+
 def run(quick: bool) -> list[BenchResult]:
     config = load_config().pipeline
     geometry = config.geometry
@@ -126,6 +139,7 @@ def run(quick: bool) -> list[BenchResult]:
             stair_windows, lambda w: estimate_stairs(w.points, d, min_points),
             lambda w: reference.estimate_stairs(w.points, d, min_points), repeat,
         ), median_max=0.1),
+        _unknown_checks(windows, repeat),
         _versus_reference("pipeline: whole, without CNN", interleaved_ms(
             pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: old_pipeline.process(p[0], p[1]), repeat,
         ), median_max=0.35, p99_max=3.0),

@@ -263,7 +263,7 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
             centred = next(r for r in walks["filters"] if r["filter"] == "median_centred_7")
             out.append({"target": "online filter at least as accurate as centred median 7, added delay <= 1 frame",
                         "value": f"{online['accuracy_pure']:.4f} vs {centred['accuracy_pure']:.4f}, "
-                                 f"delay {online['added_delay_frames']}",
+                                 f"delay {_num(online['added_delay_frames'])} frames",
                         "passed": online["accuracy_pure"] >= centred["accuracy_pure"]
                         and (online["added_delay_frames"] or 0) <= 1.0})  # fmt: skip
     randomised = summary.get("randomised")
