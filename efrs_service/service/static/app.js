@@ -75,7 +75,8 @@
 
   const css = getComputedStyle(document.documentElement);
   const colour = (name) => css.getPropertyValue(`--${name}`).trim() || "#888";
-  const COLOURS = Object.fromEntries(CLASSES.map((c) => [c, colour(c)]));
+  // "unknown" is a valid answer (a wall, no floor...), not an invalid frame: it gets its own colour.
+  const COLOURS = Object.fromEntries([...CLASSES, "unknown"].map((c) => [c, colour(c)]));
   const INVALID_COLOUR = colour("invalid");
 
   const state = {
@@ -433,7 +434,7 @@
 
   function buildLegend() {
     const items = CLASSES.map((c) => [LABELS[c], COLOURS[c]]);
-    items.push(["invalid", INVALID_COLOUR], ["no data", "#eef0f3"]);
+    items.push(["unknown", COLOURS.unknown], ["invalid", INVALID_COLOUR], ["no data", "#eef0f3"]);
     for (const [name, fill] of items) {
       const item = document.createElement("span");
       const swatch = document.createElement("span");
