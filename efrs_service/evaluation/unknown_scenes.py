@@ -73,7 +73,7 @@ def scene_table(results: list[dict[str, Any]], blocked: float) -> list[dict[str,
         past = sum(1 for row in rows if row[0] is None)
         answered = Counter(row[2] if row[1] is None else "unknown" for row in scored)
         out.append({"kind": kind, "scenes": sum(1 for r in results if r["kind"] == kind), "frames": len(scored),
-                    "unknown": _share(sum(1 for row in scored if row[1] is not None), len(scored)),
+                    "unknown": _share(answered["unknown"], len(scored)),
                     "entering_frames": len(entering),
                     "entering_unknown": _share(sum(1 for row in entering if row[1] is not None), len(entering)),
                     "past_frames": past,
@@ -112,6 +112,6 @@ def unknown_section(results: list[dict[str, Any]], sequences: list[LabelledSeque
 
     table = scene_table(results, BLOCKED_SHARE)
     scored = sum(r["frames"] for r in table)
-    unknown = sum(round((r["unknown"] or 0) * r["frames"]) for r in table)
+    unknown = sum(r["answers"].get("unknown", 0) for r in table)
     return {"seed": seed, "blocked_share": BLOCKED_SHARE, "scenes": table, "frames": scored,
             "unknown": _share(unknown, scored), "pure": pure_unknown(sequences), "lead_lost": lead_lost(sequences)}
