@@ -123,7 +123,6 @@ class Pipeline:
         self.classifier = classifier if classifier is not None else load_classifier(config)
         self.filter = decision_filter if decision_filter is not None else build_filter(config.filter)
         self.unknown = UnknownGate(config.unknown)
-        self._flight_at_ns: int | None = None  # device time of the last frame with a flight in view
         self._sequence = 0
         # Stages 1-3 of the last frame processed (None if it gave no image), for a live view.
         self.last_view: SideView | None = None
@@ -132,7 +131,6 @@ class Pipeline:
         """Forget the past (a new walk, or a gap in the stream): the filter's belief and any held unknown."""
         self.filter.reset()
         self.unknown.reset()
-        self._flight_at_ns = None
 
     def process(self, frame: DepthFrame, imu: ImuSample | None) -> Estimate:
         sequence = self._sequence
@@ -172,10 +170,7 @@ class Pipeline:
         unknown = None
         if shape is not None:
             belief = getattr(self.filter, "belief", None)
-            if shape.levels >= 3:
-                self._flight_at_ns = frame.device_time_ns
-            since = self._flight_at_ns
-            lately = since is not None and 0 <= frame.device_time_ns - since < checks.stairs_memory_s * 1e9
+            lately = self.unknown.flight_lately(shape, frame.device_time_ns)
             verdict = class_reason(shape, decided, checks, lately) if seen is None else None
             unknown = self.unknown.update(seen, verdict, float(belief[filtered]) if belief is not None else None,
                                           holding=self.filter.current is not None)  # fmt: skip

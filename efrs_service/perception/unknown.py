@@ -147,9 +147,17 @@ class UnknownGate:
         self.config = config
         self._held: UnknownReason | None = None
         self._clean = 0
+        self._flight_at_ns: int | None = None  # device time of the last frame with a flight in view
 
     def reset(self) -> None:
-        self._held, self._clean = None, 0
+        self._held, self._clean, self._flight_at_ns = None, 0, None
+
+    def flight_lately(self, shape: WindowShape, t_ns: int) -> bool:
+        """Whether a flight (three levels or more) was in view within `stairs_memory_s`, this frame included."""
+        if shape.levels >= 3:
+            self._flight_at_ns = t_ns
+        since = self._flight_at_ns
+        return since is not None and 0 <= t_ns - since < self.config.stairs_memory_s * 1e9
 
     def update(self, seen: UnknownReason | None, decided: UnknownReason | None, belief: float | None,
                holding: bool = True) -> UnknownReason | None:  # fmt: skip
