@@ -164,9 +164,13 @@ def test_both_sensors_down_at_once_then_back(rig: Rig) -> None:
     t0 = time.monotonic_ns()
     rig.camera_hw.unplug()
     rig.emulator.unplug()
-    expect_fault(rig, t0, CAMERA_REASONS)
+    # Whichever driver notices first is named first (a frame already in hand meets a lost IMU):
+    # both causes are true.
+    expect_fault(rig, t0, CAMERA_REASONS | IMU_REASONS)
     both_named(rig)
     time.sleep(0.5)
+    # With no frames coming, the standing notice names the camera.
+    assert rig.get("/api/v1/estimate").json()["reason"] == "camera_disconnected"
     t1 = time.monotonic_ns()
     rig.camera_hw.replug()
     rig.emulator.replug()

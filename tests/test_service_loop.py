@@ -234,6 +234,18 @@ def test_the_invalid_state_names_its_cause(state: SensorState, connected: bool, 
     assert message is not None and not message.valid and message.reason is reason
 
 
+def test_a_camera_its_driver_reports_lost_is_told_at_once_not_when_its_last_frame_ages() -> None:
+    rig = Rig()
+    rig.walk(100)
+    rig.camera.state = SensorState.RECONNECTING
+    rig.clock.advance(1)
+    message = rig.loop.run_once(0.0)
+    assert message is not None and message.reason is Reason.CAMERA_DISCONNECTED
+    assert rig.loop.run_once(0.0) is None  # then the heartbeat, every half max_age
+    rig.clock.advance(50)
+    assert rig.loop.run_once(0.0).reason is Reason.CAMERA_DISCONNECTED
+
+
 def test_before_any_frame_the_service_says_it_is_starting() -> None:
     rig = Rig()
     rig.clock.advance(101)
@@ -252,6 +264,45 @@ def test_a_stale_or_lost_imu_is_told_apart() -> None:
     rig.clock.advance(20)
     rig.frame()
     assert rig.loop.run_once(0.0).reason is Reason.IMU_DISCONNECTED
+
+
+def test_an_imu_its_driver_reports_lost_turns_the_next_frame_invalid_though_its_samples_are_young() -> None:
+    rig = Rig()
+    rig.walk(200)
+    rig.imu.state = SensorState.RECONNECTING
+    rig.clock.advance(5)  # the newest sample is 5-15 ms old: young enough to pair
+    rig.frame()
+    message = rig.loop.run_once(0.0)
+    assert not message.valid and message.reason is Reason.IMU_DISCONNECTED and message.mode is None
+
+
+def test_an_imu_that_falls_silent_is_told_between_frames_as_soon_as_its_samples_are_too_old() -> None:
+    rig = Rig()
+    rig.walk(200)
+    newest = rig.imu.samples[-1].host_time_ns
+    max_age = PipelineConfig().sync.imu_max_age_ms * MS
+    rig.clock.t_ns = int(newest + 0.6 * max_age)  # the camera goes on
+    rig.frame()
+    assert rig.loop.run_once(0.0).valid  # its samples still young enough
+    rig.clock.t_ns = int(newest + max_age)  # the camera is not overdue; the IMU not quite
+    assert rig.loop.run_once(0.0) is None
+    rig.clock.advance(1)
+    message = rig.loop.run_once(0.0)
+    assert message is not None and not message.valid and message.reason is Reason.IMU_STALE
+    assert message.capture_host_ns is None  # no frame behind it
+    assert rig.loop.run_once(0.0) is None  # told once; frames that come are invalid themselves
+    rig.frame()
+    assert rig.loop.run_once(0.0).reason is Reason.IMU_STALE
+
+
+def test_when_both_sensors_stop_together_the_camera_is_the_one_told() -> None:
+    rig = Rig()
+    rig.walk(200)  # a paused replay: the last frame and the last sample within an IMU period
+    last_frame = rig.camera.frames[-1].host_time_ns
+    rig.clock.t_ns = last_frame + 79 * MS  # past the IMU's age, short of the camera's notice
+    assert rig.loop.run_once(0.0) is None
+    rig.clock.t_ns = last_frame + 91 * MS  # the camera's notice is due before max_age (100 ms)
+    assert rig.loop.run_once(0.0).reason is Reason.CAMERA_STALE
 
 
 def test_a_pipeline_exception_is_counted_published_as_internal_error_and_the_loop_goes_on() -> None:

@@ -8,6 +8,9 @@
   `max_age_ms` old, and again every half of that while it lasts, naming the cause.
 - A new epoch (a looped replay's next lap) resets the filter and the synchroniser.
 - A pipeline exception on one frame is logged, counted and published as `internal_error`.
+- A sensor its driver reports lost, or an IMU silent for longer than `sync.imu_max_age_ms`, turns
+  the messages invalid at once (`camera_disconnected`, `imu_disconnected`, `imu_stale`), without
+  waiting for the next frame or for the last one to age; the camera's cause is told first.
 
 Time comes from an injectable clock, so pacing and freshness are tested without wall time.
 """
@@ -156,6 +159,7 @@ class ProcessingLoop:
         # Samples drained since the last processed frame, for on_frame (a recording keeps them all).
         self._imu_pending: deque[ImuSample] = deque(maxlen=8192)
         self._imu_newest_ns: int | None = None
+        self._imu_max_age_ns = int(step.config.sync.imu_max_age_ms * 1e6)
         self._epoch = 0
         self._last_frame: DepthFrame | None = None  # the newest frame taken (processed or left out)
         self._last_invalid_ns: int | None = None
@@ -213,7 +217,7 @@ class ProcessingLoop:
         none once that is due. Returns what was published, if anything."""
         self._drain_imu()
         # Wake for the invalid notice when it is due, not a wait later.
-        wait_s = min(wait_s, max(0.0, (self._notice_due_ns() - self._clock()) / 1e9))
+        wait_s = min(wait_s, max(0.0, (self._wake_due_ns() - self._clock()) / 1e9))
         frame = self._newest_new_frame(wait_s)
         if frame is not None:
             self._drain_imu()  # samples that came while waiting
@@ -299,6 +303,12 @@ class ProcessingLoop:
         else:
             reason = self._imu_reason() if estimate.reason is InvalidReason.STALE_IMU else None
             self.stats.timings.append(estimate.timings_ms)
+            if estimate.valid and (self._imu_down() or self._imu_silent()):
+                # The IMU is gone or has gone quiet: its last samples may still be young enough to
+                # pair with this frame, but the controller is told now, not a frame later.
+                estimate = Estimate(frame.sequence, frame.device_time_ns, frame.host_time_ns, False,
+                                    InvalidReason.STALE_IMU)  # fmt: skip
+                reason = self._imu_reason()
         now = self._clock()
         confidence = filter_confidence(self.step, estimate)
         message = from_estimate(estimate, self._next_seq(), now, self.health(now), confidence, reason)
@@ -320,26 +330,56 @@ class ProcessingLoop:
             self.observe_duration(elapsed_ns / 1e9)
         return message
 
-    def _imu_reason(self) -> Reason:
+    def _imu_down(self) -> bool:
         imu = self.sensors.imu
-        if not imu.is_connected or imu.status.state in _DOWN:
-            return Reason.IMU_DISCONNECTED
-        return Reason.IMU_STALE
+        return not imu.is_connected or imu.status.state in _DOWN
+
+    def _imu_reason(self) -> Reason:
+        return Reason.IMU_DISCONNECTED if self._imu_down() else Reason.IMU_STALE
+
+    def _camera_down(self) -> bool:
+        camera = self.sensors.camera
+        return not camera.is_connected or camera.status.state in _DOWN
 
     def _camera_reason(self) -> Reason:
-        camera = self.sensors.camera
         if self._finished:
             return Reason.REPLAY_FINISHED
-        if not camera.is_connected or camera.status.state in _DOWN:
+        if self._camera_down():
             return Reason.CAMERA_DISCONNECTED
         if self._last_frame is None and self.stats.processed == 0:
             return Reason.STARTING
         return Reason.CAMERA_STALE
 
+    def _imu_silent(self) -> bool:
+        """No IMU sample for longer than a frame may be paired with (sync.imu_max_age_ms)."""
+        return self._imu_newest_ns is not None and self._clock() - self._imu_newest_ns > self._imu_max_age_ns
+
+    def _imu_notice_due_ns(self) -> int | None:
+        """While messages are valid: when the IMU's silence is to be told, frame or no frame.
+        Only once the camera has gone on for half that age after the IMU's last sample: when both
+        stop together (a paused replay, a shared cable) the camera's silence is the one told."""
+        newest, frame = self._imu_newest_ns, self._last_frame
+        if newest is None or self.last_message is None or not self.last_message.valid or frame is None:
+            return None
+        if frame.host_time_ns - newest < self._imu_max_age_ns // 2:
+            return None
+        return newest + self._imu_max_age_ns + 1
+
+    def _wake_due_ns(self) -> int:
+        imu_due = self._imu_notice_due_ns()
+        return self._notice_due_ns() if imu_due is None else min(self._notice_due_ns(), imu_due)
+
     def _maybe_publish_invalid(self) -> EstimateMessage | None:
         now = self._clock()
-        if now < self._notice_due_ns() and not (self._finished and self._last_invalid_ns is None):
-            return None
+        untold = self._last_invalid_ns is None
+        if now < self._notice_due_ns() and not (untold and (self._finished or self._camera_down())):
+            # The camera is neither overdue nor lost, so a silence to tell can only be the IMU's.
+            imu_due = self._imu_notice_due_ns()
+            if imu_due is None or now < imu_due:
+                return None
+            message = without_frame(self._next_seq(), now, self.health(now), self._imu_reason())
+            self._emit(message)
+            return message
         message = without_frame(self._next_seq(), now, self.health(now), self._camera_reason())
         self._last_invalid_ns = now
         self._emit(message)
