@@ -12,7 +12,14 @@ from efrs_service.perception.classes import Terrain
 from efrs_service.perception.estimate import Estimate
 from efrs_service.perception.pipeline import Pipeline
 from efrs_service.perception.step import paired_frames
-from efrs_service.perception.unknown import UnknownGate, UnknownReason, class_reason, view_reason, window_shape
+from efrs_service.perception.unknown import (
+    UnknownGate,
+    UnknownReason,
+    WindowShape,
+    class_reason,
+    view_reason,
+    window_shape,
+)
 from efrs_service.sensing.sync import Synchroniser
 from efrs_service.simulation.obstacles import Box
 from efrs_service.simulation.raycast import CameraPose, raycast
@@ -112,13 +119,57 @@ def test_no_floor_and_too_little_window() -> None:
     assert shape_reason(window_shape(strip), Terrain.UP_STAIRS, CHECKS) is UnknownReason.SHORT_WINDOW
 
 
-def test_the_gate_holds_what_it_saw_but_not_a_belief_or_a_class_check() -> None:
+def test_past_the_window_the_slab_carries_the_profile_on() -> None:
+    # A box whose top fills the window's far end: its far side drops only past the window.
+    box_window = join(floor(0.3, 0.6), face(0.6, -0.5, -0.3), floor(0.6, 1.3, -0.3))
+    beyond = join(floor(1.6, 2.2))
+    assert window_shape(box_window).fall_after_rise_m < CHECKS.max_fall_m
+    shape = window_shape(box_window, beyond)
+    assert shape.fall_after_rise_m == pytest.approx(0.2, abs=0.03)
+    assert shape.extent_m == pytest.approx(1.0, abs=0.02)  # the window's own, not the slab's
+    assert shape_reason(shape, Terrain.UP_STAIRS, CHECKS) is UnknownReason.OUT_OF_DISTRIBUTION
+    # A curb down seen with 0.3 m of its lower side in the window runs on past it.
+    kerb = join(floor(0.3, 1.0), floor(1.06, 1.3, -0.65))
+    assert window_shape(kerb).single_step_m < CHECKS.min_step_run_m
+    assert window_shape(kerb, join(floor(1.3, 2.3, -0.65))).single_step_m == pytest.approx(1.24, abs=0.03)
+    # A face past the window is not the window's face.
+    wall_beyond = join(face(1.6, -0.5, 0.5))
+    assert window_shape(join(floor(0.3, 1.3)), wall_beyond).tallest_face_m < 0.05
+
+
+def test_levels_are_found_from_neighbour_to_neighbour_so_a_levelling_tilt_keeps_them_apart() -> None:
+    # 2 degrees of tilt over two metres lifts the far end 7 cm, more than the 10 cm curb's gap to
+    # the near level's lowest points once both are sorted together.
+    xs = np.arange(0.3, 2.3, 0.005)
+    tilt = np.tan(np.radians(2.0)) * (xs - 0.3)
+    zs = np.where(xs < 0.8, -0.5, -0.6) + tilt
+    keep = (xs < 0.8) | (xs > 0.86)  # the curb's face looks away from the camera
+    shape = window_shape(profile_points(xs[keep], zs[keep]))
+    assert shape.levels == 2 and shape.single_step_m == pytest.approx(1.43, abs=0.03)
+    # A stray low column splits no level; a box's top between two floors climbs only one step.
+    box = join(floor(0.3, 0.6), face(0.6, -0.5, -0.3), floor(0.6, 0.9, -0.3), floor(1.1, 1.4))
+    assert window_shape(box).levels == 2 and window_shape(box).single_step_m == 0.0
+    stray = np.concatenate([join(floor(0.3, 1.3)), np.array([[0.81, -0.6]] * 4, dtype=np.float32)])
+    assert window_shape(stray).levels == 1
+
+
+def test_the_gate_holds_what_it_saw_and_a_step_no_flight_has_but_not_a_belief() -> None:
     gate = UnknownGate(UnknownConfig(release_frames=3))
     seen = UnknownReason.OUT_OF_DISTRIBUTION
     assert gate.update(seen, None, 0.99) is seen
     assert [gate.update(None, None, 0.99) for _ in range(3)] == [seen, seen, None]
+    # A curb's step is held through the frames that look down at its foot...
     assert gate.update(None, UnknownReason.OUT_OF_DISTRIBUTION, 0.99) is UnknownReason.OUT_OF_DISTRIBUTION
-    assert gate.update(None, None, 0.99) is None  # a class check is the frame's alone
+    assert gate.update(None, None, 0.99) is UnknownReason.OUT_OF_DISTRIBUTION
+    # ...until a flight comes into view: the step was its first.
+    flight = WindowShape(1.0, 0.17, 0.5, 0.0, 0.0, levels=3)
+    assert gate.flight_lately(flight, 1_000_000_000)
+    assert gate.update(None, None, 0.99) is None
+    # A flight ends the hold of a step, never of a face.
+    gate.update(seen, None, 0.99)
+    gate.flight_lately(flight, 1_100_000_000)
+    assert gate.update(None, None, 0.99) is seen
+    gate.reset()
     assert gate.update(None, None, 0.1) is UnknownReason.LOW_CONFIDENCE
     assert gate.update(None, None, 0.9) is None
     gate.update(seen, None, 0.9)

@@ -18,7 +18,7 @@ from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, 
 from efrs_service.perception.projection import Window, window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
-from efrs_service.perception.unknown import UnknownGate, class_reason, view_reason, window_shape
+from efrs_service.perception.unknown import BEYOND_M, UnknownGate, class_reason, view_reason, window_shape
 
 
 class FrameError(ValueError):
@@ -70,6 +70,12 @@ class SideView:
     window_far_m: float | None = None
     # The optical axis' angle below the horizon, by the IMU: how far down the camera looks.
     camera_pitch_deg: float | None = None
+
+
+def _beyond(slab: np.ndarray, window_far_m: float) -> np.ndarray:
+    """The slab's points within `BEYOND_M` past the window's far end."""
+    x = slab[:, 0]
+    return slab[(x > window_far_m) & (x <= window_far_m + BEYOND_M)]
 
 
 def side_view(
@@ -158,7 +164,7 @@ class Pipeline:
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = view.window_far_m if view.window_far_m is not None else float(window.points[:, 0].max())
         checks = self.config.unknown
-        shape = window_shape(window.points) if checks.enabled else None
+        shape = window_shape(window.points, _beyond(view.slab, window_far_m)) if checks.enabled else None
         # A view no class describes is no evidence about the terrain: the filter holds its mode.
         seen = view_reason(shape, checks) if shape is not None else None
         if seen is None:

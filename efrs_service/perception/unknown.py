@@ -5,15 +5,17 @@ like a riser to it. These checks use what no wrong class can fake: no stair has 
 than `max_face_m`, a window with nothing lower than `min_floor_depth_m` below the camera holds
 no floor, a window only `min_window_m` long says nothing, and up stairs never fall away again
 behind a step, and a single step with no second one beyond a tread's depth is a curb, not a
-flight. `UnknownGate` adds the filter's belief and holds `unknown` until the view has
-been clean for `release_frames` frames, since the gait's pitch swing hides a wall's top every
-other frame.
+flight. The profile runs on past the window over the slab's next metre, where a box's far side
+drops and a curb's far side runs flat. `UnknownGate` adds the filter's belief and holds
+`unknown` until the view has been clean for `release_frames` frames, since the gait's pitch
+swing hides a wall's top, or shows only a curb's foot, every other frame.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import StrEnum
+from itertools import pairwise
 
 import numpy as np
 
@@ -23,9 +25,12 @@ from efrs_service.perception.classes import Terrain
 _COLUMN_M = 0.02  # a riser's points fall within one column; a ramp rises < 1 cm across one
 _ROW_M = 0.01
 _MAX_POINTS = 2000
+_MAX_BEYOND_POINTS = 1000
+BEYOND_M = 1.0  # how far past the window the slab carries the profile on
 _MIN_COLUMN_POINTS = 3  # fewer points in a column are too few to call its span a face
 _NEAR_M = 0.05  # the nearest strip of the window, where the floor under the next step lies
 _MIN_LEVEL_COLUMNS = 3
+_SMOOTH_COLUMNS = 5  # 10 cm: narrower than any tread, a box or a leg
 _STEP_M = 0.05  # a height change this large between columns is a step, not noise or a ramp's rise
 
 
@@ -46,21 +51,28 @@ class WindowShape:
     levels: int = 1  # height levels with a step between them: three or more is a flight in view
 
 
-def window_shape(points_xz: np.ndarray) -> WindowShape:
-    """The window's shape, from its (N, 2) x-ahead, z-up points (N >= 1).
+def window_shape(points_xz: np.ndarray, beyond_xz: np.ndarray | None = None) -> WindowShape:
+    """The window's shape, from its (N, 2) x-ahead, z-up points (N >= 1), and the slab's points
+    just past its far end (`beyond_xz`), which carry the profile on for the rise-and-fall and
+    the level counts: a box's top, or a curb's lower side, runs on past the window where a
+    flight shows its next step, and a box's far side drops only there when its top fills the
+    window. The face and the floor are the window's own.
 
     The points go onto a 1 cm (z) by 2 cm (x) occupancy grid, where a column's lowest and highest
     occupied rows cost one argmax each: several times cheaper than per-point scatter reductions.
     """
-    if points_xz.shape[0] > _MAX_POINTS:
-        # Near the camera a window holds several times the points a 2 cm column needs: an even
-        # stride over the raster order thins them uniformly.
-        points_xz = points_xz[:: -(-points_xz.shape[0] // _MAX_POINTS)]
+    points_xz = _thinned(points_xz, _MAX_POINTS)
     x = np.ascontiguousarray(points_xz[:, 0], dtype=np.float32)
     z = np.ascontiguousarray(points_xz[:, 1], dtype=np.float32)
     x0, z0 = float(x.min()), float(z.min())
+    window_cols = int((float(x.max()) - x0) * (1.0 / _COLUMN_M)) + 1
+    if beyond_xz is not None and beyond_xz.shape[0]:
+        beyond_xz = _thinned(beyond_xz, _MAX_BEYOND_POINTS)
+        x = np.concatenate((x, beyond_xz[:, 0].astype(np.float32)))
+        z = np.concatenate((z, beyond_xz[:, 1].astype(np.float32)))
+    z_low = min(z0, float(z.min()))
     columns = ((x - x0) * (1.0 / _COLUMN_M)).astype(np.intp)
-    rows = ((z - z0) * (1.0 / _ROW_M)).astype(np.intp)
+    rows = ((z - z_low) * (1.0 / _ROW_M)).astype(np.intp)
     n_cols, n_rows = int(columns.max()) + 1, int(rows.max()) + 1
     grid = np.zeros((n_rows, n_cols), dtype=bool)
     grid.reshape(-1)[rows * n_cols + columns] = True
@@ -68,38 +80,68 @@ def window_shape(points_xz: np.ndarray) -> WindowShape:
     filled = counts >= _MIN_COLUMN_POINTS
     bottom_row = grid.argmax(axis=0)
     top_row = n_rows - 1 - grid[::-1].argmax(axis=0)
-    spans = np.where(filled, top_row - bottom_row, 0) * _ROW_M
+    in_window = np.arange(n_cols) < window_cols
+    spans = np.where(filled & in_window, top_row - bottom_row, 0) * _ROW_M
     # Up stairs seen from below show their lowest surface first: the lowest point of each column
     # never falls below one nearer to the camera. A platform (a box) or a person's legs, with
     # the floor behind them, do.
-    lowest = z0 + bottom_row[filled] * _ROW_M
-    fall = 0.0
-    if lowest.size:
-        highest_yet = np.maximum.accumulate(lowest)
-        risen = highest_yet - lowest[0] >= _STEP_M
-        fall = float((highest_yet - lowest)[risen].max()) if risen.any() else 0.0
+    lowest = z_low + bottom_row[filled] * _ROW_M
     near = lowest[: max(1, round(_NEAR_M / _COLUMN_M))] if lowest.size else np.array([z0])
-    levels, single = _levels(lowest, np.flatnonzero(filled) * _COLUMN_M)
-    return WindowShape(float(x.max()) - x0, float(spans.max()), float(-near.mean()), fall, single, levels)
+    # A column or two of far, noisy range (a few points, all high or one low) is no surface: a
+    # running median keeps the steps and drops them.
+    profile = _running_median(lowest, _SMOOTH_COLUMNS)
+    fall = 0.0
+    if profile.size:
+        highest_yet = np.maximum.accumulate(profile)
+        risen = highest_yet - profile[0] >= _STEP_M
+        fall = float((highest_yet - profile)[risen].max()) if risen.any() else 0.0
+    levels, single = _levels(profile, np.flatnonzero(filled) * _COLUMN_M)
+    return WindowShape(float(points_xz[:, 0].max()) - x0, float(spans.max()), float(-near.mean()), fall, single,
+                       levels)  # fmt: skip
+
+
+def _running_median(values: np.ndarray, width: int) -> np.ndarray:
+    if values.size < width:
+        return values
+    half = width // 2
+    padded = np.concatenate((np.full(half, values[0]), values, np.full(half, values[-1])))
+    return np.median(np.lib.stride_tricks.sliding_window_view(padded, width), axis=1)
+
+
+def _thinned(points_xz: np.ndarray, most: int) -> np.ndarray:
+    # Near the camera a window holds several times the points a 2 cm column needs: an even
+    # stride over the raster order thins them uniformly.
+    return points_xz[:: -(-points_xz.shape[0] // most)] if points_xz.shape[0] > most else points_xz
 
 
 def _levels(lowest: np.ndarray, column_x: np.ndarray) -> tuple[int, float]:
-    """How many height levels the columns' lowest points form (gaps of a step between them), and,
-    if they form exactly two with the near one before the far one (a curb, up or down), how far
-    the far level runs (else 0). A flight shows a third level within a tread, a ramp no gap."""
+    """The levels of the profile of the columns' lowest points, in x order: runs of columns
+    joined by less than a step, found from neighbour to neighbour, so that a levelling error's
+    tilt over two metres does not merge them. Returns how many levels the longest run of steps
+    one way climbs or descends (a flight shows three or more, a box's top between two floors
+    two), and, if the profile is exactly two levels (a curb, up or down), how far the far one
+    runs (else 0)."""
     if lowest.size < 2:
         return int(lowest.size), 0.0
-    ordered = np.sort(lowest)
-    gaps = np.flatnonzero(np.diff(ordered) >= _STEP_M)
-    # A level is a surface only if several columns share it: a stray low point makes no tread.
-    sizes = np.diff(np.concatenate(([0], gaps + 1, [ordered.size])))
-    if gaps.size != 1:
-        return int((sizes >= _MIN_LEVEL_COLUMNS).sum()), 0.0
-    high = lowest > ordered[gaps[0]]
-    changes = np.flatnonzero(np.diff(high.astype(np.int8)))
-    if changes.size != 1:
-        return 2, 0.0  # the levels interleave: a box with floor behind it, or noise
-    return 2, float(column_x[-1] - column_x[changes[0] + 1])
+    cuts = np.flatnonzero(np.abs(np.diff(lowest)) >= _STEP_M) + 1
+    bounds = np.concatenate(([0], cuts, [lowest.size])).tolist()
+    runs: list[list[int]] = []
+    for start, end in pairwise(bounds):
+        if end - start < _MIN_LEVEL_COLUMNS:
+            continue  # a level is a surface only if several columns share it: a stray point makes no tread
+        if runs and abs(lowest[start] - lowest[runs[-1][1] - 1]) < _STEP_M:
+            runs[-1][1] = end  # one surface, split by a stray column
+        else:
+            runs.append([start, end])
+    if len(runs) < 2:
+        return len(runs), 0.0
+    ups = [bool(lowest[b[0]] > lowest[a[1] - 1]) for a, b in pairwise(runs)]
+    longest = chain = 1
+    for before, after in pairwise(ups):
+        chain = chain + 1 if before == after else 1
+        longest = max(longest, chain)
+    single = float(column_x[-1] - column_x[runs[1][0]]) if len(runs) == 2 else 0.0
+    return longest + 1, single
 
 
 def view_reason(shape: WindowShape, config: UnknownConfig) -> UnknownReason | None:
@@ -134,9 +176,11 @@ def class_reason(
 
 
 class UnknownGate:
-    """The frame's verdict, with hysteresis for what the view shows: once a face or no floor,
-    unknown until `release_frames` clean frames. A low belief or a check of the decided class is
-    the frame's alone: holding those would hide the filter's switch.
+    """The frame's verdict, with hysteresis: once a face, no floor, or a step no flight has
+    (a curb, a box), unknown until `release_frames` clean frames, since the knee's swing looks
+    down at the step's foot every other moment, where a curb's first step is a flight's. A flight
+    in view (three levels or more) ends the hold of a step at once: it was the flight's first.
+    A low belief is the frame's alone: holding it would hide the filter's switch.
 
     Too short a window is a frame without evidence, not a sighting: a knee camera swung level at
     the top of a flight, or down at the feet, sees a few centimetres of slab for a frame or two
@@ -146,16 +190,19 @@ class UnknownGate:
     def __init__(self, config: UnknownConfig) -> None:
         self.config = config
         self._held: UnknownReason | None = None
+        self._held_step = False  # the hold is of a step no flight has, which a flight in view ends
         self._clean = 0
         self._flight_at_ns: int | None = None  # device time of the last frame with a flight in view
 
     def reset(self) -> None:
-        self._held, self._clean, self._flight_at_ns = None, 0, None
+        self._held, self._held_step, self._clean, self._flight_at_ns = None, False, 0, None
 
     def flight_lately(self, shape: WindowShape, t_ns: int) -> bool:
         """Whether a flight (three levels or more) was in view within `stairs_memory_s`, this frame included."""
         if shape.levels >= 3:
             self._flight_at_ns = t_ns
+            if self._held_step:
+                self._held, self._held_step = None, False
         since = self._flight_at_ns
         return since is not None and 0 <= t_ns - since < self.config.stairs_memory_s * 1e9
 
@@ -165,16 +212,14 @@ class UnknownGate:
         filter's in its class (None: it has none); `holding`: the filter has a class to hold."""
         if seen is UnknownReason.SHORT_WINDOW:
             return self._held if self._held is not None else (None if holding else seen)
-        if seen is not None:
-            self._held, self._clean = seen, 0
-            return seen
+        if seen is not None or decided is not None:
+            self._held, self._held_step, self._clean = seen or decided, seen is None, 0
+            return self._held
         if self._held is not None:
             self._clean += 1
             if self._clean < self.config.release_frames:
                 return self._held
             self._held = None
-        if decided is not None:
-            return decided
         if belief is not None and belief < self.config.min_belief:
             return UnknownReason.LOW_CONFIDENCE
         return None
