@@ -30,7 +30,6 @@ BEYOND_M = 1.0  # how far past the window the slab carries the profile on
 _MIN_COLUMN_POINTS = 3  # fewer points in a column are too few to call its span a face
 _NEAR_M = 0.05  # the nearest strip of the window, where the floor under the next step lies
 _MIN_LEVEL_COLUMNS = 3
-_SMOOTH_COLUMNS = 5  # 10 cm: narrower than any tread, a box or a leg
 _STEP_M = 0.05  # a height change this large between columns is a step, not noise or a ramp's rise
 
 
@@ -88,8 +87,8 @@ def window_shape(points_xz: np.ndarray, beyond_xz: np.ndarray | None = None) -> 
     lowest = z_low + bottom_row[filled] * _ROW_M
     near = lowest[: max(1, round(_NEAR_M / _COLUMN_M))] if lowest.size else np.array([z0])
     # A column or two of far, noisy range (a few points, all high or one low) is no surface: a
-    # running median keeps the steps and drops them.
-    profile = _running_median(lowest, _SMOOTH_COLUMNS)
+    # running median over 10 cm, narrower than any tread, box or leg, keeps the steps and drops them.
+    profile = _running_median5(lowest)
     fall = 0.0
     if profile.size:
         highest_yet = np.maximum.accumulate(profile)
@@ -100,12 +99,17 @@ def window_shape(points_xz: np.ndarray, beyond_xz: np.ndarray | None = None) -> 
                        levels)  # fmt: skip
 
 
-def _running_median(values: np.ndarray, width: int) -> np.ndarray:
-    if values.size < width:
+def _running_median5(values: np.ndarray) -> np.ndarray:
+    """The median of each value and its two neighbours either side (the ends repeated), by the
+    min/max network med3(e, max(min(a, b), min(c, d)), min(max(a, b), max(c, d))): a few array
+    operations where a sort per window costs tens of microseconds."""
+    if values.size < 5:
         return values
-    half = width // 2
-    padded = np.concatenate((np.full(half, values[0]), values, np.full(half, values[-1])))
-    return np.median(np.lib.stride_tricks.sliding_window_view(padded, width), axis=1)
+    v = np.concatenate((values[:1], values[:1], values, values[-1:], values[-1:]))
+    a, b, c, d, e = v[:-4], v[1:-3], v[3:-1], v[4:], v[2:-2]
+    low = np.maximum(np.minimum(a, b), np.minimum(c, d))
+    high = np.minimum(np.maximum(a, b), np.maximum(c, d))
+    return np.maximum(np.minimum(low, high), np.minimum(np.maximum(low, high), e))
 
 
 def _thinned(points_xz: np.ndarray, most: int) -> np.ndarray:
