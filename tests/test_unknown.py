@@ -137,6 +137,15 @@ def test_past_the_window_the_slab_carries_the_profile_on() -> None:
     assert window_shape(join(floor(0.3, 1.3)), wall_beyond).tallest_face_m < 0.05
 
 
+def test_a_landing_tilted_by_a_levelling_error_does_not_fall_like_a_box() -> None:
+    # The flight's last step and two metres of landing, tilted 3 degrees down: 10 cm lower at
+    # its far end than at its near end, and no drop anywhere.
+    xs = np.arange(0.6, 2.6, 0.005)
+    landing = profile_points(xs, -0.33 - np.tan(np.radians(3.0)) * (xs - 0.6))
+    shape = window_shape(np.concatenate([join(floor(0.3, 0.6), face(0.6, -0.5, -0.33)), landing]))
+    assert shape.fall_after_rise_m < CHECKS.max_fall_m
+
+
 def test_levels_are_found_from_neighbour_to_neighbour_so_a_levelling_tilt_keeps_them_apart() -> None:
     # 2 degrees of tilt over two metres lifts the far end 7 cm, more than the 10 cm curb's gap to
     # the near level's lowest points once both are sorted together.

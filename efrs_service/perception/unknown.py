@@ -30,6 +30,7 @@ BEYOND_M = 1.0  # how far past the window the slab carries the profile on
 _MIN_COLUMN_POINTS = 3  # fewer points in a column are too few to call its span a face
 _NEAR_M = 0.05  # the nearest strip of the window, where the floor under the next step lies
 _MIN_LEVEL_COLUMNS = 3
+_DROP_COLUMNS = 3  # a fall is a drop within this many filled columns (across hidden ground)
 _STEP_M = 0.05  # a height change this large between columns is a step, not noise or a ramp's rise
 
 
@@ -90,10 +91,15 @@ def window_shape(points_xz: np.ndarray, beyond_xz: np.ndarray | None = None) -> 
     # running median over 10 cm, narrower than any tread, box or leg, keeps the steps and drops them.
     profile = _running_median5(lowest)
     fall = 0.0
-    if profile.size:
-        highest_yet = np.maximum.accumulate(profile)
-        risen = highest_yet - profile[0] >= _STEP_M
-        fall = float((highest_yet - profile)[risen].max()) if risen.any() else 0.0
+    if profile.size > 1:
+        # A drop from the last few columns, not from the highest point yet: over two metres a
+        # levelling error's tilt lowers a flat landing as far as a box's far side drops.
+        risen = np.maximum.accumulate(profile) - profile[0] >= _STEP_M
+        recent = profile.copy()
+        for lag in range(1, _DROP_COLUMNS + 1):
+            recent[lag:] = np.maximum(recent[lag:], profile[:-lag])
+        drops = (recent - profile)[risen]
+        fall = float(drops.max()) if drops.size else 0.0
     levels, single = _levels(profile, np.flatnonzero(filled) * _COLUMN_M)
     return WindowShape(float(points_xz[:, 0].max()) - x0, float(spans.max()), float(-near.mean()), fall, single,
                        levels)  # fmt: skip
