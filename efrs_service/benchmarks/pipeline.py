@@ -17,7 +17,7 @@ from efrs_service.benchmarks.timing import BenchResult, summarize_ms
 from efrs_service.config import load_config
 from efrs_service.perception.alignment import ground_rotation, ground_slab, slab_columns
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
-from efrs_service.perception.pipeline import Pipeline
+from efrs_service.perception.pipeline import Pipeline, beyond_window
 from efrs_service.perception.projection import window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
@@ -78,14 +78,15 @@ def _versus_reference(
     return result
 
 
-def _unknown_checks(windows: Sequence, repeat: int) -> BenchResult:
-    """The unknown answer's window shape (perception/unknown.py), which runs on every frame."""
+def _unknown_checks(windows: Sequence, slabs: Sequence[np.ndarray], repeat: int) -> BenchResult:
+    """The unknown answer's window shape (perception/unknown.py) as every frame runs it: the
+    window with the slab's points past its far end."""
     clock = time.perf_counter_ns
     samples = []
     for _ in range(repeat):
-        for w in windows:
+        for w, slab in zip(windows, slabs, strict=True):
             t0 = clock()
-            window_shape(w.points)
+            window_shape(w.points, beyond_window(slab, float(w.points[:, 0].max())))
             samples.append(clock() - t0)
     return summarize_ms("pipeline: unknown checks (window shape)", np.asarray(samples) / 1e6)
 
@@ -139,7 +140,7 @@ def run(quick: bool) -> list[BenchResult]:
             stair_windows, lambda w: estimate_stairs(w.points, d, min_points),
             lambda w: reference.estimate_stairs(w.points, d, min_points), repeat,
         ), median_max=0.1),
-        _unknown_checks(windows, repeat),
+        _unknown_checks(windows, slabs, repeat),
         _versus_reference("pipeline: whole, without CNN", interleaved_ms(
             pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: old_pipeline.process(p[0], p[1]), repeat,
         ), median_max=0.35, p99_max=3.0),

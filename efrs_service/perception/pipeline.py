@@ -72,7 +72,7 @@ class SideView:
     camera_pitch_deg: float | None = None
 
 
-def _beyond(slab: np.ndarray, window_far_m: float) -> np.ndarray:
+def beyond_window(slab: np.ndarray, window_far_m: float) -> np.ndarray:
     """The slab's points within `BEYOND_M` past the window's far end."""
     x = slab[:, 0]
     return slab[(x > window_far_m) & (x <= window_far_m + BEYOND_M)]
@@ -164,7 +164,7 @@ class Pipeline:
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = view.window_far_m if view.window_far_m is not None else float(window.points[:, 0].max())
         checks = self.config.unknown
-        shape = window_shape(window.points, _beyond(view.slab, window_far_m)) if checks.enabled else None
+        shape = window_shape(window.points, beyond_window(view.slab, window_far_m)) if checks.enabled else None
         # A view no class describes is no evidence about the terrain: the filter holds its mode.
         seen = view_reason(shape, checks) if shape is not None else None
         if seen is None:
