@@ -18,6 +18,8 @@ from efrs_service.evaluation.families import compare_by_family, randomised_jobs,
 from efrs_service.evaluation.plots import plot_confusion, plot_filter_comparison, plot_timeline
 from efrs_service.evaluation.realistic import MIN_CLASS_ACCURACY, compare_on_model
 from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
+from efrs_service.evaluation.stair_features import stair_features
+from efrs_service.evaluation.stair_features import targets as stair_targets
 from efrs_service.evaluation.unknown_scenes import (
     TARGET_PURE_UNKNOWN,
     TARGET_SCENE_UNKNOWN,
@@ -279,6 +281,8 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
         out.append({"target": "randomised conditions, mount calibrated: filtered >= 99.5 %, no class below 98 %",
                     "value": f"{100 * (calibrated['accuracy'] or 0):.2f} %, lowest {low[0]} {100 * low[1]:.2f} %"
                     if low else "n/a", "passed": bool(low) and calibrated["accuracy"] >= 0.995 and low[1] >= 0.98})
+    for name, features in summary.get("stair_features", {}).items():
+        out += stair_targets(name, features)
     unknown = summary.get("unknown")
     if unknown:
         out += _unknown_targets(unknown)
@@ -538,6 +542,10 @@ def evaluate(config: PipelineConfig, out: Path, options: EvaluationOptions) -> d
         results = run_jobs(jobs, options.workers)
         randomised = [r[0] for r in results]
         summary["randomised"] = compare_by_family(results, build_hmm(config.filter))
+    stairs = {name: f for name, seqs in (("walks", sequences), ("randomised", randomised))
+              if (f := stair_features(seqs)) is not None}  # fmt: skip
+    if stairs:
+        summary["stair_features"] = stairs
     if options.scenes_per_kind:
         scenes = run_scenes(scene_jobs(options.scenes_per_kind, options.scene_seed, config), options.workers)
         summary["unknown"] = unknown_section(scenes, sequences + randomised, options.scene_seed)
