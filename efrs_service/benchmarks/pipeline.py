@@ -17,11 +17,11 @@ from efrs_service.benchmarks.timing import BenchResult, summarize_ms
 from efrs_service.config import load_config
 from efrs_service.perception.alignment import ground_rotation, ground_slab, slab_columns
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
-from efrs_service.perception.pipeline import Pipeline, beyond_window
+from efrs_service.perception.pipeline import Pipeline
 from efrs_service.perception.projection import window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
-from efrs_service.perception.unknown import window_shape
+from efrs_service.perception.unknown import beyond_window, window_shape
 
 
 def _constant_classifier(image: np.ndarray) -> np.ndarray:

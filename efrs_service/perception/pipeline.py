@@ -18,7 +18,7 @@ from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, 
 from efrs_service.perception.projection import Window, window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
-from efrs_service.perception.unknown import BEYOND_M, UnknownGate, class_reason, view_reason, window_shape
+from efrs_service.perception.unknown import UnknownGate, beyond_window, class_reason, view_reason, window_shape
 
 
 class FrameError(ValueError):
@@ -70,12 +70,6 @@ class SideView:
     window_far_m: float | None = None
     # The optical axis' angle below the horizon, by the IMU: how far down the camera looks.
     camera_pitch_deg: float | None = None
-
-
-def beyond_window(slab: np.ndarray, window_far_m: float) -> np.ndarray:
-    """The slab's points within `BEYOND_M` past the window's far end."""
-    x = slab[:, 0]
-    return slab[(x > window_far_m) & (x <= window_far_m + BEYOND_M)]
 
 
 def side_view(

@@ -80,8 +80,7 @@ def window_shape(points_xz: np.ndarray, beyond_xz: np.ndarray | None = None) -> 
     filled = counts >= _MIN_COLUMN_POINTS
     bottom_row = grid.argmax(axis=0)
     top_row = n_rows - 1 - grid[::-1].argmax(axis=0)
-    in_window = np.arange(n_cols) < window_cols
-    spans = np.where(filled & in_window, top_row - bottom_row, 0) * _ROW_M
+    spans = np.where(filled[:window_cols], (top_row - bottom_row)[:window_cols], 0) * _ROW_M
     # Up stairs seen from below show their lowest surface first: the lowest point of each column
     # never falls below one nearer to the camera. A platform (a box) or a person's legs, with
     # the floor behind them, do.
@@ -103,6 +102,12 @@ def window_shape(points_xz: np.ndarray, beyond_xz: np.ndarray | None = None) -> 
     levels, single = _levels(profile, np.flatnonzero(filled) * _COLUMN_M)
     return WindowShape(float(points_xz[:, 0].max()) - x0, float(spans.max()), float(-near.mean()), fall, single,
                        levels)  # fmt: skip
+
+
+def beyond_window(slab_xz: np.ndarray, window_far_m: float) -> np.ndarray:
+    """The slab's points within `BEYOND_M` past the window's far end: `window_shape`'s `beyond_xz`."""
+    x = slab_xz[:, 0]
+    return slab_xz[(x > window_far_m) & (x <= window_far_m + BEYOND_M)]
 
 
 def _running_median5(values: np.ndarray) -> np.ndarray:
@@ -229,10 +234,11 @@ class UnknownGate:
             self._clean += 1
             if self._clean < self.config.release_frames:
                 return self._held
-            self._held = None
+            self._held, self._held_step = None, False
         if belief is not None and belief < self.config.min_belief:
             return UnknownReason.LOW_CONFIDENCE
         return None
 
 
-__all__ = ["UnknownGate", "UnknownReason", "WindowShape", "class_reason", "view_reason", "window_shape"]
+__all__ = ["UnknownGate", "UnknownReason", "WindowShape", "beyond_window", "class_reason", "view_reason",
+           "window_shape"]

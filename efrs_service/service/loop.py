@@ -366,8 +366,8 @@ class ProcessingLoop:
         return newest + self._imu_max_age_ns + 1
 
     def _wake_due_ns(self) -> int:
-        imu_due = self._imu_notice_due_ns()
-        return self._notice_due_ns() if imu_due is None else min(self._notice_due_ns(), imu_due)
+        due, imu_due = self._notice_due_ns(), self._imu_notice_due_ns()
+        return due if imu_due is None else min(due, imu_due)
 
     def _maybe_publish_invalid(self) -> EstimateMessage | None:
         now = self._clock()
