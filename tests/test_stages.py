@@ -265,10 +265,12 @@ def test_riser_height_survives_a_levelling_error(tilt_deg: float) -> None:
     tread, riser = 0.29, 0.16
     x = rng.uniform(0.2, 1.2, 3000)
     steps = np.floor((x - 0.2) / tread)
-    flight = np.column_stack((x, steps * riser + rng.normal(0, 0.003, x.size)))
+    # The pipeline's frame: the camera at the origin, 0.5 m above the first tread.
+    flight = np.column_stack((x, steps * riser - 0.5 + rng.normal(0, 0.003, x.size)))
     edges = 0.2 + tread * np.arange(1, 4)
     risers = np.vstack([np.column_stack((np.full(200, e) + rng.normal(0, 0.003, 200),
-                                         rng.uniform(k * riser, (k + 1) * riser, 200))) for k, e in enumerate(edges)])  # fmt: skip
+                                         rng.uniform(k * riser, (k + 1) * riser, 200) - 0.5))
+                        for k, e in enumerate(edges)])  # fmt: skip
     points = np.vstack((flight, risers))
     a = np.radians(tilt_deg)
     tilted = points @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
@@ -277,3 +279,34 @@ def test_riser_height_survives_a_levelling_error(tilt_deg: float) -> None:
     assert est.height_m == pytest.approx(riser, rel=0.03), (tilt_deg, est)
     if est.width_m is not None:
         assert est.width_m == pytest.approx(tread, rel=0.05), (tilt_deg, est)
+
+
+def _far_down_stairs(rng: np.random.Generator, tilt_deg: float, riser: float, tread: float) -> np.ndarray:
+    """Walking down stairs: the treads 1.1-2.2 m ahead, seen from 0.5 m above the tread underfoot
+    with 1 % range noise along each ray, levelled `tilt_deg` off. Each tread shows the sliver that
+    the nosing above it leaves in view."""
+    x = rng.uniform(1.1, 2.2, 20000)
+    step = np.floor((x + 0.1) / tread)
+    z = -0.5 - step * riser
+    # The nosing of the tread above, at this tread's start, hides the rays that pass below it.
+    nosing_x, nosing_z = step * tread - 0.1, z + riser
+    true = np.column_stack((x, z))[x >= nosing_x * z / nosing_z][:3000]
+    noisy = true * (1.0 + rng.normal(0, 0.01, (len(true), 1)))
+    a = np.radians(tilt_deg)
+    return noisy @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+
+
+@pytest.mark.parametrize("tilt_deg", [-3.0, 0.0, 3.0])
+def test_riser_height_of_far_treads_with_range_noise_along_rays(tilt_deg: float) -> None:
+    """Issue 12 part 5: noise along a grazing ray is mostly in x. A fit that takes it for vertical
+    tips far treads by degrees and the height by tens of percent; the fit along rays does not."""
+    riser, tread = 0.15, 0.28
+    errors, vertical_errors = [], []
+    for seed in range(8):
+        points = _far_down_stairs(np.random.default_rng(seed), tilt_deg, riser, tread)
+        est, vertical = estimate_stairs(points, 0.02, 10), estimate_stairs(points, 0.02, 10, camera_at_origin=False)
+        assert est is not None and vertical is not None
+        errors.append(abs(est.height_m - riser) / riser)
+        vertical_errors.append(abs(vertical.height_m - riser) / riser)
+    assert np.median(errors) <= 0.03 and max(errors) <= 0.08, errors
+    assert np.median(vertical_errors) > np.median(errors), (vertical_errors, errors)

@@ -1,7 +1,7 @@
 """Riser height and tread width on simulated stair walks whose mount is 3 deg off in pitch, as a
 levelling error (issue 12 part 5: median error <= 3 %, p90 <= 8 %). Treads that slope as well
-(`WalkConditions.tread_slope_deg`) are measured by `efrs evaluate --randomised`: the height is then
-the distance between the tread planes, short of the nosing-to-nosing rise by tread * tan(slope)."""
+(`WalkConditions.tread_slope_deg`) are measured by `efrs evaluate --randomised`, against the walk's
+truth: the distance between the tread planes (`terrain.tread_plane_distance`)."""
 
 from __future__ import annotations
 

@@ -47,3 +47,24 @@ def test_the_randomised_family_slopes_its_treads_and_keeps_earlier_draws() -> No
     assert sloped[0] == segments[0] and sloped[1].tread_slope_deg == 1.5
     assert WalkConditions.from_dict(WalkConditions(tread_slope_deg=1.5).to_dict()).tread_slope_deg == 1.5
     assert WalkConditions.from_dict({"mount_error_deg": [1.0, 0.0]}).tread_slope_deg == 0.0
+
+
+@pytest.mark.parametrize("kind", [Terrain.UP_STAIRS, Terrain.DOWN_STAIRS])
+@pytest.mark.parametrize("slope_deg", [-2.0, 0.0, 1.5])
+def test_the_truth_riser_height_is_the_distance_between_tread_planes(kind: Terrain, slope_deg: float) -> None:
+    """The pipeline measures the perpendicular distance between tread planes (issue 12 part 5), so
+    the walk's truth is that distance on the rendered profile, not the nominal riser."""
+    from efrs_service.simulation.terrain import tread_plane_distance
+
+    profile = flight(slope_deg, kind)
+    stairs = profile.placed[2]
+    a = math.radians(slope_deg)
+    # Two points on each of two successive treads, read off the profile the camera sees.
+    s = 2.0 + np.array([0.05, 0.25, 0.35, 0.55])
+    z = profile.height_at(s)
+    normal = np.array([-math.sin(a), math.cos(a)])
+    first, second = np.column_stack((s[:2], z[:2])) @ normal, np.column_stack((s[2:], z[2:])) @ normal
+    assert first[0] == pytest.approx(first[1], abs=1e-6) and second[0] == pytest.approx(second[1], abs=1e-6)
+    assert tread_plane_distance(stairs) == pytest.approx(abs(second[0] - first[0]), abs=1e-6)
+    if slope_deg == 0.0:
+        assert tread_plane_distance(stairs) == pytest.approx(0.15)

@@ -187,6 +187,7 @@ def estimate_stairs(
     edge_margin_m: float = 0.03,
     column_m: float = 0.01,
     max_points: int = 4000,
+    camera_at_origin: bool = True,
 ) -> StairEstimate | None:
     """Tread width and riser height from horizontal lines found as eq. 5 finds them.
 
@@ -196,6 +197,9 @@ def estimate_stairs(
     strongest pair of neighbouring lines decides: height always, width only when both lines
     visibly end (otherwise width is None: unknown, not guessed). A band of points with almost no
     extent in x is a slice of a riser, not a tread, and is ignored.
+
+    `camera_at_origin`: the points are the pipeline's, seen from the origin, so their noise lies
+    along rays through it (`ray_planes`); False for points from elsewhere (the paper's database).
     """
     if points_xz.shape[0] == 0:
         return None
@@ -230,13 +234,13 @@ def estimate_stairs(
         if all(tread_end_in_view(line, grid, edge_margin_m) for line in pair)
     ]
     widest_evidence = max(closed, key=lambda pair: min(pair[0].columns, pair[1].columns)) if closed else None
-    width, height = stair_dimensions(points_xz, strongest, widest_evidence, d)
+    width, height = stair_dimensions(points_xz, strongest, widest_evidence, d, camera_at_origin)
     return StairEstimate(width_m=width, height_m=height, lines=strongest)
 
 
 def stair_dimensions(
     points_xz: np.ndarray, strongest: tuple[TreadLine, TreadLine], widest_evidence: tuple[TreadLine, TreadLine] | None,
-    d: float,
+    d: float, camera_at_origin: bool = True,
 ) -> tuple[float | None, float]:  # fmt: skip
     """(tread width or None, riser height) from the chosen pairs of neighbouring treads.
 
@@ -246,9 +250,14 @@ def stair_dimensions(
     is ~5 mm of a 0.3 m tread. Width is measured along the treads, between where each ends.
     """
     low, high = strongest
-    slope = tread_slope(points_xz, strongest, d)
+    planes = ray_planes(points_xz, strongest, d) if camera_at_origin else None
+    if planes is not None:
+        slope, (offset_low, offset_high) = planes
+    else:
+        slope = tread_slope(points_xz, strongest, d)
+        offset_low, offset_high = low.z_median - slope * _mid_x(low), high.z_median - slope * _mid_x(high)
     scale = 1.0 / math.sqrt(1.0 + slope * slope)
-    height = ((high.z_median - slope * _mid_x(high)) - (low.z_median - slope * _mid_x(low))) * scale
+    height = (offset_high - offset_low) * scale
     width = None
     if widest_evidence is not None:
         a, b = widest_evidence
@@ -291,3 +300,71 @@ def tread_slope(points_xz: np.ndarray, lines: tuple[TreadLine, ...], d: float, m
     if sxx <= 0.0:
         return 0.0
     return max(-max_slope, min(max_slope, sxz / sxx))
+
+
+def ray_planes(points_xz: np.ndarray, lines: tuple[TreadLine, ...], d: float, max_slope: float = 0.14,
+               trim_m: float = 0.03, min_depth_m: float = 0.1, iterations: int = 3,
+               max_points_per_tread: int = 1000) -> tuple[float, list[float]] | None:  # fmt: skip
+    """Shared slope s and per-tread offsets a_k of the tread planes z = a_k + s x, fitted to the
+    range along each point's ray; None where the treads do not allow it.
+
+    A ToF camera's error is in range, along the ray from the camera (the origin). A least-squares
+    fit in x and z treats it as vertical, and on a far tread, seen at a grazing angle, range noise
+    is mostly in x: points pushed out along their rays drop below the tread's far end and tip the
+    fitted slope by several degrees (and the height by tens of percent). Here each tread's points
+    are chosen by their ray's direction, which noise leaves exact, and the residual is the range.
+    A tread less than `min_depth_m` below the camera is seen edge-on: no fit then.
+    """
+    x_all, z_all = points_xz[:, 0], points_xz[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = x_all / z_all
+    chosen, groups = [], []
+    for k, line in enumerate(lines):
+        lo, hi = line.x_min + trim_m, line.x_max - trim_m
+        if hi - lo < 0.05 or line.z_median > -min_depth_m:
+            return None
+        # Rays through the trimmed tread at its height: x / z between lo / z and hi / z (z < 0).
+        inside = np.abs(z_all - line.z_median) <= 2.0 * d
+        inside &= ratio <= lo / line.z_median
+        inside &= ratio >= hi / line.z_median
+        index = np.flatnonzero(inside)
+        if index.size < 5:
+            return None
+        # A few hundred rays fix a plane as well as thousands do, at a fraction of the cost.
+        index = index[:: -(-index.size // max_points_per_tread)]
+        chosen.append(index)
+        groups.append(np.full(index.size, k))
+    index, group = np.concatenate(chosen), np.concatenate(groups)
+    x, z = x_all[index].astype(np.float64), z_all[index].astype(np.float64)
+    rho = np.hypot(x, z)
+    cos, sin = x / rho, z / rho
+    slope, offsets = 0.0, np.array([line.z_median for line in lines])
+    count = len(lines)
+    weight_all = 1.0 / (rho * rho)  # range noise grows with range
+    for _ in range(iterations):
+        # Range predicted by the planes: rho = a / (sin - s cos); Gauss-Newton in (s, a_k).
+        d_offset = 1.0 / (sin - slope * cos)
+        residual = rho - offsets[group] * d_offset
+        # Points beyond 3 sigma of the relative residual (a riser's, a neighbour's) are out.
+        relative = np.abs(residual) / rho
+        sigma = 1.4826 * float(np.partition(relative, relative.size // 2)[relative.size // 2]) + 1e-4
+        weight = weight_all * (relative <= 3.0 * sigma)
+        d_slope = offsets[group] * cos * d_offset * d_offset
+        w_slope, w_offset = weight * d_slope, weight * d_offset
+        # The normal equations are an arrowhead (s couples to every a_k, the a_k to nothing else):
+        # eliminate the a_k and solve for s alone.
+        slope_slope, slope_rhs = float(w_slope @ d_slope), float(w_slope @ residual)
+        cross = np.bincount(group, weights=w_slope * d_offset, minlength=count)
+        diagonal = np.bincount(group, weights=w_offset * d_offset, minlength=count)
+        offset_rhs = np.bincount(group, weights=w_offset * residual, minlength=count)
+        if not np.all(diagonal > 0.0):
+            return None
+        reduced = slope_slope - float(cross @ (cross / diagonal))
+        if not reduced > 0.0:
+            return None
+        step = (slope_rhs - float(cross @ (offset_rhs / diagonal))) / reduced
+        slope += step
+        offsets = offsets + (offset_rhs - cross * step) / diagonal
+        if not math.isfinite(slope) or abs(slope) > max_slope:
+            return None
+    return slope, [float(a) for a in offsets]

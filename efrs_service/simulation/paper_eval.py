@@ -49,7 +49,7 @@ def evaluate_paper_features(
         if sample.label in (Terrain.UP_RAMP, Terrain.DOWN_RAMP):
             result.add(f"slope_{sample.label.label}", slope_deg(window.points), sample.slope_deg)
         elif sample.label.is_stairs:
-            stairs = estimate_stairs(window.points, inlier_distance_m, min_line_points)
+            stairs = estimate_stairs(window.points, inlier_distance_m, min_line_points, camera_at_origin=False)
             result.add(f"width_{sample.label.label}", None if stairs is None else stairs.width_m, sample.stair_width_m)
             result.add(f"height_{sample.label.label}", None if stairs is None else stairs.height_m, sample.stair_height_m)
     return result

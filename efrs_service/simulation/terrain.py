@@ -169,6 +169,17 @@ def _road_vertices(p: PlacedSegment, bump) -> tuple[np.ndarray, np.ndarray]:
     return s, z
 
 
+def tread_plane_distance(p: PlacedSegment) -> float:
+    """The riser height as the pipeline defines it: the perpendicular distance between successive
+    tread planes. Level treads: the riser. Treads sloping by a (rising along the walk) step up
+    by riser - tread tan(a) at the same x on up stairs, and down by riser + tread tan(a) on down
+    stairs (`_stair_vertices`), times cos(a) to the planes' normal."""
+    assert p.tread_m is not None and p.riser_m is not None
+    a = math.radians(p.tread_slope_deg)
+    sign = 1.0 if p.kind is Terrain.UP_STAIRS else -1.0
+    return (p.riser_m - sign * p.tread_m * math.tan(a)) * math.cos(a)
+
+
 def _stair_vertices(p: PlacedSegment) -> tuple[np.ndarray, np.ndarray]:
     assert p.tread_m is not None and p.riser_m is not None
     n = round((p.end_s - p.start_s) / p.tread_m)

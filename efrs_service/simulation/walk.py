@@ -63,7 +63,7 @@ from efrs_service.simulation.raycast import (
     raycast,
     render_frame,
 )
-from efrs_service.simulation.terrain import TerrainProfile, TerrainSegment, builtin_segments
+from efrs_service.simulation.terrain import TerrainProfile, TerrainSegment, builtin_segments, tread_plane_distance
 
 __all__ = [
     "DEFAULT_MOUNT",
@@ -301,7 +301,7 @@ def frame_truth(
     label = Terrain(int(np.argmax(fractions)))
     slope = width = height = None
     if seg is not None and seg.kind.is_stairs:
-        width, height = seg.tread_m, seg.riser_m
+        width, height = seg.tread_m, tread_plane_distance(seg)
     elif seg is not None:
         slope = seg.slope_deg
     nxt = bisect.bisect_right(transition_times, t_s)
