@@ -310,3 +310,43 @@ def test_riser_height_of_far_treads_with_range_noise_along_rays(tilt_deg: float)
         vertical_errors.append(abs(vertical.height_m - riser) / riser)
     assert np.median(errors) <= 0.03 and max(errors) <= 0.08, errors
     assert np.median(vertical_errors) > np.median(errors), (vertical_errors, errors)
+
+
+def _up_flight(rng: np.random.Generator, first_edge: float, near: float, far: float) -> np.ndarray:
+    """Up stairs (0.3 m treads, 0.15 m risers) below a camera at the origin, 0.5 m above the
+    first tread, sampled from `near` to `far`: treads and the riser faces between them."""
+    tread, riser = 0.3, 0.15
+    x = rng.uniform(near, far, 2000)
+    steps = np.floor((x - first_edge) / tread) + 1
+    flight = np.column_stack((x, -0.5 + steps * riser + rng.normal(0, 0.002, x.size)))
+    edges = first_edge + tread * np.arange(0, 3)
+    faces = [np.column_stack((np.full(300, e) + rng.normal(0, 0.002, 300),
+                              rng.uniform(-0.5 + k * riser, -0.5 + (k + 1) * riser, 300)))
+             for k, e in enumerate(edges) if near < e < far]  # fmt: skip
+    return np.vstack([flight, *faces])
+
+
+def test_a_tread_underfoot_cut_by_the_view_still_gives_the_riser_height() -> None:
+    """Issue 12 part 5: the view's near edge leaves 5 cm of the tread underfoot before the first
+    riser. Nothing lies below it, so it is a tread, and its level gives the height."""
+    points = _up_flight(np.random.default_rng(3), first_edge=0.25, near=0.20, far=0.52)
+    est = estimate_stairs(points, 0.02, 10)
+    assert est is not None and est.height_m == pytest.approx(0.15, rel=0.03), est
+    # The tread's far end (0.55 m) is out of view: no width is guessed.
+    assert est.width_m is None
+
+
+def test_a_slice_of_a_riser_is_no_tread_and_stray_points_end_no_tread() -> None:
+    """A riser's face spread in x by noise is no tread (there is more face beneath it), and a
+    few stray points above a tread's cut end do not make it end at a riser."""
+    rng = np.random.default_rng(4)
+    tread = np.column_stack((rng.uniform(0.3, 0.6, 600), -0.5 + rng.normal(0, 0.002, 600)))
+    # A face 0.3 m tall at 0.6 m, 6 cm thick in x (grazing-ray noise), and a second tread beyond.
+    face = np.column_stack((0.6 + rng.uniform(0.0, 0.06, 1500), rng.uniform(-0.5, -0.2, 1500)))
+    upper = np.column_stack((rng.uniform(0.66, 0.75, 300), -0.2 + rng.normal(0, 0.002, 300)))
+    stray = np.array([[0.74, -0.14], [0.745, -0.13]])
+    est = estimate_stairs(np.vstack((tread, face, upper, stray)), 0.02, 10)
+    # The face is taller than a riser can be, and its slices are no treads: whatever pair is
+    # found, it is the two treads 0.3 m apart, and the upper one's end is cut by the view.
+    assert est is not None and est.height_m == pytest.approx(0.3, rel=0.03), est
+    assert est.width_m is None

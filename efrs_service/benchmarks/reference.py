@@ -19,7 +19,14 @@ from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.estimate import Estimate, InvalidReason
 from efrs_service.perception.pipeline import Pipeline, SideView, check_frame
 from efrs_service.perception.projection import Window
-from efrs_service.perception.stairs import StairEstimate, TreadLine, stair_dimensions
+from efrs_service.perception.stairs import (
+    StairEstimate,
+    TreadLine,
+    is_cut_tread,
+    is_face_slice,
+    stair_dimensions,
+    tread_end_in_view,
+)
 
 
 def quaternion_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> np.ndarray:
@@ -157,8 +164,7 @@ def slope_deg(points_xz: np.ndarray) -> float | None:
 class _Grid:
     """The window's points on a z-row by x-column occupancy grid (no sorting of the points).
 
-    Rows are 2d / rows_per_band tall, columns `column_m` wide. Per row it keeps the farthest
-    occupied column, with running maxima from below and from above for the tread-end tests.
+    Rows are 2d / rows_per_band tall, columns `column_m` wide.
     """
 
     def __init__(self, points_xz: np.ndarray, d: float, column_m: float, rows_per_band: int) -> None:
@@ -176,11 +182,6 @@ class _Grid:
         n_rows = int(self.rows.max()) + rows_per_band + 1
         self.occupied = np.zeros((n_rows, int(self.cols.max()) + 1), dtype=np.int32)
         self.occupied[self.rows, self.cols] = 1
-        any_col = self.occupied.any(axis=1)
-        last_col = self.occupied.shape[1] - 1 - np.argmax(self.occupied[:, ::-1], axis=1)
-        row_max_col = np.where(any_col, last_col, -1)
-        self.max_col_up_to = np.maximum.accumulate(row_max_col)
-        self.max_col_from = np.maximum.accumulate(row_max_col[::-1])[::-1]
 
     def row_of(self, z: float) -> int:
         return int(np.floor((z - self.z0) / self.step))
@@ -226,23 +227,12 @@ def _tread_lines(grid: _Grid, count: int) -> list[TreadLine]:
         z_median = _weighted_median_z(grid.z[members], grid.cols[members], centre - d, d / 40.0)
         lines.append(TreadLine(z_median, float(band_x.max()), int(band_x.size), float(band_x.min()), int(scores[start])))
         # A tread thicker than the band (noise, a slight tilt) would be found again just above
-        # or below: bands within a band's height of this one are out. Risers are far taller.
-        scores[max(0, start - 2 * k + 1) : start + 2 * k] = -1
+        # or below: bands centred within 1.5 bands (3d) of this tread's own height are out. Counted
+        # from the height, not from the band's start, which may lie half a band below it: from
+        # there, the next tread of a 10 cm riser was out too.
+        centred = core + half // 2 - k // 2
+        scores[max(0, centred - 3 * k // 2 + 1) : max(0, centred + 3 * k // 2)] = -1
     return lines
-
-
-def tread_end_in_view(line: TreadLine, grid: _Grid, margin_m: float) -> bool:
-    """True when the line visibly ends at a riser going up or a drop to a lower tread.
-
-    Otherwise its x_max is where the field of view or the window cut it, which says nothing
-    about the tread. Judged on the grid: a riser is something above the line (beyond d) that
-    reaches back to the line's end, a drop is something below it that lies beyond the end.
-    """
-    above = grid.row_of(line.z_median + grid.d) + 1
-    below = grid.row_of(line.z_median - grid.d) - 1
-    riser_up = above < grid.max_col_from.shape[0] and grid.max_col_from[max(above, 0)] >= grid.col_of(line.x_max - margin_m)
-    drop_down = below >= 0 and grid.max_col_up_to[min(below, grid.max_col_up_to.shape[0] - 1)] > grid.col_of(line.x_max)
-    return bool(riser_up or drop_down)
 
 
 def estimate_stairs(
@@ -255,6 +245,7 @@ def estimate_stairs(
     edge_margin_m: float = 0.03,
     column_m: float = 0.01,
     max_points: int = 4000,
+    min_cut_tread_m: float = 0.04,
 ) -> StairEstimate | None:
     """Tread width and riser height from horizontal lines found as eq. 5 finds them.
 
@@ -272,10 +263,16 @@ def estimate_stairs(
         # even stride over the raster order thins them uniformly and keeps the stage fast.
         points_xz = points_xz[:: -(-points_xz.shape[0] // max_points)]
     grid = _Grid(points_xz, d, column_m, rows_per_band=8)
+    found = _tread_lines(grid, max_lines)
+    lowest = min(found, key=lambda line: line.z_median) if found else None
     lines = [
         line
-        for line in _tread_lines(grid, max_lines)
-        if line.inliers >= min_line_points and line.columns * column_m >= min_tread_m
+        for line in found
+        if line.inliers >= min_line_points and (
+            line.columns * column_m >= min_tread_m
+            or (line is lowest and line.columns * column_m >= min_cut_tread_m and is_cut_tread(line, grid))
+        )
+        and not is_face_slice(line, grid)  # type: ignore[arg-type]
     ]
     lines.sort(key=lambda line: line.z_median)
     pairs = [
@@ -294,6 +291,8 @@ def estimate_stairs(
     widest_evidence = max(closed, key=lambda pair: min(pair[0].columns, pair[1].columns)) if closed else None
     # The riser and tread definitions are production's (they are not what the rewrite sped up).
     width, height = stair_dimensions(points_xz, strongest, widest_evidence, d)
+    if width is not None and width < min_tread_m:
+        width = None
     return StairEstimate(width_m=width, height_m=height, lines=strongest)
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
-from functools import cached_property
 
 import cv2
 import numpy as np
@@ -35,8 +34,7 @@ class StairEstimate:
 class _Grid:
     """The window's points on a z-row by x-column occupancy grid (no sorting of the points).
 
-    Rows are 2d / rows_per_band tall, columns `column_m` wide. Per row it keeps the farthest
-    occupied column, for the tread-end tests.
+    Rows are 2d / rows_per_band tall, columns `column_m` wide.
     """
 
     def __init__(self, points_xz: np.ndarray, d: float, column_m: float, rows_per_band: int) -> None:
@@ -56,22 +54,6 @@ class _Grid:
         # Flat indices into bool cells: a 2D fancy assignment into int32 costs several times more.
         self.occupied = np.zeros((n_rows, n_cols), dtype=bool)
         self.occupied.reshape(-1)[self.rows * n_cols + self.cols] = True
-
-    @cached_property
-    def _farthest(self) -> np.ndarray:
-        """Per row, 1 + its farthest occupied column; 0 for an empty row."""
-        n_cols = self.occupied.shape[1]
-        column = np.arange(1, n_cols + 1, dtype=np.int16 if n_cols < 2**15 else np.intp)
-        return (self.occupied * column).max(axis=1)
-
-    def farthest_col_from(self, row: int) -> int:
-        """The farthest occupied column in rows >= row (-1 if none); only a few rows are asked
-        about, so a maximum over the rows each time beats running maxima of every row."""
-        return int(self._farthest[row:].max()) - 1
-
-    def farthest_col_up_to(self, row: int) -> int:
-        """The farthest occupied column in rows <= row (-1 if none)."""
-        return int(self._farthest[: row + 1].max()) - 1
 
     def row_of(self, z: float) -> int:
         return math.floor((z - self.z0) / self.step)
@@ -135,8 +117,11 @@ def _bands(grid: _Grid, count: int) -> tuple[list[float], list[int]]:
         centres.append(grid.z0 + (core + 0.5 * half) * grid.step)
         columns.append(best)
         # A tread thicker than the band (noise, a slight tilt) would be found again just above
-        # or below: bands within a band's height of this one are out. Risers are far taller.
-        scores[max(0, start - 2 * k + 1) : start + 2 * k] = -1
+        # or below: bands centred within 1.5 bands (3d) of this tread's own height are out. Counted
+        # from the height, not from the band's start, which may lie half a band below it: from
+        # there, the next tread of a 10 cm riser was out too.
+        centred = core + half // 2 - k // 2
+        scores[max(0, centred - 3 * k // 2 + 1) : max(0, centred + 3 * k // 2)] = -1
     return centres, columns
 
 
@@ -162,19 +147,51 @@ def _weighted_median_z(z: np.ndarray, cols: np.ndarray, lo: float, resolution: f
     return lo + (int(cumulative.searchsorted(0.5 * cumulative[-1])) + 0.5) * resolution
 
 
-def tread_end_in_view(line: TreadLine, grid: _Grid, margin_m: float) -> bool:
+def is_cut_tread(line: TreadLine, grid: _Grid) -> bool:
+    """The tread underfoot, cut by the near edge of the view, can show only a few centimetres in
+    front of the first riser. A band that short is a tread only if nothing lies below it, which no
+    slice of a riser can pass; its level is all a riser height needs."""
+    return grid.row_of(line.z_median - 2.0 * grid.d) < 0
+
+
+def _rows(grid: _Grid, low_z: float | None, high_z: float | None) -> slice:
+    """The grid rows from height low_z to high_z (None: open), clipped to the grid."""
+    n_rows = grid.occupied.shape[0]
+    first = 0 if low_z is None else min(max(grid.row_of(low_z), 0), n_rows)
+    last = n_rows if high_z is None else min(max(grid.row_of(high_z) + 1, 0), n_rows)
+    return slice(first, last)
+
+
+def is_face_slice(line: TreadLine, grid: _Grid) -> bool:
+    """True when most of the line's columns go on below it: a slice of a riser or a wall, which
+    noise along grazing rays can spread over several centimetres of x. Nothing lies beneath a
+    tread at its own x; the stair is solid there."""
+    d = grid.d
+    first, last = grid.col_of(line.x_min), grid.col_of(line.x_max) + 1
+    band = grid.occupied[_rows(grid, line.z_median - d, line.z_median + d), first:last].any(axis=0)
+    beneath = grid.occupied[_rows(grid, line.z_median - 3.0 * d, line.z_median - 2.0 * d), first:last].any(axis=0)
+    columns = int(np.count_nonzero(band))
+    return columns > 0 and int(np.count_nonzero(band & beneath)) >= 0.5 * columns
+
+
+def tread_end_in_view(line: TreadLine, grid: _Grid, margin_m: float, min_cells: int = 3) -> bool:
     """True when the line visibly ends at a riser going up or a drop to a lower tread.
 
     Otherwise its x_max is where the field of view or the window cut it, which says nothing
-    about the tread. Judged on the grid: a riser is something above the line (beyond d) that
-    reaches back to the line's end, a drop is something below it that lies beyond the end.
+    about the tread. Judged on the grid: a riser is something above the line that reaches back to
+    the line's end, a drop is something below it that lies beyond the end. Above means beyond
+    2d, past the tread's own noise, and something means `min_cells` occupied cells, not a stray
+    point or two.
     """
-    above = grid.row_of(line.z_median + grid.d) + 1
-    below = grid.row_of(line.z_median - grid.d) - 1
-    n_rows = grid.occupied.shape[0]
-    if above < n_rows and grid.farthest_col_from(max(above, 0)) >= grid.col_of(line.x_max - margin_m):
+    d = grid.d
+    n_cols = grid.occupied.shape[1]
+    end = min(max(grid.col_of(line.x_max - margin_m), 0), n_cols)
+    above = grid.occupied[_rows(grid, line.z_median + 2.0 * d, None), end:]
+    if int(np.count_nonzero(above)) >= min_cells:
         return True  # a riser going up
-    return below >= 0 and grid.farthest_col_up_to(min(below, n_rows - 1)) > grid.col_of(line.x_max)
+    beyond = min(max(grid.col_of(line.x_max) + 1, 0), n_cols)
+    below = grid.occupied[_rows(grid, None, line.z_median - 2.0 * d), beyond:]
+    return int(np.count_nonzero(below)) >= min_cells
 
 
 def estimate_stairs(
@@ -188,6 +205,7 @@ def estimate_stairs(
     column_m: float = 0.01,
     max_points: int = 4000,
     camera_at_origin: bool = True,
+    min_cut_tread_m: float = 0.04,
 ) -> StairEstimate | None:
     """Tread width and riser height from horizontal lines found as eq. 5 finds them.
 
@@ -212,12 +230,16 @@ def estimate_stairs(
     # A band's columns are known before its points are looked at: bands too short for a tread
     # (and, below, too few of them for a pair) cost nothing more.
     wide = [i for i, n in enumerate(columns) if n * column_m >= min_tread_m]
-    if len(wide) < 2:
+    lowest = min(range(len(centres)), key=centres.__getitem__) if centres else -1
+    cut = bool(wide) and lowest not in wide and columns[lowest] * column_m >= min_cut_tread_m
+    if len(wide) + cut < 2:
         return None
+    kept = [*wide, lowest] if cut else wide
     lines = [
         line
-        for line in _line_statistics(grid, [centres[i] for i in wide], [columns[i] for i in wide])
-        if line.inliers >= min_line_points
+        for line in _line_statistics(grid, [centres[i] for i in kept], [columns[i] for i in kept])
+        if line.inliers >= min_line_points and (line.columns * column_m >= min_tread_m or is_cut_tread(line, grid))
+        and not is_face_slice(line, grid)
     ]
     lines.sort(key=lambda line: line.z_median)
     pairs = [
@@ -235,6 +257,8 @@ def estimate_stairs(
     ]
     widest_evidence = max(closed, key=lambda pair: min(pair[0].columns, pair[1].columns)) if closed else None
     width, height = stair_dimensions(points_xz, strongest, widest_evidence, d, camera_at_origin)
+    if width is not None and width < min_tread_m:
+        width = None  # no tread is that short: an end test was fooled, and a guess is worse than none
     return StairEstimate(width_m=width, height_m=height, lines=strongest)
 
 
