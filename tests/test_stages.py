@@ -350,3 +350,24 @@ def test_a_slice_of_a_riser_is_no_tread_and_stray_points_end_no_tread() -> None:
     # found, it is the two treads 0.3 m apart, and the upper one's end is cut by the view.
     assert est is not None and est.height_m == pytest.approx(0.3, rel=0.03), est
     assert est.width_m is None
+
+
+def _one_tread_between_risers(rng: np.random.Generator, view_top_z: float, edge_on_next: bool) -> np.ndarray:
+    """Climbing: one tread (0.4-0.7 m, 0.2 m below the camera) between the riser below it and the
+    riser above it, whose top (the nosing, 0.15 m up) is where the next tread starts, seen edge-on
+    if `edge_on_next`. The view's top edge cuts everything above `view_top_z`."""
+    tread = np.column_stack((rng.uniform(0.4, 0.7, 800), -0.2 + rng.normal(0, 0.002, 800)))
+    face = np.column_stack((0.7 + rng.normal(0, 0.002, 600), rng.uniform(-0.2, -0.05, 600)))
+    parts = [tread, face[face[:, 1] <= view_top_z]]
+    if edge_on_next:
+        parts.append(np.column_stack((rng.uniform(0.71, 0.78, 40), -0.05 + rng.normal(0, 0.002, 40))))
+    return np.vstack(parts)
+
+
+def test_a_riser_whose_nosing_is_seen_gives_the_height_with_one_tread() -> None:
+    """Issue 12 part 5: a riser and the levels of its two treads are what a height needs; the upper
+    tread's level may be its nosing, seen where rays pass over the face's top to what lies beyond."""
+    est = estimate_stairs(_one_tread_between_risers(np.random.default_rng(5), 0.0, True), 0.02, 10)
+    assert est is not None and est.height_m == pytest.approx(0.15, rel=0.03) and est.width_m is None, est
+    # The same face cut by the view's top, with no ray over it, is no height: it would be a guess.
+    assert estimate_stairs(_one_tread_between_risers(np.random.default_rng(5), -0.09, False), 0.02, 10) is None

@@ -22,6 +22,7 @@ from efrs_service.perception.projection import Window
 from efrs_service.perception.stairs import (
     StairEstimate,
     TreadLine,
+    face_estimate,
     is_cut_tread,
     is_face_slice,
     stair_dimensions,
@@ -281,7 +282,7 @@ def estimate_stairs(
         if high.z_median - low.z_median >= min_riser_m
     ]
     if not pairs:
-        return None
+        return face_estimate(points_xz, lines, grid, min_riser_m, min_tread_m)  # type: ignore[arg-type]
     strongest = max(pairs, key=lambda pair: min(pair[0].columns, pair[1].columns))
     closed = [
         pair

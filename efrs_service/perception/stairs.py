@@ -232,7 +232,7 @@ def estimate_stairs(
     wide = [i for i, n in enumerate(columns) if n * column_m >= min_tread_m]
     lowest = min(range(len(centres)), key=centres.__getitem__) if centres else -1
     cut = bool(wide) and lowest not in wide and columns[lowest] * column_m >= min_cut_tread_m
-    if len(wide) + cut < 2:
+    if not wide:
         return None
     kept = [*wide, lowest] if cut else wide
     lines = [
@@ -248,7 +248,7 @@ def estimate_stairs(
         if high.z_median - low.z_median >= min_riser_m
     ]
     if not pairs:
-        return None
+        return face_estimate(points_xz, lines, grid, min_riser_m, min_tread_m, camera_at_origin)
     strongest = max(pairs, key=lambda pair: min(pair[0].columns, pair[1].columns))
     closed = [
         pair
@@ -260,6 +260,53 @@ def estimate_stairs(
     if width is not None and width < min_tread_m:
         width = None  # no tread is that short: an end test was fooled, and a guess is worse than none
     return StairEstimate(width_m=width, height_m=height, lines=strongest)
+
+
+def riser_face_top(line: TreadLine, grid: _Grid, max_riser_m: float = 0.25, margin_m: float = 0.03,
+                   min_points: int = 10, min_cells: int = 3) -> float | None:  # fmt: skip
+    """The height of the nosing above `line`'s end, from the riser face rising there; None unless
+    the face visibly ends in a nosing.
+
+    Climbing, the treads above the camera's height face away from it: it sees their risers, and
+    between two risers one tread at most. A riser from a tread to its top is then the height, if
+    the top is the nosing and not where the view ends: a ray that passed over the face's top and
+    met something beyond it (the next tread edge-on, the next riser) says the face ended there;
+    a view cut at the top has no ray above it.
+    """
+    d = grid.d
+    face = np.abs(grid.x - line.x_max) <= margin_m
+    face &= grid.z > line.z_median + 2.0 * d
+    face &= grid.z <= line.z_median + max_riser_m + d
+    z_face = grid.z[face]
+    if z_face.size < min_points:
+        return None
+    # The face must rise from the tread without a gap bigger than a band (a wall's patch is no riser).
+    rows = np.unique(((z_face - grid.z0) / grid.step).astype(np.intp))
+    if rows[0] > grid.row_of(line.z_median + 3.0 * d) or np.any(np.diff(rows) > grid.rows_per_band):
+        return None
+    top = float(np.partition(z_face, z_face.size - 1 - z_face.size // 100)[z_face.size - 1 - z_face.size // 100])
+    beyond = grid.occupied[_rows(grid, top - d, top + 2.0 * d), min(max(grid.col_of(line.x_max + margin_m) + 1, 0),
+                                                                   grid.occupied.shape[1]):]  # fmt: skip
+    return top if int(np.count_nonzero(beyond)) >= min_cells else None
+
+
+def face_estimate(points_xz: np.ndarray, lines: list[TreadLine], grid: _Grid, min_riser_m: float, min_tread_m: float,
+                  camera_at_origin: bool = True) -> StairEstimate | None:  # fmt: skip
+    """A riser height from one tread and the riser face rising from its end (`riser_face_top`):
+    the widest tread that has one. Width is unknown with one tread."""
+    for line in sorted(lines, key=lambda line: -line.columns):
+        if line.columns * grid.column_m < min_tread_m:
+            continue
+        top = riser_face_top(line, grid)
+        if top is None or top - line.z_median < min_riser_m:
+            continue
+        planes = ray_planes(points_xz, (line,), grid.d) if camera_at_origin else None
+        slope, offset = (planes[0], planes[1][0]) if planes is not None else (0.0, line.z_median)
+        # The upper tread's plane passes through the nosing, parallel to this one.
+        height = (top - slope * line.x_max - offset) / math.sqrt(1.0 + slope * slope)
+        nosing = TreadLine(top, line.x_max, 0, line.x_max, 0)
+        return StairEstimate(width_m=None, height_m=height, lines=(line, nosing))
+    return None
 
 
 def stair_dimensions(
