@@ -19,8 +19,18 @@ from efrs_service.errors import ConfigError, UsageError
 log = logging.getLogger("efrs")
 
 
+DESCRIPTION = (
+    "EFRS service: the terrain ahead of a powered lower-limb prosthesis (level ground, up or down "
+    "stairs, up or down ramps) with its ramp slope, tread width and riser height, from a pmd pico "
+    "flexx depth camera and an Xsens MTi IMU on the knee, at up to 40 Hz. Serve it live (REST, "
+    "WebSocket, status page), record and replay sensor data, and train, evaluate and benchmark "
+    "the perception offline."
+)
+EPILOG = "Start with `efrs serve` (config.yaml's source: live sensors or a replayed recording), or `efrs demo`."
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="efrs", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="efrs", description=DESCRIPTION, epilog=EPILOG)
     parser.add_argument("--version", action="version", version=f"efrs {__version__}")
     parser.add_argument("--config", default=None, help="path to config.yaml (default: the project's)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG")

@@ -93,3 +93,15 @@ def test_simulate_paper_writes_database_and_errors(tmp_path: Path, capsys) -> No
     assert errors["width_down_stairs"]["max_pct"] < 2.0
     assert errors["height_up_stairs"]["max_pct"] < 5.0
     assert "slope_up_ramp" in capsys.readouterr().out
+
+
+def test_help_says_what_the_tool_does(capsys) -> None:
+    """`efrs --help` opens with what the tool is for, not with the code's layout."""
+    with pytest.raises(SystemExit) as exited:
+        main(["--help"])
+    assert exited.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    description = text.split("positional arguments:")[0]
+    assert "prosthesis" in description and "depth camera" in description and "IMU" in description
+    assert "lives in" not in description and "efrs_service/" not in description
+    assert description.rstrip().endswith("offline.")

@@ -56,3 +56,27 @@ def test_cnn_bench_reports_the_paced_pipeline_beside_the_back_to_back_one() -> N
     assert cold.count == 60 and 0 < cold.median <= cold.p99
     assert cold.extra["back_to_back_median_ms"] == round(hot.median, 4)
     assert math.isclose(cold.extra["paced_over_back_to_back"], cold.median / hot.median, rel_tol=0.01, abs_tol=0.01)
+
+
+def test_profile_writes_where_the_time_goes(tmp_path) -> None:
+    """`efrs bench --profile DIR`: the raw cProfile and a summary whose per-file lines count the
+    numpy calls a stage makes to that stage's file."""
+    import pstats
+
+    import numpy as np
+
+    from efrs_service.benchmarks.profiling import profiled
+    from efrs_service.cli import build_parser
+    from efrs_service.perception.stairs import estimate_stairs
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0.3, 1.3, 3000)
+    points = np.column_stack((x, -0.5 + 0.15 * np.floor((x - 0.3) / 0.3) + rng.normal(0, 0.002, x.size)))
+    result = profiled("stairs", tmp_path, lambda: [estimate_stairs(points, 0.02, 10) for _ in range(20)])
+    assert len(result) == 20 and result[0] is not None
+    assert pstats.Stats(str(tmp_path / "stairs.prof")).total_tt > 0
+    summary = (tmp_path / "stairs.txt").read_text()
+    stage = next(line for line in summary.splitlines() if line.endswith("efrs_service/perception/stairs.py"))
+    assert float(stage.split()[0]) > 0.0 and "functions by tottime" in summary and "functions by cumulative" in summary
+    args = build_parser().parse_args(["bench", "--only", "pipeline", "--profile", str(tmp_path)])
+    assert args.profile == tmp_path

@@ -8,9 +8,12 @@ import importlib
 import json
 import os
 import pkgutil
+from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 from efrs_service import benchmarks
+from efrs_service.benchmarks.profiling import profiled
 from efrs_service.benchmarks.timing import BenchResult
 from efrs_service.errors import UsageError
 from efrs_service.sensing.factory import driver_benchmarks
@@ -21,6 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON document instead of a table")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (for smoke tests)")
     p.add_argument("--only", default=None, help="comma-separated benchmark module names")
+    p.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                   help="run each module under cProfile; write DIR/<module>.prof and a summary per stage (.txt)")
     p.set_defaults(func=run)
 
 
@@ -28,7 +33,7 @@ def _available() -> dict[str, ModuleType]:
     found = {
         m.name: importlib.import_module(f"{benchmarks.__name__}.{m.name}")
         for m in pkgutil.iter_modules(benchmarks.__path__)
-        if m.name != "timing"
+        if m.name not in ("timing", "profiling")
     }
     found.update(driver_benchmarks())
     return dict(sorted(found.items()))
@@ -47,20 +52,29 @@ def _modules(only: str | None) -> list[ModuleType]:
     return [available[n] for n in names]
 
 
+def _short(value: Any) -> Any:
+    """A float to the four figures a benchmark on a shared machine can mean."""
+    return f"{value:.4g}" if isinstance(value, float) else value
+
+
 def run(args: argparse.Namespace) -> int:
     # One core, as the targets are stated: keep BLAS/onnxruntime from spreading out.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     results: list[BenchResult] = []
     for module in _modules(args.only):
-        results.extend(module.run(quick=args.quick))
+        if args.profile is not None:
+            name = module.__name__.rsplit(".", 1)[-1]
+            results.extend(profiled(name, args.profile, lambda m=module: m.run(quick=args.quick)))
+        else:
+            results.extend(module.run(quick=args.quick))
     if args.json:
         print(json.dumps([r.to_dict() for r in results], indent=2))
     else:
         print(f"{'benchmark':44s} {'median':>10s} {'p99':>10s} {'n':>6s}  target")
         for r in results:
             verdict = "" if r.passed is None else ("  PASS" if r.passed else "  FAIL")
-            extra = "  " + " ".join(f"{k}={v}" for k, v in r.extra.items()) if r.extra else ""
+            extra = "  " + " ".join(f"{k}={_short(v)}" for k, v in r.extra.items()) if r.extra else ""
             print(
                 f"{r.name:44s} {r.median:10.4g} {r.p99:10.4g} {r.count:6d}  "
                 f"{r.unit}  {r.target or ''}{verdict}{extra}"
