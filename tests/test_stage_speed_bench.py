@@ -80,3 +80,19 @@ def test_profile_writes_where_the_time_goes(tmp_path) -> None:
     assert float(stage.split()[0]) > 0.0 and "functions by tottime" in summary and "functions by cumulative" in summary
     args = build_parser().parse_args(["bench", "--only", "pipeline", "--profile", str(tmp_path)])
     assert args.profile == tmp_path
+
+
+def test_scaling_bench_renders_each_sensor_and_fits_cost_to_points() -> None:
+    """`efrs bench --only scaling`: the same walk at three resolutions; more pixels, more valid
+    points, and figures per 10k points from one linear fit."""
+    from efrs_service.benchmarks import scaling
+
+    results = scaling.run(quick=True)
+    assert [r.name.split(", ")[-1] for r in results] == list(scaling.SENSORS)
+    points = [r.extra["valid_points_median"] for r in results]
+    assert points[0] < points[1] < points[2], points
+    for r in results:
+        assert r.unit == "ms" and r.count > 0 and 0 < r.median <= r.p99, r
+        assert r.extra["ms_per_10k_points"] > 0 and r.extra["fit_ms_per_10k_points"] > 0
+    assert results[-1].target == "median <= 1 ms" and results[-1].passed is not None
+    assert all(r.target is None for r in results[:-1])

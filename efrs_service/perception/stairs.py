@@ -374,7 +374,7 @@ def tread_slope(points_xz: np.ndarray, lines: tuple[TreadLine, ...], d: float, m
 
 
 def ray_planes(points_xz: np.ndarray, lines: tuple[TreadLine, ...], d: float, max_slope: float = 0.14,
-               trim_m: float = 0.03, min_depth_m: float = 0.1, iterations: int = 3,
+               trim_m: float = 0.03, min_depth_m: float = 0.1, iterations: int = 2,
                max_points_per_tread: int = 1000) -> tuple[float, list[float]] | None:  # fmt: skip
     """Shared slope s and per-tread offsets a_k of the tread planes z = a_k + s x, fitted to the
     range along each point's ray; None where the treads do not allow it.

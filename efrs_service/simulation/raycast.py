@@ -35,10 +35,14 @@ class Intrinsics:
 
     @classmethod
     def pico_flexx(cls, fov_h_deg: float = 62.0, fov_v_deg: float = 45.0) -> Intrinsics:
-        w, h = PICO_FLEXX_WIDTH, PICO_FLEXX_HEIGHT
-        fx = (w / 2) / math.tan(math.radians(fov_h_deg) / 2)
-        fy = (h / 2) / math.tan(math.radians(fov_v_deg) / 2)
-        return cls(w, h, fx, fy, w / 2, h / 2)
+        return cls.from_fov(PICO_FLEXX_WIDTH, PICO_FLEXX_HEIGHT, fov_h_deg, fov_v_deg)
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, fov_h_deg: float, fov_v_deg: float) -> Intrinsics:
+        """A pinhole camera of `width` x `height` pixels and this field of view, centred."""
+        fx = (width / 2) / math.tan(math.radians(fov_h_deg) / 2)
+        fy = (height / 2) / math.tan(math.radians(fov_v_deg) / 2)
+        return cls(width, height, fx, fy, width / 2, height / 2)
 
     def ray_table(self) -> np.ndarray:
         """(H, W, 3) ray directions in the camera frame with z = 1 (read-only, cached)."""
