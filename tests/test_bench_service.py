@@ -14,7 +14,7 @@ from efrs_service.benchmarks.clients import CLIENT_NICE, raised_priority
 from efrs_service.benchmarks.timing import BenchResult
 
 NAMES = ["service.capture_to_ws_ms", "service.rest_estimate_ms", "service.loop_rate_hz",
-         "service.cpu_percent_of_one_core"]  # fmt: skip
+         "service.cpu_percent_of_one_core", "service.rss_mb"]  # fmt: skip
 
 
 @pytest.mark.timeout(90)
@@ -28,8 +28,10 @@ def test_service_bench_measures_and_leaves_no_server() -> None:
         assert result.count > 0, result
         assert isinstance(result.passed, bool), result
     assert run.messages > 0
-    ws, rest, loop, cpu = run.results
+    ws, rest, loop, cpu, rss = run.results
     assert ws.extra["clients"] == 4 and ws.extra["messages"] == run.messages
+    # A Python process with numpy, OpenCV and onnxruntime loaded holds tens of MB at least.
+    assert 30 < rss.median <= rss.p99, rss
     assert 0 < ws.median <= ws.p99
     assert rest.extra["errors"] == 0
     assert loop.median > 0 and cpu.median > 0

@@ -40,6 +40,10 @@ from efrs_service.config import load_config
 from efrs_service.errors import UsageError
 
 FPS = 45.0
+# Issue 13's figures for the whole service (the first service issue's were p50 3 / p99 10 ms, 25 %).
+WS_P50_MAX_MS, WS_P99_MAX_MS = 3.0, 5.0
+CPU_MAX_PCT = 15.0
+RSS_MAX_MB = 250.0
 # 45 Hz would do on paper, but the token bucket runs on receipt times, and camera jitter
 # (5-15 ms in the simulator) brings two frames closer than 1/45 s often enough to drain it.
 MAX_RATE_HZ = 60.0
@@ -69,6 +73,7 @@ class _Load:
     server_cpu_s: float
     bench_cpu_s: float
     thread_cpu_s: dict[str, float]  # by thread name, over the window
+    server_rss_kb: tuple[int, int] = (0, 0)  # (resident now, peak resident) at the window's end
 
 
 @dataclass
@@ -191,6 +196,12 @@ def thread_cpu_seconds(pid: int) -> dict[int, float]:
     return out
 
 
+def resident_kb(pid: int) -> tuple[int, int]:
+    """(VmRSS, VmHWM) of `pid` in kB: resident memory now and its peak so far."""
+    fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines() if ":" in line)
+    return int(fields["VmRSS"].split()[0]), int(fields["VmHWM"].split()[0])
+
+
 def cpu_seconds(pid: int) -> float:
     """utime + stime of every thread of `pid` so far."""
     stat = Path(f"/proc/{pid}/stat").read_text()
@@ -225,6 +236,7 @@ async def _load(base: str, pid: int, clients: int, poll_hz: float, warmup_s: flo
                 window.open = False
                 cpu1, bench1, t1_ns = cpu_seconds(pid), time.process_time(), time.monotonic_ns()
                 threads1 = thread_cpu_seconds(pid)
+                rss_kb = resident_kb(pid)
                 s2 = time.monotonic()
                 after = (await control.get("/api/v1/status")).raise_for_status().json()
                 s3 = time.monotonic()
@@ -249,7 +261,7 @@ async def _load(base: str, pid: int, clients: int, poll_hz: float, warmup_s: flo
         by_name[name] = by_name.get(name, 0.0) + seconds - threads0.get(tid, 0.0)
     return _Load(received, [ms for ms, status in in_window if status == 200],
                  sum(1 for _, status in in_window if status != 200), (t1_ns - t0_ns) / 1e9, before, after,
-                 (s2 + s3 - s0 - s1) / 2, cpu1 - cpu0, bench1 - bench0, by_name)  # fmt: skip
+                 (s2 + s3 - s0 - s1) / 2, cpu1 - cpu0, bench1 - bench0, by_name, rss_kb)  # fmt: skip
 
 
 def _delta(load: _Load, *keys: str) -> int:
@@ -308,8 +320,9 @@ def _results(load: _Load, clients: int, poll_hz: float) -> tuple[list[BenchResul
 
     results = [
         BenchResult(
-            "service.capture_to_ws_ms", "ms", ws_p50, ws_p99, len(latencies), "p50 <= 3 ms, p99 <= 10 ms",
-            bool(ws_p50 <= 3.0 and ws_p99 <= 10.0),
+            "service.capture_to_ws_ms", "ms", ws_p50, ws_p99, len(latencies),
+            f"p50 <= {WS_P50_MAX_MS:g} ms, p99 <= {WS_P99_MAX_MS:g} ms",
+            bool(ws_p50 <= WS_P50_MAX_MS and ws_p99 <= WS_P99_MAX_MS),
             {"clients": clients, "messages": messages, "no_frame": no_frame, "per_client_min": min(per_client, default=0),
              "conflated": _delta(load, "clients", "conflated"), "poll_hz": poll_hz, "ws_compression": "none",
              "max_ms": round(float(np.max(ws)), 3), **_split("capture_to_publish", processing),
@@ -332,10 +345,15 @@ def _results(load: _Load, clients: int, poll_hz: float) -> tuple[list[BenchResul
         # them, and the whole process is reported beside it.
         BenchResult(
             "service.cpu_percent_of_one_core", "%", service_pct, service_pct, 1,
-            "<= 25 % (without the replay stand-in's threads)", bool(service_pct <= 25.0),
+            f"<= {CPU_MAX_PCT:g} % (without the replay stand-in's threads)", bool(service_pct <= CPU_MAX_PCT),
             {"window_s": round(load.window_s, 2), "whole_process_pct": round(cpu_pct, 1),
              "replay_fake_pct": round(replay_pct, 1), **{f"thread_{k}_pct": v for k, v in threads_pct.items()},
              "bench_process_cpu_pct": round(100 * load.bench_cpu_s / load.window_s, 1)},
+        ),
+        BenchResult(
+            "service.rss_mb", "MB", load.server_rss_kb[0] / 1024, load.server_rss_kb[1] / 1024, 1,
+            f"peak <= {RSS_MAX_MB:g} MB (p99 column: the peak)", bool(0 < load.server_rss_kb[1] / 1024 <= RSS_MAX_MB),
+            {"what": "efrs serve's resident memory at the window's end (VmRSS) and its peak (VmHWM), replay included"},
         ),
     ]  # fmt: skip
     return results, messages
