@@ -49,6 +49,16 @@ pipeline:
     # A file written by `efrs calibrate` (standing still on level ground, a few seconds): its
     # corrected mount replaces camera_to_imu above, which must stay the mount it corrects.
     calibration: null
+    # What is left of a pitch error (or what a knock adds later), learnt while walking: each frame
+    # the filter is sure is level ground, in a long straight window, moves the correction by
+    # `gain` of the slope it still sees (perception/mount_refine.py). Ramps and stairs never do.
+    refine:
+      enabled: true
+      gain: 0.02
+      max_deg: 3.5         # bound on the correction, and the steepest slope taken for level
+      min_belief: 0.95
+      min_window_m: 0.6
+      max_residual_m: 0.01
   geometry:
     slab_half_width_m: 0.1   # eq. 2
     window_m: 1.0            # eq. 3

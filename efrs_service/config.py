@@ -50,12 +50,24 @@ def _is_rotation(value: Any) -> bool:
             and bool(np.isclose(np.linalg.det(r), 1.0, atol=1e-3)))  # fmt: skip
 
 
+class MountRefineConfig(_Strict):
+    """The pitch correction learnt on level ground while walking (perception/mount_refine.py)."""
+
+    enabled: bool = True
+    gain: float = Field(0.02, gt=0.0, le=1.0, description="share of a level frame's seen slope corrected per frame")
+    max_deg: float = Field(3.5, gt=0.0, le=15.0, description="bound on the correction, and on a slope taken as level")
+    min_belief: float = Field(0.95, ge=0.0, le=1.0, description="the filter's belief in level ground a frame needs")
+    min_window_m: float = Field(0.6, gt=0.0, le=5.0, description="the window's extent along x a frame needs")
+    max_residual_m: float = Field(0.01, gt=0.0, le=0.2, description="rms of the window about its line a frame may have")
+
+
 class MountConfig(_Strict):
     camera_to_imu: Matrix3 = Field(DEFAULT_CAMERA_TO_IMU,
                                    description="rotation matrix taking camera-frame vectors to the IMU frame")  # fmt: skip
     calibration: Path | None = Field(
         None, description="calibration file written by `efrs calibrate` (relative to the working directory): its "
         "corrected mount replaces camera_to_imu, which must be the mount it was calibrated from")  # fmt: skip
+    refine: MountRefineConfig = Field(default_factory=MountRefineConfig)
 
     @field_validator("camera_to_imu")
     @classmethod

@@ -39,7 +39,8 @@ CROSS_FIELD = [
 # Fields with no range to leave: any value of the right type is one the service can run with.
 UNBOUNDED = {"source.path", "source.camera_id", "source.camera_use_case", "source.camera_exposure",
              "pipeline.classifier.model", "pipeline.classifier.metadata", "service.recordings_dir",
-             "service.cors_origins", "source.loop", "pipeline.mount.calibration", "pipeline.unknown.enabled"}  # fmt: skip
+             "service.cors_origins", "source.loop", "pipeline.mount.calibration", "pipeline.unknown.enabled",
+             "pipeline.mount.refine.enabled"}  # fmt: skip
 
 
 class Leaf(typing.NamedTuple):

@@ -15,6 +15,7 @@ from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.classifier import Classifier, load_classifier
 from efrs_service.perception.estimate import Estimate, InvalidReason
 from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
+from efrs_service.perception.mount_refine import PitchRefiner, pitch_rotation
 from efrs_service.perception.projection import Window, window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
@@ -74,8 +75,10 @@ class SideView:
 
 def side_view(
     frame: DepthFrame, imu: ImuSample | None, config: PipelineConfig, timings: dict[str, float] | None = None,
+    pitch_correction_deg: float = 0.0,
 ) -> SideView | tuple[InvalidReason, int]:
     """Stages 1-3 (eqs. 1-3), or why the frame gives no image and how many slab points it had.
+    `pitch_correction_deg`: the mount's pitch as refined on level ground (`mount_refine`).
 
     The seam between geometry and classification: training takes its images here.
     """
@@ -89,6 +92,8 @@ def side_view(
         rotation = ground_rotation(imu.quaternion, config.mount.camera_to_imu)
     except OrientationError:
         return InvalidReason.BAD_ORIENTATION, 0
+    if pitch_correction_deg:
+        rotation = pitch_rotation(pitch_correction_deg) @ rotation
     # The slab's x and z as contiguous rows as well as (N, 2) points: the window and image
     # passes below run several times faster on them.
     columns, measured = slab_columns(
@@ -123,14 +128,17 @@ class Pipeline:
         self.classifier = classifier if classifier is not None else load_classifier(config)
         self.filter = decision_filter if decision_filter is not None else build_filter(config.filter)
         self.unknown = UnknownGate(config.unknown)
+        self.refiner = PitchRefiner(config.mount.refine)
         self._sequence = 0
         # Stages 1-3 of the last frame processed (None if it gave no image), for a live view.
         self.last_view: SideView | None = None
 
     def reset(self) -> None:
-        """Forget the past (a new walk, or a gap in the stream): the filter's belief and any held unknown."""
+        """Forget the past (a new walk, or a gap in the stream): the filter's belief, any held unknown
+        and the pitch refined on level ground."""
         self.filter.reset()
         self.unknown.reset()
+        self.refiner.reset()
 
     def process(self, frame: DepthFrame, imu: ImuSample | None) -> Estimate:
         sequence = self._sequence
@@ -138,7 +146,7 @@ class Pipeline:
         timings: dict[str, float] = {}
         clock = time.perf_counter_ns
         t0 = clock()
-        view = side_view(frame, imu, self.config, timings)
+        view = side_view(frame, imu, self.config, timings, self.refiner.correction_deg)
         if not isinstance(view, SideView):
             reason, slab_points = view
             timings["total"] = (clock() - t0) / 1e6
@@ -187,6 +195,9 @@ class Pipeline:
                 width, height = stairs.width_m, stairs.height_m
         else:
             slope = slope_deg(window.points)
+            if decided is Terrain.LEVEL_GROUND:
+                belief = getattr(self.filter, "belief", None)
+                self.refiner.update(window.points, float(belief[filtered]) if belief is not None else None)
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6
         timings["total"] = (t5 - t0) / 1e6
