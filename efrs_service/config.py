@@ -57,7 +57,7 @@ class MountRefineConfig(_Strict):
     gain: float = Field(0.02, gt=0.0, le=1.0, description="share of a level frame's seen slope corrected per frame")
     max_deg: float = Field(3.5, gt=0.0, le=15.0, description="bound on the correction, and on a slope taken as level")
     min_belief: float = Field(0.95, ge=0.0, le=1.0, description="the filter's belief in level ground a frame needs")
-    min_window_m: float = Field(0.6, gt=0.0, le=5.0, description="the window's extent along x a frame needs")
+    min_window_m: float = Field(0.6, gt=0.0, le=5.0, description="the near part of the window measured, which must be filled")
     max_residual_m: float = Field(0.01, gt=0.0, le=0.2, description="rms of the window about its line a frame may have")
 
 

@@ -18,10 +18,14 @@ from efrs_service.simulation.walk import scenario, simulate_walk
 CONFIG = load_config().pipeline
 
 
-def _floor(rng: np.random.Generator, tilt_deg: float, step_m: float = 0.0) -> np.ndarray:
-    """A level floor 0.3-1.3 m ahead seen `tilt_deg` off, optionally with a step up at 0.9 m."""
+def _floor(rng: np.random.Generator, tilt_deg: float, step_m: float = 0.0, step_at_m: float = 0.6,
+           ramp_from_m: float | None = None) -> np.ndarray:
+    """A level floor 0.3-1.3 m ahead seen `tilt_deg` off, optionally with a step up at `step_at_m`
+    or a 6 deg ramp up from `ramp_from_m`."""
     x = rng.uniform(0.3, 1.3, 2000)
-    z = -0.5 + np.where(x > 0.9, step_m, 0.0) + rng.normal(0, 0.002, x.size)
+    z = -0.5 + np.where(x > step_at_m, step_m, 0.0) + rng.normal(0, 0.002, x.size)
+    if ramp_from_m is not None:
+        z += np.clip(x - ramp_from_m, 0.0, None) * math.tan(math.radians(6.0))
     a = math.radians(tilt_deg)
     return np.column_stack((x * math.cos(a) - z * math.sin(a), x * math.sin(a) + z * math.cos(a)))
 
@@ -56,6 +60,11 @@ def test_what_is_not_a_level_floor_moves_nothing() -> None:
     assert not refiner.update(short[short[:, 0] < 0.7], 0.99)  # too short a window
     assert not PitchRefiner(MountRefineConfig(enabled=False)).update(_floor(rng, 3.0), 0.99)
     assert refiner.correction_deg == 0.0
+    # The terrain coming enters the far end: a ramp there, beyond the near 0.6 m measured, is not
+    # taken for a levelling error, though it tilts a line fitted to the whole window by ~2 deg.
+    ahead = _floor(rng, 0.0, ramp_from_m=0.95)
+    assert abs(np.degrees(np.arctan(np.polyfit(ahead[:, 0], ahead[:, 1], 1)[0]))) > 1.0
+    assert refiner.update(ahead, 0.99) and abs(refiner.correction_deg) < 0.01
 
 
 @pytest.mark.parametrize("pitch_error_deg", [-3.0, 3.0])

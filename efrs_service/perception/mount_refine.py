@@ -46,12 +46,17 @@ class PitchRefiner:
         cfg = self.config
         if not cfg.enabled or belief_level is None or belief_level < cfg.min_belief or window_xz.shape[0] < 50:
             return False
+        # The near part only: the terrain coming enters the window's far end, and a ramp's first
+        # centimetres there would pass for a levelling error just before every ramp.
         x = window_xz[:, 0].astype(np.float64)
-        z = window_xz[:, 1].astype(np.float64)
+        near = x < float(x.min()) + cfg.min_window_m
+        if np.count_nonzero(near) < 50:
+            return False
+        x, z = x[near], window_xz[near, 1].astype(np.float64)
         x -= x.mean()
         z -= z.mean()
         sxx = float(x @ x)
-        if float(np.ptp(x)) < cfg.min_window_m or sxx <= 0.0:
+        if float(np.ptp(x)) < 0.9 * cfg.min_window_m or sxx <= 0.0:
             return False
         slope = float(x @ z) / sxx
         # A floor is one line: a slope break, a step or an obstacle in the window is not a levelling error.
