@@ -136,9 +136,16 @@ class _TruthClassifier:
         return p
 
 
+# The stages alone: the mount refinement learns from window points, which the two pipelines may
+# round differently within POINT_ATOL; it is compared on its own below.
+UNREFINED = CONFIG.model_copy(update={"mount": CONFIG.mount.model_copy(
+    update={"refine": CONFIG.mount.refine.model_copy(update={"enabled": False})})})  # fmt: skip
+
+
 def test_pipeline_estimates_match_the_reference(frames) -> None:
     classifier = _TruthClassifier()
-    new, old = Pipeline(CONFIG, classifier=classifier), reference.ReferencePipeline(CONFIG, classifier=classifier)
+    new = Pipeline(UNREFINED, classifier=classifier)
+    old = reference.ReferencePipeline(UNREFINED, classifier=classifier)
     with_stairs = 0
     for k, (frame, imu, truth) in enumerate(frames):
         classifier.label = int(truth.label) if truth is not None else 0
@@ -158,6 +165,22 @@ def test_pipeline_estimates_match_the_reference(frames) -> None:
                 assert x == pytest.approx(y, abs=tolerance), (k, key)
         assert a == b, k
     assert with_stairs > 50
+
+
+def test_the_mount_refinement_runs_alike_in_both_pipelines(frames) -> None:
+    """With the refinement on, both learn the same correction from their windows: the same
+    frames move it, to within what their points' rounding (POINT_ATOL over a metre) allows."""
+    classifier = _TruthClassifier()
+    new, old = Pipeline(CONFIG, classifier=classifier), reference.ReferencePipeline(CONFIG, classifier=classifier)
+    for frame, imu, truth in frames:
+        classifier.label = int(truth.label) if truth is not None else 0
+        a, b = new.process(frame, imu), old.process(frame, imu)
+        assert a.filtered_class == b.filtered_class
+        assert new.refiner.updates == old.refiner.updates
+        assert new.refiner.correction_deg == pytest.approx(old.refiner.correction_deg, abs=1e-6)
+        if a.camera_pitch_deg is not None:
+            assert a.camera_pitch_deg == pytest.approx(b.camera_pitch_deg, abs=1e-6)
+    assert new.refiner.updates > 50
 
 
 def test_flying_mask_is_flying_pixels_of_every_pixel(frames) -> None:

@@ -231,3 +231,32 @@ def test_pairing_recovers_at_once_when_the_imu_clock_pauses_or_steps(device_step
             if i > 150:
                 paired_after.append(paired)
     assert all(paired_after[3:]), paired_after[:12]
+
+
+def test_a_clock_step_below_the_jump_threshold_is_followed_within_half_a_second() -> None:
+    """A replay paused for ~0.1 s steps the host - device offset by about that, too little for a
+    jump: the minimum over the window would keep the old offset for its whole 10 s and place every
+    sample 70 ms early (stale). Receipts all above the minimum by > 20 ms for 0.5 s move it."""
+    rng = np.random.default_rng(1)
+    est = ClockOffsetEstimator()
+    host = 10**9
+    for _ in range(500):
+        host += 10 * MS
+        est.update(host - 3 * MS - round(rng.exponential(2.0) * MS) - 4 * 10**9, host)
+    before = est.offset_ns
+    step = 70 * MS  # no latency spike can carry it past the 100 ms jump
+    followed_after = None
+    for i in range(200):
+        host += 10 * MS
+        est.update(host - 3 * MS - round(rng.exponential(2.0) * MS) - 4 * 10**9 - step, host)
+        if followed_after is None and est.offset_ns - before > step - 5 * MS:
+            followed_after = (i + 1) * 10 * MS
+    assert followed_after is not None and followed_after <= 600 * MS, followed_after
+    assert abs(est.offset_ns - (before + step)) < 8 * MS
+    # Jitter alone never moves it: 20 s of receipts with exponential latency (mean 4 ms) keep the
+    # offset at the smallest latency, within a millisecond of zero, never near the mean.
+    quiet = ClockOffsetEstimator()
+    for i in range(2000):
+        quiet.update(i * 10 * MS - round(rng.exponential(4.0) * MS), i * 10 * MS)
+        if i > 100:
+            assert 0 <= quiet.offset_ns < 1 * MS, (i, quiet.offset_ns)

@@ -17,6 +17,7 @@ from efrs_service.config import PipelineConfig
 from efrs_service.perception.alignment import OrientationError
 from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.estimate import Estimate, InvalidReason
+from efrs_service.perception.mount_refine import pitch_rotation
 from efrs_service.perception.pipeline import Pipeline, SideView, check_frame
 from efrs_service.perception.projection import Window
 from efrs_service.perception.stairs import (
@@ -299,6 +300,7 @@ def estimate_stairs(
 
 def side_view(
     frame: DepthFrame, imu: ImuSample | None, config: PipelineConfig, timings: dict[str, float] | None = None,
+    pitch_correction_deg: float = 0.0,
 ) -> SideView | tuple[InvalidReason, int]:
     """Stages 1-3 (eqs. 1-3), or why the frame gives no image and how many slab points it had.
 
@@ -314,6 +316,9 @@ def side_view(
         rotation = ground_rotation(imu.quaternion, np.asarray(config.mount.camera_to_imu, dtype=np.float64))
     except OrientationError:
         return InvalidReason.BAD_ORIENTATION, 0
+    if pitch_correction_deg:
+        # The mount refinement is production's (it is not what the rewrite sped up).
+        rotation = pitch_rotation(pitch_correction_deg) @ rotation
     slab, measured = ground_slab(
         frame.points, frame.confidence, rotation, geometry.slab_half_width_m, geometry.max_range_m,
         geometry.flying_pixel_jump,
@@ -343,7 +348,7 @@ class ReferencePipeline(Pipeline):
         timings: dict[str, float] = {}
         clock = time.perf_counter_ns
         t0 = clock()
-        view = side_view(frame, imu, self.config, timings)
+        view = side_view(frame, imu, self.config, timings, self.refiner.correction_deg)
         if not isinstance(view, SideView):
             reason, slab_points = view
             timings["total"] = (clock() - t0) / 1e6
@@ -375,6 +380,9 @@ class ReferencePipeline(Pipeline):
                 width, height = stairs.width_m, stairs.height_m
         else:
             slope = slope_deg(window.points)
+            if decided is Terrain.LEVEL_GROUND:
+                belief = getattr(self.filter, "belief", None)
+                self.refiner.update(window.points, float(belief[filtered]) if belief is not None else None)
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6
         timings["total"] = (t5 - t0) / 1e6

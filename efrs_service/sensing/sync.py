@@ -35,6 +35,12 @@ log = logging.getLogger(__name__)
 _BACKWARDS_NS = 50_000_000
 _UNUSABLE = (math.nan, math.nan, math.nan, math.nan)
 _OFFSET_JUMP_NS = 100_000_000
+# A smaller step of the offset (a replay paused for about 0.1 s, a clock nudged): the window's
+# minimum would hold the old offset for the whole window and place every new sample too early by
+# the step, so a sensor would read stale for seconds. Receipts all this much above the minimum for
+# this long are no jitter (it reaches the minimum many times a second): the offset moved.
+_STEP_NS = 20_000_000
+_STEP_SUSTAINED_NS = 500_000_000
 
 
 class ImuHistory:
@@ -104,6 +110,8 @@ class ClockOffsetEstimator:
             raise ValueError(f"clock window must be > 0 s, got {window_s}")
         self._window_ns = int(window_s * 1e9)
         self._candidates: collections.deque[tuple[int, int]] = collections.deque()  # (host, offset)
+        # Since when every receipt lay > _STEP_NS above the minimum, and their smallest offset.
+        self._above: tuple[int, int] | None = None
         self._lock = threading.Lock()
 
     def update(self, device_time_ns: int, host_time_ns: int) -> None:
@@ -113,6 +121,18 @@ class ClockOffsetEstimator:
                 log.warning("device clock jumped by %.3f s against the host; offset estimate reset",
                             (offset - self._candidates[0][1]) / 1e9)
                 self._candidates.clear()
+                self._above = None
+            elif self._candidates and offset - self._candidates[0][1] > _STEP_NS:
+                since, smallest = self._above if self._above is not None else (host_time_ns, offset)
+                self._above = (since, min(smallest, offset))
+                if host_time_ns - since >= _STEP_SUSTAINED_NS:
+                    log.warning("device clock stepped by %.3f s against the host; offset estimate reset",
+                                (self._above[1] - self._candidates[0][1]) / 1e9)
+                    self._candidates.clear()
+                    self._candidates.append((host_time_ns, self._above[1]))
+                    self._above = None
+            else:
+                self._above = None
             # Monotonic deque: a newer, smaller offset makes older larger ones irrelevant.
             while self._candidates and self._candidates[-1][1] >= offset:
                 self._candidates.pop()
