@@ -402,8 +402,10 @@ class MtiEmulator:
         elif not self._outputs:
             self._error(frame, m.XRV_OUTPUTCONFIGERROR)
         else:
-            self._reply(frame, m.GOTO_MEASUREMENT_ACK)
+            # In Measurement by the time it acknowledges, as GoToConfig is (a host that reads the
+            # ack may rely on the state); streaming starts after the ack all the same.
             self._enter("measurement")
+            self._reply(frame, m.GOTO_MEASUREMENT_ACK)
 
     def _on_output_configuration(self, frame: XbusFrame) -> None:
         if not frame.data:
