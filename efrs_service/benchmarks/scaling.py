@@ -13,7 +13,7 @@ from efrs_service.benchmarks.pipeline import _constant_classifier
 from efrs_service.benchmarks.timing import BenchResult
 from efrs_service.config import load_config
 from efrs_service.perception.pipeline import Pipeline
-from efrs_service.simulation.raycast import Intrinsics, frame_from_hits, raycast
+from efrs_service.simulation.raycast import Intrinsics
 from efrs_service.simulation.walk import WalkPlan, scenario
 
 # name: (width, height, horizontal FOV deg, vertical FOV deg), from the makers' data sheets.
@@ -29,11 +29,7 @@ def _frames(intrinsics: Intrinsics, plan: WalkPlan, indices: range) -> list[tupl
     """The plan's frames `indices` rendered with `intrinsics`, each with the IMU sample before it."""
     out = []
     for k in indices:
-        t = float(plan.frame_times[k])
-        hits = raycast(plan.profile, plan.pose(t), intrinsics)
-        rng = np.random.default_rng(np.random.SeedSequence(plan.seed, spawn_key=(1000, k)))
-        frame = frame_from_hits(hits, rng, plan.noise, intrinsics=intrinsics, sequence=k,
-                                device_time_ns=round(t * 1e9), host_time_ns=int(plan.frame_host_ns[k]))  # fmt: skip
+        frame, _truth = plan.render(k, intrinsics)
         j = int(np.searchsorted(plan.imu_host_ns, plan.frame_host_ns[k], side="right")) - 1
         out.append((frame, plan.imu_sample(max(j, 0)), int(np.count_nonzero(frame.confidence))))
     return out

@@ -175,9 +175,9 @@ class Pipeline:
             held = self.filter.current
             filtered = int(Terrain.LEVEL_GROUND) if held is None else held  # a prosthesis starts in level walking
         decided = Terrain(filtered)
+        belief = getattr(self.filter, "belief", None)
         unknown = None
         if shape is not None:
-            belief = getattr(self.filter, "belief", None)
             lately = self.unknown.flight_lately(shape, frame.device_time_ns)
             verdict = class_reason(shape, decided, checks, lately) if seen is None else None
             unknown = self.unknown.update(seen, verdict, float(belief[filtered]) if belief is not None else None,
@@ -196,7 +196,6 @@ class Pipeline:
         else:
             slope = slope_deg(window.points)
             if decided is Terrain.LEVEL_GROUND:
-                belief = getattr(self.filter, "belief", None)
                 self.refiner.update(window.points, float(belief[filtered]) if belief is not None else None)
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6

@@ -57,6 +57,7 @@ from efrs_service.simulation.raycast import (
     OUTDOOR,
     PICO_FLEXX,
     CameraPose,
+    Intrinsics,
     NoiseModel,
     RayHits,
     frame_from_hits,
@@ -417,13 +418,14 @@ class WalkPlan:
         t = np.array([t_s])
         return CameraPose(self.trajectory.position_at(t)[0], self.trajectory.rotation_at(t)[0])
 
-    def render(self, k: int) -> tuple[DepthFrame, FrameTruth]:
+    def render(self, k: int, intrinsics: Intrinsics = PICO_FLEXX) -> tuple[DepthFrame, FrameTruth]:
+        """Frame `k` and its truth; `intrinsics`: another camera on the same pose (the scaling bench)."""
         t = float(self.frame_times[k])
         pose = self.pose(t)
-        hits = raycast(self.profile, pose)
+        hits = raycast(self.profile, pose, intrinsics)
         rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(1000, k)))
         frame = frame_from_hits(
-            hits, rng, self.noise, device_time_ns=self.camera_epoch_ns + round(t * 1e9),
+            hits, rng, self.noise, intrinsics=intrinsics, device_time_ns=self.camera_epoch_ns + round(t * 1e9),
             host_time_ns=int(self.frame_host_ns[k]), sequence=k,
         )
         return frame, frame_truth(hits, pose, self.profile, t, self._transition_times)
