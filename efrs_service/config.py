@@ -174,6 +174,24 @@ class UnknownConfig(_Strict):
     release_frames: int = Field(10, ge=1, le=100, description="clean frames before an unknown is lifted")
 
 
+class CountdownConfig(_Strict):
+    """Distance and time to the next terrain change, tracked over frames (perception/countdown.py)."""
+
+    enabled: bool = True
+    search_m: float = Field(2.0, gt=0.2, le=5.0, description="how far past the window's start the profile is searched")
+    min_break_deg: float = Field(3.0, gt=0.0, le=20.0, description="a slope change this large is a ramp's edge")
+    accel_sd_mps2: float = Field(0.5, gt=0.0, le=10.0, description="how fast the walking speed may change")
+    gate_sd: float = Field(4.0, gt=0.0, le=50.0, description="an edge further than this from the track is another")
+    confirm_hits: int = Field(3, ge=1, le=100, description="frames that must see a change before it is reported")
+    coast_s: float = Field(1.5, gt=0.0, le=10.0, description="how long a change out of view is followed")
+    lost_in_view_s: float = Field(0.4, gt=0.0, le=10.0, description="a change in view but not seen this long is dropped")
+    replace_after_s: float = Field(0.3, gt=0.0, le=10.0, description="another change replaces one unseen this long")
+    settled_speed_sd_mps: float = Field(0.08, gt=0.0, le=2.0, description="the speed's sd below which a time is given")
+    min_speed_mps: float = Field(0.2, gt=0.0, le=5.0, description="slower than this, no time is given")
+    resync_s: float = Field(1.5, gt=0.0, le=60.0, description="the filter's class, held this long with no change "
+                                                             "tracked, is taken as the terrain underfoot")
+
+
 class FilterConfig(_Strict):
     kind: Literal["raw", "median_causal", "median_centred", "hmm"] = Field(
         "hmm", description="hmm: causal Bayesian forward filter (default); median_centred is offline only"
@@ -285,6 +303,7 @@ class PipelineConfig(_Strict):
     sync: SyncConfig = SyncConfig()
     classifier: ClassifierConfig = ClassifierConfig()
     unknown: UnknownConfig = UnknownConfig()
+    countdown: CountdownConfig = CountdownConfig()
     frame_rate_hz: float = Field(25.0, gt=0.0, le=60.0, description="nominal camera rate, for delays in seconds")
 
     def with_mount(self, camera_to_imu: Matrix3) -> PipelineConfig:

@@ -254,11 +254,11 @@ def test_every_scene_kind_draws_and_renders() -> None:
 
 
 def test_the_running_median_network_is_the_median_of_five() -> None:
-    from efrs_service.perception.unknown import _running_median5
+    from efrs_service.perception.unknown import running_median5
 
     rng = np.random.default_rng(3)
     for n in (3, 5, 6, 40):
         values = rng.normal(size=n)
         padded = np.concatenate((values[:1], values[:1], values, values[-1:], values[-1:]))
         expected = values if n < 5 else np.median(np.lib.stride_tricks.sliding_window_view(padded, 5), axis=1)
-        np.testing.assert_allclose(_running_median5(values), expected)
+        np.testing.assert_allclose(running_median5(values), expected)

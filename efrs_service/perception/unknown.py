@@ -88,7 +88,7 @@ def window_shape(points_xz: np.ndarray, beyond_xz: np.ndarray | None = None) -> 
     near = lowest[: max(1, round(_NEAR_M / _COLUMN_M))] if lowest.size else np.array([z0])
     # A column or two of far, noisy range (a few points, all high or one low) is no surface: a
     # running median over 10 cm, narrower than any tread, box or leg, keeps the steps and drops them.
-    profile = _running_median5(lowest)
+    profile = running_median5(lowest)
     fall = 0.0
     if profile.size > 1:
         # A drop from the last few columns, not from the highest point yet: over two metres a
@@ -110,7 +110,7 @@ def beyond_window(slab_xz: np.ndarray, window_far_m: float) -> np.ndarray:
     return slab_xz[(x > window_far_m) & (x <= window_far_m + BEYOND_M)]
 
 
-def _running_median5(values: np.ndarray) -> np.ndarray:
+def running_median5(values: np.ndarray) -> np.ndarray:
     """The median of each value and its two neighbours either side (the ends repeated), by the
     min/max network med3(e, max(min(a, b), min(c, d)), min(max(a, b), max(c, d))): a few array
     operations where a sort per window costs tens of microseconds."""

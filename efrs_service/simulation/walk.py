@@ -222,10 +222,17 @@ class FrameTruth:
     pitch_deg: float = 0.0  # optical axis below the horizon
     roll_deg: float = 0.0
     yaw_deg: float = 0.0  # relative to the walking direction
+    # The next change of terrain class ahead of the camera (issue 14's truth): how far along the
+    # walk, to which class, and in how long the camera passes it (None past the walk's end).
+    change_ahead_m: float | None = None
+    change_to: Terrain | None = None
+    time_to_change_s: float | None = None
+    view_end_x_m: float | None = None  # the farthest visible slab point ahead (ground frame)
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
         d["label"] = self.label.label
+        d["change_to"] = self.change_to.label if self.change_to is not None else None
         d["class_fractions"] = list(self.class_fractions)
         d["visible_fractions"] = list(self.visible_fractions)
         return d
@@ -234,6 +241,7 @@ class FrameTruth:
     def from_dict(cls, d: dict) -> FrameTruth:
         d = dict(d)
         d["label"] = Terrain[d["label"].upper()]
+        d["change_to"] = Terrain[d["change_to"].upper()] if d.get("change_to") else None
         d["class_fractions"] = tuple(d.get("class_fractions", ()))
         d["visible_fractions"] = tuple(d.get("visible_fractions", ()))
         return cls(**d)
@@ -273,6 +281,20 @@ def _transitions(profile: TerrainProfile, traj: Trajectory, events: list[GaitEve
     return out
 
 
+@dataclass(frozen=True)
+class ClassChange:
+    """Where the terrain's class changes along the walk (lead-in and run-out included)."""
+
+    s_m: float
+    to_class: Terrain
+    time_s: float | None  # the camera passes s_m; None if it never does within the walk
+
+
+def class_changes(profile: TerrainProfile, traj: Trajectory) -> tuple[ClassChange, ...]:
+    return tuple(ClassChange(after.start_s, after.kind, traj.time_at_distance(after.start_s))
+                 for before, after in itertools.pairwise(profile.placed) if before.kind != after.kind)  # fmt: skip
+
+
 def frame_truth(
     hits: RayHits,
     pose: CameraPose,
@@ -281,6 +303,7 @@ def frame_truth(
     transition_times: list[float],
     *,
     max_range_m: float = MAX_RANGE_M,
+    changes: tuple[ClassChange, ...] = (),
 ) -> FrameTruth:
     visible = hits.range_m <= max_range_m
     pts = hits.points_walk[visible]
@@ -309,6 +332,8 @@ def frame_truth(
     pitch = math.degrees(math.asin(float(np.clip(-axis[2], -1, 1))))
     roll = math.degrees(math.atan2(-pose.rotation[2, 0], -pose.rotation[2, 1]))
     z_below = max(float(profile.height_at(pose.position[0], side)[0]) for side in ("left", "right"))
+    camera_s = float(pose.position[0])
+    ahead = next((c for c in changes if c.s_m > camera_s), None)
     return FrameTruth(
         t_s=t_s, label=label, pure=bool(fractions.max() >= PURE_FRACTION),
         window_start_s=start, window_end_s=start + WINDOW_M,
@@ -318,6 +343,10 @@ def frame_truth(
         window_visible=in_view, window_start_x_m=x_min,
         camera_s_m=float(pose.position[0]), camera_height_m=float(pose.position[2]) - z_below,
         pitch_deg=pitch, roll_deg=roll, yaw_deg=math.degrees(yaw),
+        change_ahead_m=ahead.s_m - camera_s if ahead is not None else None,
+        change_to=ahead.to_class if ahead is not None else None,
+        time_to_change_s=ahead.time_s - t_s if ahead is not None and ahead.time_s is not None else None,
+        view_end_x_m=float(x[slab].max()) if in_view else None,
     )
 
 
@@ -380,6 +409,7 @@ class WalkPlan:
         self.gait_events = gait_events(self.trajectory, float(self.frame_times[-1]))
         self.transitions = _transitions(self.profile, self.trajectory, self.gait_events, float(self.frame_times[-1]))
         self._transition_times = [tr.time_s for tr in self.transitions]
+        self.changes = class_changes(self.profile, self.trajectory)
         self.frame_host_ns = self._host_ns(self.frame_times) + self.frame_latency_ns
         self.imu_host_ns = self._host_ns(self.imu_times) + self.imu_latency_ns
 
@@ -428,7 +458,7 @@ class WalkPlan:
             hits, rng, self.noise, intrinsics=intrinsics, device_time_ns=self.camera_epoch_ns + round(t * 1e9),
             host_time_ns=int(self.frame_host_ns[k]), sequence=k,
         )
-        return frame, frame_truth(hits, pose, self.profile, t, self._transition_times)
+        return frame, frame_truth(hits, pose, self.profile, t, self._transition_times, changes=self.changes)
 
     def steps(self) -> Iterator[WalkStep]:
         j = 0
