@@ -180,7 +180,10 @@ class CountdownConfig(_Strict):
     enabled: bool = True
     search_m: float = Field(2.0, gt=0.2, le=5.0, description="how far past the window's start the profile is searched")
     min_break_deg: float = Field(3.0, gt=0.0, le=20.0, description="a slope change this large is a ramp's edge")
-    accel_sd_mps2: float = Field(0.5, gt=0.0, le=10.0, description="how fast the walking speed may change")
+    accel_sd_mps2: float = Field(0.5, gt=0.0, le=10.0, description="how fast the camera's speed may change")
+    speed_drift_mps2: float = Field(
+        0.1, ge=0.0, le=10.0, description="how fast the pace on one terrain may drift between two changes"
+    )
     gate_sd: float = Field(4.0, gt=0.0, le=50.0, description="an edge further than this from the track is another")
     confirm_hits: int = Field(3, ge=1, le=100, description="frames that must see a change before it is reported")
     coast_s: float = Field(1.5, gt=0.0, le=10.0, description="how long a change out of view is followed")

@@ -337,6 +337,21 @@ def test_screenshot_of_the_page_on_stairs(page: Page) -> None:
     assert page.errors == []
 
 
+def test_the_next_change_shows_as_a_distance_and_a_countdown(page: Page) -> None:
+    # The replay walks up to stairs and a ramp: somewhere on it the page must name the change ahead,
+    # its distance, and (once the speed has settled) seconds to it, all from the live messages.
+    page.page.wait_for_function(
+        """() => /^(Level ground|Up stairs|Down stairs|Up ramp|Down ramp) in \\d+(\\.\\d+)? (cm|m)/
+                     .test(document.getElementById('next-change').textContent)
+                 && /^\\d+\\.\\d s( ± \\d+\\.\\d s)?$/.test(document.getElementById('countdown').textContent)""",
+        timeout=30_000,
+    )
+    text = page.text("#countdown")
+    seconds = float(text.split(" s")[0])
+    assert 0.0 <= seconds < 30.0, text
+    assert page.errors == []
+
+
 def test_page_reconnects_by_itself_after_a_server_restart(page: Page, server: Server) -> None:
     _wait_banner(page, visible=False, timeout_s=5)
     port = server.port

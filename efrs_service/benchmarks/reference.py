@@ -29,6 +29,7 @@ from efrs_service.perception.stairs import (
     stair_dimensions,
     tread_end_in_view,
 )
+from efrs_service.perception.unknown import beyond_window
 
 
 def quaternion_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> np.ndarray:
@@ -385,7 +386,11 @@ class ReferencePipeline(Pipeline):
                 self.refiner.update(window.points, float(belief[filtered]) if belief is not None else None)
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6
-        timings["total"] = (t5 - t0) / 1e6
+        # The countdown is production's (issue 14 came after the reference was frozen).
+        countdown = self._count_down(frame.device_time_ns, window, beyond_window(view.slab, window_far_m), decided)
+        t6 = clock()
+        timings["countdown"] = (t6 - t5) / 1e6
+        timings["total"] = (t6 - t0) / 1e6
         return Estimate(
             sequence=sequence,
             frame_device_time_ns=frame.device_time_ns,
@@ -402,5 +407,11 @@ class ReferencePipeline(Pipeline):
             window_near_m=window.x_min,
             window_far_m=window_far_m,
             camera_pitch_deg=view.camera_pitch_deg,
+            transition_distance_m=countdown.distance_m,
+            transition_distance_sd_m=countdown.distance_sd_m,
+            transition_to=countdown.to_class.label if countdown.to_class is not None else None,
+            time_to_transition_s=countdown.time_s,
+            time_to_transition_sd_s=countdown.time_sd_s,
+            walking_speed_mps=countdown.speed_mps,
             timings_ms=timings,
         )

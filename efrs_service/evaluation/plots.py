@@ -97,3 +97,30 @@ def plot_filter_comparison(rows: list[dict], path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_countdown(sequences: list[LabelledSequence], path: Path, reach_s: float = 1.0) -> Path:
+    """Like the paper's Fig. 13 for issue 14: the predicted and true time to the next terrain
+    change over each walk (one panel per walk), with the prediction's +-1 sd."""
+    from efrs_service.evaluation.countdown import reach
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(sequences), 1, figsize=(11, 2.2 * len(sequences)), squeeze=False)
+    for ax, seq in zip(axes[:, 0], sequences, strict=True):
+        assert seq.countdown is not None and seq.change_truth is not None
+        t, est, truth = seq.t_s, seq.countdown, seq.change_truth
+        within = np.isfinite(truth[:, 0]) & (truth[:, 0] <= reach(t, truth[:, 3], reach_s))
+        true_s = np.where(within, truth[:, 2], np.nan)
+        ax.plot(t, true_s, color="k", lw=2.2, alpha=0.4, label="true time to the change (in reach)")
+        ax.plot(t, est[:, 3], ".", ms=2.5, color="C0", label="predicted time_to_transition_s")
+        ax.fill_between(t, est[:, 3] - est[:, 4], est[:, 3] + est[:, 4], color="C0", alpha=0.15, lw=0)
+        ax.set_ylim(0, 3.0)
+        ax.set_ylabel("s", fontsize=7)
+        ax.set_title(seq.name, fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, loc="upper right", ncol=2)
+    axes[-1, 0].set_xlabel("walk time (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -14,8 +14,10 @@ from tqdm import tqdm
 
 from efrs_service.config import PipelineConfig
 from efrs_service.evaluation import metrics as M
+from efrs_service.evaluation.countdown import countdown_metrics, with_changes
+from efrs_service.evaluation.countdown import targets as countdown_targets
 from efrs_service.evaluation.families import compare_by_family, randomised_jobs, run_jobs
-from efrs_service.evaluation.plots import plot_confusion, plot_filter_comparison, plot_timeline
+from efrs_service.evaluation.plots import plot_confusion, plot_countdown, plot_filter_comparison, plot_timeline
 from efrs_service.evaluation.realistic import MIN_CLASS_ACCURACY, compare_on_model
 from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
 from efrs_service.evaluation.stair_features import stair_features
@@ -283,6 +285,11 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
                     if low else "n/a", "passed": bool(low) and calibrated["accuracy"] >= 0.995 and low[1] >= 0.98})
     for name, features in summary.get("stair_features", {}).items():
         out += stair_targets(name, features)
+    countdown = summary.get("countdown", {}).get("sets", {})
+    # Issue 14's targets hold on held-out walks across the randomised conditions; without them, on the walks.
+    scored = "randomised" if "randomised" in countdown else "walks" if "walks" in countdown else None
+    if scored is not None:
+        out += countdown_targets(countdown[scored], scored)
     unknown = summary.get("unknown")
     if unknown:
         out += _unknown_targets(unknown)
@@ -388,6 +395,40 @@ def _randomised_md(randomised: dict[str, Any] | None) -> list[str]:
     return [*L, ""]
 
 
+def _countdown_md(countdown: dict[str, Any] | None) -> list[str]:
+    if not countdown:
+        return []
+    L = ["", "## Distance and time to the next terrain change (issue 14)", "",
+         "Per frame, `transition_distance_m` and `time_to_transition_s` against the simulator's truth: the "
+         "next class change along the walk and when the camera passes it. Distance scored while the change is "
+         "0.3-1.5 m ahead, time from 1.5 s to 0.3 s out, both on frames whose change lies within the view's "
+         "reach (the farthest slab point of the last second: a knee camera's view swings with the gait). "
+         "Given: the share of those frames with a value (a time waits for the speed to settle). Silent: pure "
+         "frames with no change within reach that report no distance.", "",
+         "| set | distance given | distance error median / p90 (m) | class right | time given | "
+         "time error median / p90 (s) | time bias (s) | silent |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for name, m in countdown["sets"].items():
+        d, t = m["distance"], m["time"]
+        L.append(f"| {name} ({m['sequences']} walks) | {_pct(d['given'])} ({d['count']}/{d['frames']}) | "
+                 f"{_num(d['median'], '.3f')} / {_num(d['p90'], '.3f')} | {_pct(d['class_right'])} | "
+                 f"{_pct(t['given'])} ({t['count']}/{t['frames']}) | {_num(t['median'], '.3f')} / "
+                 f"{_num(t['p90'], '.3f')} | {_num(t['bias'], '+.3f')} | {_pct(m['silent']['share'])} "
+                 f"({m['silent']['frames']}) |")  # fmt: skip
+    for name, m in countdown["sets"].items():
+        L += ["", f"By the class beyond the change ({name}):", "",
+              "| change | frames | distance given | distance median / p90 (m) | time median / p90 (s) | "
+              "time bias (s) |", "|---|---|---|---|---|---|"]  # fmt: skip
+        for kind, row in m["by_change"].items():
+            L.append(f"| {kind} | {row['frames']} | {_pct(row['distance_given'])} | "
+                     f"{_num(row['distance']['median'], '.3f')} / {_num(row['distance']['p90'], '.3f')} | "
+                     f"{_num(row['time']['median'], '.3f')} / {_num(row['time']['p90'], '.3f')} | "
+                     f"{_num(row['time']['bias'], '+.3f')} |")  # fmt: skip
+    if countdown.get("figure"):
+        L += ["", f"Predicted and true time to the change over {len(countdown['figure_walks'])} walks (cf. the "
+              "paper's Fig. 13; shaded: +-1 sd):", "", f"![countdown]({countdown['figure']})"]
+    return [*L, ""]
+
+
 def _realistic_md(realistic: dict[str, Any] | None) -> list[str]:
     if not realistic:
         return []
@@ -456,6 +497,7 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
             L.append(f"| {key} | {row['max_pct']:.3f} | {row['median_pct']:.3f} | {row['p90_pct']:.3f} | "
                      f"{row['count']} | {row['failures']} |")  # fmt: skip
     L += _randomised_md(summary.get("randomised"))
+    L += _countdown_md(summary.get("countdown"))
     L += _unknown_md(summary.get("unknown"))
     walks = summary.get("walks")
     if walks:
@@ -537,11 +579,21 @@ def evaluate(config: PipelineConfig, out: Path, options: EvaluationOptions) -> d
         summary["realistic"] = compare_on_model(sequences, build_hmm(config.filter))
         save_sequences(sequences, out / "sequences.npz")
     randomised: list[LabelledSequence] = []
+    calibrated: list[LabelledSequence] = []
     if options.randomised_walks:
         jobs = randomised_jobs(options.randomised_walks, options.randomised_seed, options.walk_duration_s, config)
         results = run_jobs(jobs, options.workers)
-        randomised = [r[0] for r in results]
+        randomised, calibrated = [r[0] for r in results], [r[1] for r in results]
         summary["randomised"] = compare_by_family(results, build_hmm(config.filter))
+    countdown = {name: m for name, seqs in (("walks", sequences), ("randomised", randomised),
+                                            ("randomised, mount calibrated", calibrated))
+                 if (m := countdown_metrics(seqs)) is not None}  # fmt: skip
+    if countdown:
+        shown = with_changes(randomised or sequences, options.timelines + 2)
+        if shown:
+            plot_countdown(shown, out / "countdown.png")
+        summary["countdown"] = {"sets": countdown, "figure": "countdown.png" if shown else None,
+                                "figure_walks": [s.name for s in shown]}  # fmt: skip
     stairs = {name: f for name, seqs in (("walks", sequences), ("randomised", randomised))
               if (f := stair_features(seqs)) is not None}  # fmt: skip
     if stairs:

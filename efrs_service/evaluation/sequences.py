@@ -54,6 +54,11 @@ class LabelledSequence:
     window_far_m: np.ndarray | None = None
     camera_pitch_deg: np.ndarray | None = None  # (N,) the camera's pitch below the horizon by the IMU
     unknown: np.ndarray | None = None  # (N,) bool: the pipeline answered "unknown" (holding `online`)
+    # The next terrain change (issue 14), NaN / -1 where none: the pipeline's countdown per frame
+    # (distance m, its sd, class, time s, its sd) and the simulator's truth (distance, class,
+    # time until the camera passes it, and the farthest slab point in view).
+    countdown: np.ndarray | None = None  # (N, 5)
+    change_truth: np.ndarray | None = None  # (N, 4)
 
     @property
     def published(self) -> np.ndarray:
@@ -100,8 +105,8 @@ def load_sequences(path: Path) -> list[LabelledSequence]:
                                                      float(row[3]) if len(row) > 3 and np.isfinite(row[3]) else None,
                                                      _EVENTS[int(row[4])] if len(row) > 4 else "")
                                      for row in values["transitions"]]  # fmt: skip
-            for key in ("fractions", "visible_fractions"):
-                if values[key].ndim != 2:
+            for key in ("fractions", "visible_fractions", "countdown", "change_truth"):
+                if values[key].ndim != 2 or values[key].shape[0] != values["t_s"].shape[0]:
                     values[key] = None
             for key in ("window_near_m", "window_far_m", "camera_pitch_deg", "unknown"):
                 if values[key].shape != values["t_s"].shape:
@@ -125,6 +130,10 @@ def _terrain(value: Any) -> int:
 
 def _nan(value: Any) -> float:
     return float("nan") if value is None else float(value)
+
+
+def _class_or_minus_one(value: Any) -> int:
+    return -1 if value is None else _terrain(value)
 
 
 def _fractions(value: Any) -> tuple[float, ...]:
@@ -175,6 +184,11 @@ def run_labelled(
             _nan(estimate.stair_height_m), _fractions(_get(truth, "class_fractions")),
             _fractions(_get(truth, "visible_fractions")), _nan(estimate.window_near_m), _nan(estimate.window_far_m),
             _nan(estimate.camera_pitch_deg), estimate.unknown_reason is not None,
+            (_nan(estimate.transition_distance_m), _nan(estimate.transition_distance_sd_m),
+             _class_or_minus_one(estimate.transition_to), _nan(estimate.time_to_transition_s),
+             _nan(estimate.time_to_transition_sd_s)),
+            (_nan(_get(truth, "change_ahead_m")), _class_or_minus_one(_get(truth, "change_to")),
+             _nan(_get(truth, "time_to_change_s")), _nan(_get(truth, "view_end_x_m"))),
         ))  # fmt: skip
     if rows:
         cols = list(zip(*rows, strict=True))
@@ -185,6 +199,7 @@ def run_labelled(
         window_near_m, window_far_m = np.asarray(cols[13], float), np.asarray(cols[14], float)
         camera_pitch = np.asarray(cols[15], float)
         unknown = np.asarray(cols[16], bool)
+        countdown, change_truth = np.asarray(cols[17], float), np.asarray(cols[18], float)
     else:
         arrays = [np.zeros(0), np.zeros((0, NUM_CLASSES), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64),
                   np.zeros(0, bool)] + [np.zeros(0) for _ in range(6)]
@@ -192,10 +207,12 @@ def run_labelled(
         window_near_m, window_far_m, camera_pitch = np.zeros(0), np.zeros(0), np.zeros(0)
         visible = np.zeros((0, NUM_CLASSES))
         unknown = np.zeros(0, bool)
+        countdown, change_truth = np.zeros((0, 5)), np.zeros((0, 4))
     return LabelledSequence(name, environment, fps, *arrays, transitions=_transitions(transitions), frames=k,
                             online_filter=getattr(pipeline.filter, "name", ""), fractions=fractions,
                             visible_fractions=visible, window_near_m=window_near_m,
-                            window_far_m=window_far_m, camera_pitch_deg=camera_pitch, unknown=unknown)  # fmt: skip
+                            window_far_m=window_far_m, camera_pitch_deg=camera_pitch, unknown=unknown,
+                            countdown=countdown, change_truth=change_truth)  # fmt: skip
 
 
 def from_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline) -> LabelledSequence:

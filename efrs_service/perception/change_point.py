@@ -71,6 +71,16 @@ def _thinned(x: np.ndarray, z: np.ndarray, most: int) -> tuple[np.ndarray, np.nd
     return x[::step], z[::step]
 
 
+def _median(values: np.ndarray) -> float:
+    """The median of a few values (np.median's overhead is ten times a small sort's)."""
+    ordered = sorted(values.tolist())
+    return (
+        float(ordered[len(ordered) // 2])
+        if len(ordered) % 2
+        else 0.5 * (ordered[len(ordered) // 2 - 1] + ordered[len(ordered) // 2])
+    )
+
+
 def _line(n: float, sx: float, sz: float, sxx: float, sxz: float, szz: float) -> tuple[float, float]:
     """Slope and residual sum of squares of the least-squares line z = a + b x from its moments."""
     if n < 3:
@@ -172,11 +182,9 @@ def find_edges(points_xz: np.ndarray, x_from: float, x_to: float) -> Profile | N
     filled = np.flatnonzero(counts >= MIN_COLUMN_POINTS)
     if filled.size < 2 * MIN_RUN_COLUMNS:
         return None
-    # Each column's lowest point: sort by z once, the first of each column is its lowest.
-    order = np.argsort(z, kind="stable")
-    first = np.full(n_cols, -1, dtype=np.intp)
-    first[col[order[::-1]]] = order[::-1]  # the last write per column is its lowest point
-    lowest = running_median5(z[first[filled]])
+    lowest_all = np.full(n_cols, np.inf)
+    np.minimum.at(lowest_all, col, z)
+    lowest = running_median5(lowest_all[filled])
     sums = [counts] + [np.bincount(col, weights=w, minlength=n_cols) for w in (x, z, x * x, x * z, z * z)]
     moments = np.stack(sums, axis=1)[filled]
     # Lines are fitted to surfaces only: a riser face's column would tilt its tread's line.
@@ -202,8 +210,8 @@ def find_edges(points_xz: np.ndarray, x_from: float, x_to: float) -> Profile | N
     for i, (a, b) in enumerate(runs):
         if i > 0:
             pa, pb = runs[i - 1]
-            rise = float(np.median(lowest[a : min(b, a + 3)]) - np.median(lowest[max(pa, pb - 3) : pb]))
-            z_before = float(np.median(lowest[max(pa, pb - 3) : pb]))
+            rise = _median(lowest[a : min(b, a + 3)]) - _median(lowest[max(pa, pb - 3) : pb])
+            z_before = _median(lowest[max(pa, pb - 3) : pb])
             if rise > 0:  # a riser stands where the higher level starts
                 x_edge = _riser_x(x, z, 0.5 * (col_x[pb - 1] + col_x[a]), z_before, z_before + rise)
             else:  # the upper level's nosing; the riser below it is hidden

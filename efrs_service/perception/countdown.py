@@ -23,10 +23,12 @@ from efrs_service.perception.classes import Terrain
 
 FLIGHT_GAP_M = 0.55  # the next riser of a flight lies within a tread (<= 0.45 m) of the last
 LANDING_M = 0.55  # a level run this long after a riser is a landing, not a tread
-_STEP_SD_M, _STEP_SD_PER_M = 0.015, 0.01
-_BREAK_SD_M, _BREAK_SD_PER_M = 0.03, 0.02
+# How far each kind of edge lies from the truth, per frame (robust sd at 0.3-1 m and 1-2 m on the
+# tuning walks: a riser's face 0.4-0.5 cm, a nosing 1.3-2.2 cm, a slope break 1.5-2.2 cm).
+_EDGE_SD_M = {EdgeKind.STEP_UP: (0.004, 0.002), EdgeKind.STEP_DOWN: (0.01, 0.008), EdgeKind.BREAK: (0.012, 0.008)}
 _SPEED_PRIOR_MPS, _SPEED_PRIOR_SD = 1.0, 0.5
 _VIEW_MARGIN_M = 0.2
+_NEW_TERRAIN_SPEED_SD = 0.3
 
 
 @dataclass(frozen=True)
@@ -134,15 +136,15 @@ class CountdownTracker:
     def reset(self) -> None:
         self.underfoot: Terrain | None = None
         self._track: _Track | None = None
-        self._speed = (_SPEED_PRIOR_MPS, _SPEED_PRIOR_SD, 0.0)  # the last track's speed, sd and when, for the next
+        # The last track's speed, its sd, when and on which terrain, for the next track.
+        self._speed: tuple[float, float, float, Terrain | None] = (_SPEED_PRIOR_MPS, _SPEED_PRIOR_SD, 0.0, None)
         self._class_since: tuple[Terrain, float] | None = None
         self._no_track_since: float | None = None
 
     def _measurement_sd(self, profile: Profile, x_m: float) -> float:
         edge = min(profile.edges, key=lambda e: abs(e.x_m - x_m))
-        if edge.kind is EdgeKind.BREAK:
-            return _BREAK_SD_M + _BREAK_SD_PER_M * x_m
-        return _STEP_SD_M + _STEP_SD_PER_M * x_m
+        base, per_m = _EDGE_SD_M[edge.kind]
+        return base + per_m * x_m
 
     def _resync(self, t_s: float, decided: Terrain | None) -> None:
         """The terrain underfoot from the filter's class, at the start and after a change was lost:
@@ -169,8 +171,8 @@ class CountdownTracker:
             # The camera passes the change (within the track's uncertainty): that terrain is underfoot.
             if track.x[0] <= math.sqrt(track.p[0, 0]):
                 if track.hits >= cfg.confirm_hits:
+                    self._keep_speed(track, self.underfoot)
                     self.underfoot = track.to_class
-                    self._keep_speed(track)
                 track = self._track = None
         if track is None and self._no_track_since is None:
             self._no_track_since = t_s
@@ -195,7 +197,7 @@ class CountdownTracker:
             ):
                 # A change below the view's near edge is still coming: nothing farther replaces it.
                 if track is not None:
-                    self._keep_speed(track)
+                    self._keep_speed(track, self.underfoot)
                 track = self._track = _Track(x_m, sd, to_class, *self._speed_at(t_s), t_s)
                 self._no_track_since = None
         if track is not None:
@@ -203,21 +205,24 @@ class CountdownTracker:
             # Well inside the view, an edge missed for long is no edge; at the view's ends it may
             # just be hard to see (a riser right below the knee, a slope break at the far end).
             if seen_ago > cfg.coast_s or (in_view and seen_ago > cfg.lost_in_view_s):
-                self._keep_speed(track)
+                self._keep_speed(track, self.underfoot)
                 self._track = None
                 self._no_track_since = t_s
                 return Countdown(speed_mps=self._settled_speed(t_s))
         return self._report(track, t_s)
 
-    def _keep_speed(self, track: _Track) -> None:
+    def _keep_speed(self, track: _Track, terrain: Terrain | None) -> None:
         if track.hits >= self.config.confirm_hits:
-            self._speed = (float(track.x[1]), math.sqrt(float(track.p[1, 1])), track.t_s)
+            self._speed = (float(track.x[1]), math.sqrt(float(track.p[1, 1])), track.t_s, terrain)
 
     def _speed_at(self, t_s: float) -> tuple[float, float]:
-        """The last track's speed for a new one, its sd grown as the walking speed may have changed
-        since (stairs are walked at half the speed of level ground)."""
-        speed, sd, since = self._speed
-        grown = math.hypot(sd, self.config.accel_sd_mps2 * max(t_s - since, 0.0))
+        """The last track's speed for a new one. On the same terrain a walker keeps their pace, and
+        its sd grows slowly; on another (stairs are walked at half the speed of level ground) it is
+        a guess."""
+        speed, sd, since, terrain = self._speed
+        if terrain is not self.underfoot:
+            sd = max(sd, _NEW_TERRAIN_SPEED_SD)
+        grown = math.hypot(sd, self.config.speed_drift_mps2 * max(t_s - since, 0.0))
         return speed, min(grown, _SPEED_PRIOR_SD)
 
     def _settled_speed(self, t_s: float) -> float | None:

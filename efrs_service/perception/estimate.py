@@ -34,6 +34,14 @@ class Estimate:
     window_near_m: float | None = None
     window_far_m: float | None = None
     camera_pitch_deg: float | None = None  # the optical axis below the horizon, by the IMU
+    # The next terrain change (perception/countdown.py), each None where unknown: how far ahead
+    # (horizontally, from the camera), to which class, and in how long at the walking speed.
+    transition_distance_m: float | None = None
+    transition_distance_sd_m: float | None = None
+    transition_to: str | None = None
+    time_to_transition_s: float | None = None
+    time_to_transition_sd_s: float | None = None
+    walking_speed_mps: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     @property

@@ -11,8 +11,10 @@ import numpy as np
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import ConfigError, FilterConfig, PipelineConfig
 from efrs_service.perception.alignment import OrientationError, ground_rotation, interleave, slab_columns
+from efrs_service.perception.change_point import find_edges
 from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.classifier import Classifier, load_classifier
+from efrs_service.perception.countdown import Countdown, CountdownTracker
 from efrs_service.perception.estimate import Estimate, InvalidReason
 from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
 from efrs_service.perception.mount_refine import PitchRefiner, pitch_rotation
@@ -129,16 +131,18 @@ class Pipeline:
         self.filter = decision_filter if decision_filter is not None else build_filter(config.filter)
         self.unknown = UnknownGate(config.unknown)
         self.refiner = PitchRefiner(config.mount.refine)
+        self.countdown = CountdownTracker(config.countdown)
         self._sequence = 0
         # Stages 1-3 of the last frame processed (None if it gave no image), for a live view.
         self.last_view: SideView | None = None
 
     def reset(self) -> None:
-        """Forget the past (a new walk, or a gap in the stream): the filter's belief, any held unknown
-        and the pitch refined on level ground."""
+        """Forget the past (a new walk, or a gap in the stream): the filter's belief, any held unknown,
+        the pitch refined on level ground and the change being counted down to."""
         self.filter.reset()
         self.unknown.reset()
         self.refiner.reset()
+        self.countdown.reset()
 
     def process(self, frame: DepthFrame, imu: ImuSample | None) -> Estimate:
         sequence = self._sequence
@@ -166,7 +170,8 @@ class Pipeline:
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = view.window_far_m if view.window_far_m is not None else float(window.points[:, 0].max())
         checks = self.config.unknown
-        shape = window_shape(window.points, beyond_window(view.slab, window_far_m)) if checks.enabled else None
+        beyond = beyond_window(view.slab, window_far_m)
+        shape = window_shape(window.points, beyond) if checks.enabled else None
         # A view no class describes is no evidence about the terrain: the filter holds its mode.
         seen = view_reason(shape, checks) if shape is not None else None
         if seen is None:
@@ -199,7 +204,10 @@ class Pipeline:
                 self.refiner.update(window.points, float(belief[filtered]) if belief is not None else None)
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6
-        timings["total"] = (t5 - t0) / 1e6
+        countdown = self._count_down(frame.device_time_ns, window, beyond, None if unknown is not None else decided)
+        t6 = clock()
+        timings["countdown"] = (t6 - t5) / 1e6
+        timings["total"] = (t6 - t0) / 1e6
         return Estimate(
             sequence=sequence,
             frame_device_time_ns=frame.device_time_ns,
@@ -217,5 +225,25 @@ class Pipeline:
             window_near_m=window.x_min,
             window_far_m=window_far_m,
             camera_pitch_deg=view.camera_pitch_deg,
+            transition_distance_m=countdown.distance_m,
+            transition_distance_sd_m=countdown.distance_sd_m,
+            transition_to=countdown.to_class.label if countdown.to_class is not None else None,
+            time_to_transition_s=countdown.time_s,
+            time_to_transition_sd_s=countdown.time_sd_s,
+            walking_speed_mps=countdown.speed_mps,
             timings_ms=timings,
         )
+
+    def _count_down(self, device_time_ns: int, window: Window, beyond: np.ndarray, decided: Terrain | None
+                    ) -> Countdown:  # fmt: skip
+        """The next change ahead. While the terrain is unknown (a wall, an obstacle) its edges are no
+        terrain change: the tracker only predicts, and nothing is reported."""
+        config = self.config.countdown
+        if not config.enabled:
+            return Countdown()
+        profile = None
+        if decided is not None:
+            points = np.concatenate((window.points, beyond)) if beyond.shape[0] else window.points
+            profile = find_edges(points, window.x_min, window.x_min + config.search_m)
+        countdown = self.countdown.update(device_time_ns / 1e9, profile, decided)
+        return countdown if decided is not None else Countdown()

@@ -1,4 +1,7 @@
-"""What the service publishes, schema version 1: one model for REST, WebSocket and the JSON Schema.
+"""What the service publishes, schema version 2: one model for REST, WebSocket and the JSON Schema.
+
+Version 2 adds the next terrain change (issue 14): `transition_distance_m`, `transition_to`,
+`time_to_transition_s`, their `_sd` fields and `walking_speed_mps`; version 1's fields are unchanged.
 
 Small on purpose: the prosthesis's microcontroller parses one on every poll. Per-stage timings
 live in /api/v1/status and /metrics, not here.
@@ -15,7 +18,7 @@ from drivers.types import SensorState, SensorStatus
 from efrs_service.perception.classes import CLASS_NAMES
 from efrs_service.perception.estimate import Estimate, InvalidReason
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 class Reason(StrEnum):
@@ -55,7 +58,7 @@ class EstimateMessage(BaseModel):
 
     model_config = ConfigDict(frozen=True, populate_by_name=True)
 
-    schema_: Literal[1] = Field(SCHEMA_VERSION, alias="schema", description="message schema version")
+    schema_: Literal[2] = Field(SCHEMA_VERSION, alias="schema", description="message schema version")
     seq: int = Field(ge=0, description="publish counter: +1 per message, never reused while the service runs")
     capture_device_ns: int | None = Field(description="the frame's exposure time, camera clock (null: no frame)")
     capture_host_ns: int | None = Field(description="the frame's receipt, host monotonic clock (null: no frame)")
@@ -80,6 +83,21 @@ class EstimateMessage(BaseModel):
     slope_deg: float | None = Field(None, description="ramp slope, + up (road classes)")
     stair_width_m: float | None = Field(None, description="stair tread width (stair classes)")
     stair_height_m: float | None = Field(None, description="stair riser height (stair classes)")
+    transition_distance_m: float | None = Field(
+        None, ge=0.0, description="horizontal distance from the camera to where the terrain underfoot changes to "
+        "`transition_to` (a flight's first or last riser, a ramp's slope break), at the frame's capture; null: no "
+        "change in view, or the terrain is unknown"
+    )
+    transition_distance_sd_m: float | None = Field(None, ge=0.0, description="its standard deviation")
+    transition_to: str | None = Field(None, description=f"the class beyond the change, one of {list(CLASS_NAMES)}")
+    time_to_transition_s: float | None = Field(
+        None, ge=0.0, description="when the camera reaches the change at the walking speed, counted from the frame's "
+        "capture (`age_ms` of it has passed when the message is read); null until the speed has settled"
+    )
+    time_to_transition_sd_s: float | None = Field(None, ge=0.0, description="its standard deviation")
+    walking_speed_mps: float | None = Field(
+        None, description="the camera's speed along the ground, from how the change points move; null until settled"
+    )
     sensors: SensorsHealth
 
 
@@ -106,7 +124,10 @@ def from_estimate(
             mode=estimate.mode, unknown_reason=estimate.unknown_reason, held_mode=estimate.filtered_class,
             raw_mode=estimate.raw_class, confidence=confidence,
             probabilities=probabilities, slope_deg=estimate.slope_deg, stair_width_m=estimate.stair_width_m,
-            stair_height_m=estimate.stair_height_m, sensors=sensors,
+            stair_height_m=estimate.stair_height_m, transition_distance_m=estimate.transition_distance_m,
+            transition_distance_sd_m=estimate.transition_distance_sd_m, transition_to=estimate.transition_to,
+            time_to_transition_s=estimate.time_to_transition_s, time_to_transition_sd_s=estimate.time_to_transition_sd_s,
+            walking_speed_mps=estimate.walking_speed_mps, sensors=sensors,
         )  # fmt: skip
     if reason is None:
         reason = Reason(estimate.reason.value) if estimate.reason is not None else Reason.INTERNAL_ERROR
@@ -134,7 +155,9 @@ def as_sent(message: EstimateMessage, now_ns: int, max_age_ms: float) -> Estimat
             "age_ms": age_ms, "valid": False, "reason": Reason.STALE, "mode": None, "unknown_reason": None,
             "held_mode": None, "raw_mode": None,
             "confidence": None, "probabilities": None, "slope_deg": None, "stair_width_m": None,
-            "stair_height_m": None,
+            "stair_height_m": None, "transition_distance_m": None, "transition_distance_sd_m": None,
+            "transition_to": None, "time_to_transition_s": None, "time_to_transition_sd_s": None,
+            "walking_speed_mps": None,
         })  # fmt: skip
     return message.model_copy(update={"age_ms": age_ms})
 

@@ -59,6 +59,7 @@
     connection: $("connection"), serviceInfo: $("service-info"),
     mode: $("mode"), confidence: $("confidence"), slope: $("slope"),
     stairWidth: $("stair-width"), stairHeight: $("stair-height"), rawMode: $("raw-mode"), age: $("age"),
+    nextChange: $("next-change"), countdown: $("countdown"),
     probabilities: $("probabilities"), timeline: $("timeline"), legend: $("legend"),
     sideview: $("sideview"), image: $("image"), imageInfo: $("image-info"), loopInfo: $("loop-info"),
     token: $("token"), recordName: $("record-name"), recordDuration: $("record-duration"),
@@ -241,7 +242,9 @@
       setText(el.mode, text);
       setClass(el.mode, "mode mode-none");
       el.mode.dataset.mode = "";
-      for (const node of [el.confidence, el.slope, el.stairWidth, el.stairHeight, el.rawMode]) setText(node, "—");
+      for (const node of [el.confidence, el.slope, el.stairWidth, el.stairHeight, el.rawMode, el.nextChange, el.countdown]) {
+        setText(node, "—");
+      }
     } else {
       setText(el.mode, msg.mode === "unknown" ? `Unknown: ${reasonText(msg.unknown_reason)} (holding ${label(msg.held_mode)})` : label(msg.mode));
       setClass(el.mode, `mode mode-${CLASSES.includes(msg.mode) ? msg.mode : "none"}`);
@@ -251,11 +254,28 @@
       setText(el.stairWidth, fmtLength(msg.stair_width_m));
       setText(el.stairHeight, fmtLength(msg.stair_height_m));
       setText(el.rawMode, label(msg.raw_mode));
+      renderNextChange(msg);
     }
     // An invalid message's age is its own, not a frame's: the sensor rows show how old the data is.
     setText(el.age, msg && fresh && msg.valid ? fmtMs(msg.age_ms) : "—");
     renderProbabilities(fresh && msg && msg.valid ? msg.probabilities : null);
     renderSensors(msg && state.socketOpen ? msg.sensors : null);
+  }
+
+  // The next terrain change: where, and in how long at the walking speed. "—" is "no change in
+  // view"; a distance with no time yet is a change seen before the speed has settled.
+  function renderNextChange(msg) {
+    const d = msg.transition_distance_m;
+    if (d == null) {
+      setText(el.nextChange, "—");
+      setText(el.countdown, "—");
+      return;
+    }
+    const sd = msg.transition_distance_sd_m;
+    setText(el.nextChange, `${label(msg.transition_to)} in ${fmtLength(d)}${sd == null ? "" : ` ± ${fmtLength(sd)}`}`);
+    const t = msg.time_to_transition_s;
+    const tsd = msg.time_to_transition_sd_s;
+    setText(el.countdown, t == null ? "speed settling" : `${t.toFixed(1)} s${tsd == null ? "" : ` ± ${tsd.toFixed(1)} s`}`);
   }
 
   const probRows = {};
