@@ -83,6 +83,23 @@ pipeline:
     stairs_memory_s: 3.0       # ... unless a flight was in view this recently: then it is its last step
     min_belief: 0.25           # the filter's belief in its class below this: low confidence
     release_frames: 10         # clean frames before a seen obstacle's unknown is lifted
+  countdown:
+    # Distance and time to the next terrain change (perception/change_point.py finds the slab
+    # profile's risers and slope breaks, perception/countdown.py tracks the next one in a
+    # constant-velocity Kalman filter). Tuned on randomised seeds 30000-30015.
+    enabled: true
+    search_m: 2.0              # profile searched this far past the window's start
+    min_break_deg: 3.0         # below the shallowest ramp (4 deg)
+    accel_sd_mps2: 0.5         # the filter's process noise: a walker's speed changes this fast
+    speed_drift_mps2: 0.1      # between two changes on one terrain the pace drifts this fast
+    gate_sd: 4.0               # an edge this many sd from the track is another change
+    confirm_hits: 3            # frames that must see a change before it is published
+    coast_s: 1.5               # a change below the view (right before the foot) is followed this long
+    lost_in_view_s: 0.4        # a change the view covers but does not show this long is dropped
+    replace_after_s: 0.3       # a farther change replaces a tracked one unseen in view this long
+    settled_speed_sd_mps: 0.08 # no time until the speed's sd is below this
+    min_speed_mps: 0.2         # standing (slower than this): no time
+    resync_s: 1.5              # the filter's class, held this long with no change tracked, is underfoot
   filter:
     # raw | median_causal | hmm (online) | median_centred (offline only, `efrs evaluate`)
     kind: hmm

@@ -135,5 +135,5 @@ def targets(section: dict[str, Any], where: str) -> list[dict[str, Any]]:
         {"target": f"countdown ({where}): time error p90 <= {TARGET_TIME_P90_S} s",
          "value": f"{t['p90']:.3f} s" if t["p90"] is not None else "none", "passed": at_most(t["p90"], TARGET_TIME_P90_S)},
         {"target": f"countdown ({where}): no distance on pure frames with no change in reach >= {TARGET_SILENT:.0%}",
-         "value": quiet["share"], "passed": quiet["share"] is not None and quiet["share"] >= TARGET_SILENT},
+         "value": f"{quiet['share']:.2%}" if quiet["share"] is not None else "none", "passed": quiet["share"] is not None and quiet["share"] >= TARGET_SILENT},
     ]  # fmt: skip

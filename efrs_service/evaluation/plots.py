@@ -111,6 +111,7 @@ def plot_countdown(sequences: list[LabelledSequence], path: Path, reach_s: float
         t, est, truth = seq.t_s, seq.countdown, seq.change_truth
         within = np.isfinite(truth[:, 0]) & (truth[:, 0] <= reach(t, truth[:, 3], reach_s))
         true_s = np.where(within, truth[:, 2], np.nan)
+        true_s[1:][np.diff(true_s) > 0.5] = np.nan  # no line up to the next change's countdown
         ax.plot(t, true_s, color="k", lw=2.2, alpha=0.4, label="true time to the change (in reach)")
         ax.plot(t, est[:, 3], ".", ms=2.5, color="C0", label="predicted time_to_transition_s")
         ax.fill_between(t, est[:, 3] - est[:, 4], est[:, 3] + est[:, 4], color="C0", alpha=0.15, lw=0)
