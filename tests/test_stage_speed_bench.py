@@ -19,18 +19,20 @@ def test_pipeline_bench_reports_each_stage_against_the_reference() -> None:
         "pipeline: slope (stage 5)",
         "pipeline: stairs (stage 6)",
         "pipeline: unknown checks (window shape)",
+        "pipeline: next change (edges + tracker)",
         "pipeline: whole, without CNN",
     ]
     for r in results:
         assert r.unit == "ms" and r.count > 0 and 0 < r.median <= r.p99, r
-        if r.name == "pipeline: unknown checks (window shape)":
-            assert "reference_median_ms" not in r.extra  # new with the unknown answer: nothing to compare with
+        if r.name in ("pipeline: unknown checks (window shape)", "pipeline: next change (edges + tracker)"):
+            assert "reference_median_ms" not in r.extra  # new since the reference froze: nothing to compare with
             continue
         assert r.extra["reference_median_ms"] > 0 and r.extra["reference_p99_ms"] > 0, r
         assert math.isclose(r.extra["speedup"], r.extra["reference_median_ms"] / r.median, rel_tol=0.01, abs_tol=0.01)
     targets = {r.name: r.target for r in results}
     assert targets["pipeline: align + slab (stages 1-2)"] == "median <= 0.15 ms"
     assert targets["pipeline: whole, without CNN"] == "median <= 0.35 ms, p99 <= 3 ms"
+    assert targets["pipeline: next change (edges + tracker)"] == "median <= 0.1 ms"
 
 
 def test_paced_calls_come_a_camera_period_apart() -> None:

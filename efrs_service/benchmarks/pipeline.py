@@ -14,7 +14,7 @@ import numpy as np
 
 from efrs_service.benchmarks import reference
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms
-from efrs_service.config import load_config
+from efrs_service.config import PipelineConfig, load_config
 from efrs_service.perception.alignment import ground_rotation, ground_slab, slab_columns
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
 from efrs_service.perception.pipeline import Pipeline
@@ -91,6 +91,21 @@ def _unknown_checks(windows: Sequence, slabs: Sequence[np.ndarray], repeat: int)
     return summarize_ms("pipeline: unknown checks (window shape)", np.asarray(samples) / 1e6)
 
 
+def _countdown_cost(config: PipelineConfig, pairs: Sequence, repeat: int) -> BenchResult:
+    """Issue 14's edge search and tracker as the pipeline runs them, frame after frame in walk order
+    (the tracker's state depends on it), from the pipeline's own per-stage timing. With the real
+    CNN: the search runs only on frames whose terrain is decided, not unknown."""
+    pipeline = Pipeline(config)
+    samples = []
+    for _ in range(repeat):
+        pipeline.reset()
+        for frame, imu, _ in pairs:
+            cost = pipeline.process(frame, imu).timings_ms.get("countdown")
+            if cost is not None:
+                samples.append(cost)
+    return summarize_ms("pipeline: next change (edges + tracker)", np.asarray(samples), median_max=0.1)
+
+
 def run(quick: bool) -> list[BenchResult]:
     config = load_config().pipeline
     geometry = config.geometry
@@ -141,6 +156,7 @@ def run(quick: bool) -> list[BenchResult]:
             lambda w: reference.estimate_stairs(w.points, d, min_points), repeat,
         ), median_max=0.1),
         _unknown_checks(windows, slabs, repeat),
+        _countdown_cost(config, pairs, repeat),
         _versus_reference("pipeline: whole, without CNN", interleaved_ms(
             pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: old_pipeline.process(p[0], p[1]), repeat,
         ), median_max=0.35, p99_max=3.0),

@@ -29,7 +29,6 @@ from efrs_service.perception.stairs import (
     stair_dimensions,
     tread_end_in_view,
 )
-from efrs_service.perception.unknown import beyond_window
 
 
 def quaternion_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> np.ndarray:
@@ -387,7 +386,7 @@ class ReferencePipeline(Pipeline):
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6
         # The countdown is production's (issue 14 came after the reference was frozen).
-        countdown = self._count_down(frame.device_time_ns, window, beyond_window(view.slab, window_far_m), decided)
+        countdown = self._count_down(frame.device_time_ns, view, decided)
         t6 = clock()
         timings["countdown"] = (t6 - t5) / 1e6
         timings["total"] = (t6 - t0) / 1e6

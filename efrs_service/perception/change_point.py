@@ -64,13 +64,6 @@ class Profile:
     near_slope_deg: float | None  # the slope of the first level (before any edge)
 
 
-def _thinned(x: np.ndarray, z: np.ndarray, most: int) -> tuple[np.ndarray, np.ndarray]:
-    if x.size <= most:
-        return x, z
-    step = -(-x.size // most)
-    return x[::step], z[::step]
-
-
 def _median(values: np.ndarray) -> float:
     """The median of a few values (np.median's overhead is ten times a small sort's)."""
     ordered = sorted(values.tolist())
@@ -149,7 +142,8 @@ def _riser_x(x: np.ndarray, z: np.ndarray, x_guess: float, z_low: float, z_high:
     the step late by the noise's reach (up to ~8 cm at 2 m), a face point pushed on."""
     quarter = 0.25 * (z_high - z_low)
     face = (z > z_low + quarter) & (z < z_high - quarter) & (np.abs(x - x_guess) < RISER_SEARCH_M)
-    return float(np.median(x[face])) if int(face.sum()) >= MIN_FACE_POINTS else x_guess
+    on_face = x[face]
+    return _median(on_face) if on_face.size >= MIN_FACE_POINTS else x_guess
 
 
 def _nosing_x(x: np.ndarray, z: np.ndarray, x_guess: float, z_mid: float) -> float:
@@ -170,10 +164,17 @@ def _nosing_x(x: np.ndarray, z: np.ndarray, x_guess: float, z_mid: float) -> flo
 
 def find_edges(points_xz: np.ndarray, x_from: float, x_to: float) -> Profile | None:
     """The profile's steps and slope breaks between `x_from` and `x_to` (metres ahead), nearest
-    first; None if fewer than two levels' worth of columns are filled."""
-    x_all, z_all = points_xz[:, 0], points_xz[:, 1]
-    keep = (x_all >= x_from) & (x_all < x_to)
-    x, z = _thinned(x_all[keep].astype(np.float64), z_all[keep].astype(np.float64), MAX_POINTS)
+    first, from (N, 2) x-ahead, z-up points; None if fewer than two levels' worth of columns
+    are filled."""
+    return find_edges_in_rows(points_xz[:, 0], points_xz[:, 1], x_from, x_to)
+
+
+def find_edges_in_rows(x_all: np.ndarray, z_all: np.ndarray, x_from: float, x_to: float) -> Profile | None:
+    """`find_edges` on the slab's x and z as separate rows (contiguous rows mask several times faster)."""
+    keep = np.flatnonzero((x_all >= x_from) & (x_all < x_to))
+    if keep.size > MAX_POINTS:
+        keep = keep[:: -(-keep.size // MAX_POINTS)]
+    x, z = x_all[keep].astype(np.float64), z_all[keep].astype(np.float64)
     if x.size < MIN_COLUMN_POINTS * MIN_RUN_COLUMNS:
         return None
     col = ((x - x_from) * (1.0 / COLUMN_M)).astype(np.intp)

@@ -11,7 +11,7 @@ import numpy as np
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import ConfigError, FilterConfig, PipelineConfig
 from efrs_service.perception.alignment import OrientationError, ground_rotation, interleave, slab_columns
-from efrs_service.perception.change_point import find_edges
+from efrs_service.perception.change_point import find_edges_in_rows
 from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.classifier import Classifier, load_classifier
 from efrs_service.perception.countdown import Countdown, CountdownTracker
@@ -73,6 +73,8 @@ class SideView:
     window_far_m: float | None = None
     # The optical axis' angle below the horizon, by the IMU: how far down the camera looks.
     camera_pitch_deg: float | None = None
+    # The slab's x and z as contiguous (2, N) rows, when stage 1 made them.
+    columns: np.ndarray | None = None
 
 
 def side_view(
@@ -114,7 +116,7 @@ def side_view(
     if timings is not None:
         timings["window_image"] = (clock() - t1) / 1e6
     pitch = math.degrees(math.asin(max(-1.0, min(1.0, -float(rotation[2, 2])))))
-    return SideView(slab, window, image, window_far_m, pitch)
+    return SideView(slab, window, image, window_far_m, pitch, columns)
 
 
 class Pipeline:
@@ -204,7 +206,7 @@ class Pipeline:
                 self.refiner.update(window.points, float(belief[filtered]) if belief is not None else None)
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6
-        countdown = self._count_down(frame.device_time_ns, window, beyond, None if unknown is not None else decided)
+        countdown = self._count_down(frame.device_time_ns, view, None if unknown is not None else decided)
         t6 = clock()
         timings["countdown"] = (t6 - t5) / 1e6
         timings["total"] = (t6 - t0) / 1e6
@@ -234,16 +236,17 @@ class Pipeline:
             timings_ms=timings,
         )
 
-    def _count_down(self, device_time_ns: int, window: Window, beyond: np.ndarray, decided: Terrain | None
-                    ) -> Countdown:  # fmt: skip
-        """The next change ahead. While the terrain is unknown (a wall, an obstacle) its edges are no
-        terrain change: the tracker only predicts, and nothing is reported."""
+    def _count_down(self, device_time_ns: int, view: SideView, decided: Terrain | None) -> Countdown:
+        """The next change ahead, on the slab's profile from the window's start. While the terrain
+        is unknown (a wall, an obstacle) its edges are no terrain change: the tracker only
+        predicts, and nothing is reported."""
         config = self.config.countdown
         if not config.enabled:
             return Countdown()
         profile = None
         if decided is not None:
-            points = np.concatenate((window.points, beyond)) if beyond.shape[0] else window.points
-            profile = find_edges(points, window.x_min, window.x_min + config.search_m)
+            x, z = view.columns if view.columns is not None else (view.slab[:, 0], view.slab[:, 1])
+            x_from = view.window.x_min
+            profile = find_edges_in_rows(x, z, x_from, x_from + config.search_m)
         countdown = self.countdown.update(device_time_ns / 1e9, profile, decided)
         return countdown if decided is not None else Countdown()
