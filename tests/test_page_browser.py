@@ -343,7 +343,7 @@ def test_the_next_change_shows_as_a_distance_and_a_countdown(page: Page) -> None
     page.page.wait_for_function(
         """() => /^(Level ground|Up stairs|Down stairs|Up ramp|Down ramp) in \\d+(\\.\\d+)? (cm|m)/
                      .test(document.getElementById('next-change').textContent)
-                 && /^\\d+\\.\\d s( ± \\d+\\.\\d s)?$/.test(document.getElementById('countdown').textContent)""",
+                 && /^\\d+\\.\\d\\d s( ± \\d+\\.\\d\\d s)?$/.test(document.getElementById('countdown').textContent)""",
         timeout=30_000,
     )
     text = page.text("#countdown")

@@ -275,7 +275,8 @@
     setText(el.nextChange, `${label(msg.transition_to)} in ${fmtLength(d)}${sd == null ? "" : ` ± ${fmtLength(sd)}`}`);
     const t = msg.time_to_transition_s;
     const tsd = msg.time_to_transition_sd_s;
-    setText(el.countdown, t == null ? "speed settling" : `${t.toFixed(1)} s${tsd == null ? "" : ` ± ${tsd.toFixed(1)} s`}`);
+    // Hundredths: a 45 fps camera's frame is 0.02 s, and the sd is often a few of them.
+    setText(el.countdown, t == null ? "speed settling" : `${t.toFixed(2)} s${tsd == null ? "" : ` ± ${tsd.toFixed(2)} s`}`);
   }
 
   const probRows = {};
