@@ -84,6 +84,8 @@ def test_startup_sequence_then_100hz_for_3s_without_gaps(emulator):
         assert len(s.rate_of_turn) == 3
     assert status.state is SensorState.STREAMING and status.source == f"xsens:{emulator.port}"
     assert status.extra["gaps"] == 0 and status.extra["checksum_errors"] == 0 and status.frames >= len(samples)
+    # The rate the status page and the message's sensors.imu.rate_hz show, measured on receipt.
+    assert 90.0 <= status.extra["fps"] <= 110.0, status.extra["fps"]
 
 
 @pytest.mark.parametrize(
@@ -136,6 +138,7 @@ def test_stall_goes_stale_then_the_driver_restarts_the_device(emulator):
         with pytest.raises(TimeoutError, match="old"):
             imu.read_latest(max_age_s=0.1)
         assert imu.status.state in (SensorState.STALE, SensorState.RECONNECTING)
+        assert imu.status.extra["fps"] == 0.0  # a stalled IMU never shows its old rate
         wait_until(lambda: imu.status.reconnects == 1, 5.0, "restart after the stall")
         sample = imu.wait_next(1.0)
         assert imu.read_latest(max_age_s=0.1).packet_counter == sample.packet_counter

@@ -237,7 +237,18 @@ class XsensImu:
             if self._device is not None:
                 extra.update(product_code=self._device.product_code, device_id=f"{self._device.device_id:08X}",
                              firmware=str(self._device.firmware))  # fmt: skip
+            extra["fps"] = round(self._measured_rate_hz(time.monotonic_ns()), 2)
             return replace(s, extra=extra)
+
+    def _measured_rate_hz(self, now_ns: int) -> float:
+        """Samples a second over the last second of receipts (the key the camera uses too); 0 once
+        the newest sample is stale, so a stalled IMU never shows its old rate."""
+        if len(self._history) < 2 or now_ns - self._history[-1].host_time_ns > self._stale_ns:
+            return 0.0
+        newest = self._history[-1].host_time_ns
+        recent = [smp.host_time_ns for smp in self._history if newest - smp.host_time_ns <= 1_000_000_000]
+        span_s = (recent[-1] - recent[0]) / 1e9
+        return (len(recent) - 1) / span_s if len(recent) >= 2 and span_s > 0 else 0.0
 
     # -- acquisition thread --------------------------------------------------------------------
 
