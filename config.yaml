@@ -1,7 +1,7 @@
 # EFRS service configuration. Every key is checked at start-up: an unknown key or an
 # out-of-range value stops the service with a message naming it (exit code 2).
 
-# Where frames and IMU samples come from: replay | simulated | live. With no hardware
+# Where frames and IMU samples come from: replay | simulated | rrf | live. With no hardware
 # configured the service replays a bundled recording (relative paths: from the project root).
 source:
   kind: replay
@@ -13,6 +13,13 @@ source:
 #   seed: 0
 #   duration_s: 20.0
 #   environment: indoor
+# source:
+#   kind: rrf                # a Royale recording, played by pmd's SDK (docs/royale-driver.md)
+#   path: recordings/walk.rrf
+#   imu: recordings/walk.mcap  # companion EFRS recording, aligned by Unix time; null: no IMU (stale_imu)
+#   assume_level: false      # true (without imu): a fixed mount, a level IMU stands in
+#   timing: realtime         # realtime | fast
+#   loop: false
 # source:
 #   kind: live
 #   imu_port: /dev/serial/by-id/usb-Xsens_...-if00-port0   # any pyserial URL
@@ -144,5 +151,12 @@ service:
   ws_ping_s: 5.0
   recordings_dir: recordings # relative to the working directory
   max_recording_s: 3600.0
+  # Foxglove-viewable channels beside the lossless ones (docs/recording-format.md): the depth as an
+  # image, a decimated cloud, the levelled slab, the CNN's image, the frame transforms.
+  viewable:
+    enabled: true            # recordings carry them (efrs record, the API's); efrs export-foxglove adds them later
+    cloud_rate_hz: 5.0       # all of them at most this often (5 Hz: <= 30 kB extra per frame at 15 fps)
+    cloud_stride: 4          # the cloud: every 4th pixel of every 4th row; the slab: every 4th point
+    live_port: null          # efrs serve's Foxglove WebSocket server on 127.0.0.1 (--foxglove sets 8765)
   api_token: null            # set one (or EFRS_API_TOKEN) to enable recording control; null: disabled
   cors_origins: []           # closed

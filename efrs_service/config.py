@@ -335,6 +335,37 @@ class ReplaySource(_Strict):
         return self.path if self.path.is_absolute() else PROJECT_ROOT / self.path
 
 
+class RrfSource(_Strict):
+    """A Royale recording (.rrf) played through pmd's SDK, which must be installed (docs/royale-driver.md)."""
+
+    kind: Literal["rrf"] = "rrf"
+    path: Path = Field(description="the Royale recording (.rrf); relative paths from the project root")
+    imu: Path | None = Field(
+        None, description="a companion EFRS recording (.mcap) whose /efrs/imu samples are aligned to the frames by "
+        "Unix time; null: no IMU (frames are stale_imu, unless assume_level)")  # fmt: skip
+    assume_level: bool = Field(
+        False, description="no IMU, on a fixed mount: a level, identity-orientation IMU sample stands in for it"
+    )
+    timing: Literal["realtime", "fast"] = "realtime"
+    loop: bool = Field(False, description="start again at the end (serving); the filter and sync reset at each wrap")
+
+    @model_validator(mode="after")
+    def _one_imu(self) -> RrfSource:
+        if self.imu is not None and self.assume_level:
+            raise ValueError("imu and assume_level exclude each other: a companion IMU, or a level stand-in")
+        return self
+
+    @property
+    def resolved_path(self) -> Path:
+        return self.path if self.path.is_absolute() else PROJECT_ROOT / self.path
+
+    @property
+    def resolved_imu(self) -> Path | None:
+        if self.imu is None:
+            return None
+        return self.imu if self.imu.is_absolute() else PROJECT_ROOT / self.imu
+
+
 class LiveSource(_Strict):
     kind: Literal["live"] = "live"
     imu_port: str = Field("/dev/ttyUSB0", min_length=1, description="pyserial URL of the Xsens MTi")
@@ -401,7 +432,22 @@ class LiveSource(_Strict):
         return self
 
 
-Source = Annotated[SimulatedSource | ReplaySource | LiveSource, Field(discriminator="kind")]
+Source = Annotated[SimulatedSource | ReplaySource | RrfSource | LiveSource, Field(discriminator="kind")]
+
+
+class ViewableChannelsConfig(_Strict):
+    """Foxglove-viewable channels beside the lossless ones (recording/viewable.py, docs/recording-format.md)."""
+
+    enabled: bool = Field(True, description="recordings (efrs record, the API's) carry them; the lossless channels always")
+    cloud_rate_hz: float = Field(
+        5.0, gt=0.0, le=60.0, description="the depth image, cloud, slab, CNN image and transforms at most this often"
+    )
+    cloud_stride: int = Field(
+        4, ge=1, le=32, description="the cloud keeps every n-th pixel of every n-th row, the slab every n-th point"
+    )
+    live_port: int | None = Field(
+        None, ge=0, le=65535, description="efrs serve: the live Foxglove WebSocket server's port on 127.0.0.1 "
+        "(0: any free port); null: none (`efrs serve --foxglove` sets it)")  # fmt: skip
 
 
 class ServiceConfig(_Strict):
@@ -416,6 +462,7 @@ class ServiceConfig(_Strict):
     ws_ping_s: float = Field(5.0, gt=0.0, le=300.0, description="WebSocket keep-alive ping interval")
     recordings_dir: Path = Field(Path("recordings"), description="where recordings are written; relative to the working directory")
     max_recording_s: float = Field(3600.0, gt=0.0, le=86_400.0, description="longest recording one request may ask for")
+    viewable: ViewableChannelsConfig = ViewableChannelsConfig()
     api_token: str | None = Field(
         None, min_length=16, description="bearer token for state-changing endpoints (EFRS_API_TOKEN wins); none: disabled"
     )

@@ -35,12 +35,14 @@ CROSS_FIELD = [
     ({"pipeline": {"filter": {"hmm_blind_reach_m": 2.0, "hmm_full_reach_m": 1.0}}}, "hmm_blind_reach_m"),
     ({"source": {"kind": "live", "imu_stale_after_s": 2.0}}, "imu_stale_after_s"),
     ({"source": {"kind": "live", "imu_rate_hz": 1}}, "imu_stall_timeout_s"),  # 3 periods = 3 s > 1 s
+    ({"source": {"kind": "rrf", "path": "a.rrf", "imu": "a.mcap", "assume_level": True}}, "assume_level"),
 ]
 # Fields with no range to leave: any value of the right type is one the service can run with.
 UNBOUNDED = {"source.path", "source.camera_id", "source.camera_use_case", "source.camera_exposure",
              "pipeline.classifier.model", "pipeline.classifier.metadata", "service.recordings_dir",
              "service.cors_origins", "source.loop", "pipeline.mount.calibration", "pipeline.unknown.enabled",
-             "pipeline.mount.refine.enabled", "pipeline.countdown.enabled"}  # fmt: skip
+             "pipeline.mount.refine.enabled", "pipeline.countdown.enabled",
+             "source.imu", "source.assume_level", "service.viewable.enabled"}  # fmt: skip
 
 
 class Leaf(typing.NamedTuple):

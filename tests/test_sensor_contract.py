@@ -3,21 +3,28 @@ the replay fakes and the simulated source, all built the way the service builds 
 
 from __future__ import annotations
 
+import atexit
+import functools
 import itertools
+import os
+import shutil
+import sys
+import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
-from drivers.royale import PicoFlexxCamera
+from drivers.royale import ENV_VAR, PicoFlexxCamera
 from drivers.sensor import Camera, Imu, SensorClosedError, SensorFinishedError
 from drivers.types import DepthFrame, ImuSample, SensorState
 from drivers.xsens import XsensImu
-from efrs_service.config import ReplaySource, SimulatedSource
+from efrs_service.config import ReplaySource, RrfSource, SimulatedSource
+from efrs_service.recording import RecordingReader
 from efrs_service.sensing.factory import SensorPair, SensorSetupError, open_sensors
 from fakes.replay import open_replay
-from fakes.roypy_fake import make_roypy
+from fakes.roypy_fake import make_roypy, write_fake_rrf
 from fakes.xsens import MtiEmulator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -51,17 +58,49 @@ def from_factory(source, which: str) -> Iterator[Camera | Imu]:
         pair.close()
 
 
+@functools.cache
+def _rrf_file() -> Path:
+    """The bundled walk's first frames as a Royale recording of the roypy fake's own format."""
+    reader = RecordingReader(BUNDLED)
+    folder = tempfile.mkdtemp(prefix="efrs-contract-")
+    atexit.register(shutil.rmtree, folder, True)
+    path = Path(folder) / "walk.rrf"
+    write_fake_rrf(path, ((f.points, f.confidence, (f.host_time_ns + reader.unix_offset_ns) // 1000)
+                          for f in itertools.islice(reader.frames(), 12)))  # fmt: skip
+    return path
+
+
+@contextmanager
+def from_rrf(which: str) -> Iterator[Camera | Imu]:
+    """The rrf source as the factory builds it, on the roypy fake found as an installed roypy."""
+    roypy, saved, folder = make_roypy("4.11"), sys.modules.get("roypy"), os.environ.pop(ENV_VAR, None)
+    sys.modules["roypy"] = roypy
+    try:
+        with from_factory(RrfSource(path=_rrf_file(), imu=BUNDLED), which) as sensor:
+            yield sensor
+    finally:
+        sys.modules.pop("roypy", None)
+        if saved is not None:
+            sys.modules["roypy"] = saved
+        if folder is not None:
+            os.environ[ENV_VAR] = folder
+        roypy.fake_bus.shutdown()
+        assert roypy.fake_bus.violations == []
+
+
 REPLAY = ReplaySource(path=BUNDLED, timing="realtime")
 SIMULATED = SimulatedSource(duration_s=3.0)
 CAMERAS: dict[str, Callable] = {
     "pico_flexx_on_roypy_fake": live_camera,
     "replay": lambda: from_factory(REPLAY, "camera"),
     "simulated": lambda: from_factory(SIMULATED, "camera"),
+    "rrf": lambda: from_rrf("camera"),
 }
 IMUS: dict[str, Callable] = {
     "xsens_on_mti_emulator": live_imu,
     "replay": lambda: from_factory(REPLAY, "imu"),
     "simulated": lambda: from_factory(SIMULATED, "imu"),
+    "rrf_companion": lambda: from_rrf("imu"),
 }
 
 

@@ -7,6 +7,7 @@ from drivers.royale.errors import (
     ExposureError,
     RoyaleError,
     RoyaleUnavailableError,
+    RrfError,
     UseCaseError,
 )
 from drivers.royale.loader import ENV_VAR, load_roypy
@@ -19,6 +20,7 @@ __all__ = [
     "PicoFlexxCamera",
     "RoyaleError",
     "RoyaleUnavailableError",
+    "RrfError",
     "UseCaseError",
     "load_roypy",
 ]

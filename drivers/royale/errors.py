@@ -25,3 +25,8 @@ class UseCaseError(RoyaleError, ValueError):
 
 class ExposureError(RoyaleError, ValueError):
     """The requested exposure is not valid for the camera's current use case."""
+
+
+class RrfError(RoyaleError, ValueError):
+    """A Royale recording (.rrf) that cannot be played: missing, not an .rrf, refused or cut short by the
+    SDK. The message names the file."""

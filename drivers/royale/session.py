@@ -165,7 +165,8 @@ class Session:
     def close(self) -> None:
         """Stop capture and unregister; a camera that is gone raises 'disconnected', which is fine here."""
         steps = ["stopCapture"] if self.capturing else []
-        steps.append("unregisterDataListener")
+        if self.listener is not None:  # an uninitialized device (a refused recording) refuses this too
+            steps.append("unregisterDataListener")
         if self.event_listener is not None:
             steps.append("unregisterEventListener")
         for step in steps:
@@ -230,19 +231,60 @@ def open_session(
     session = Session(roypy, manager, cam, call, _blank_info(roypy, chosen))
     try:
         _configure(session, use_case, exposure)
-        depth_cls, event_cls = _listener_classes(roypy)
-        session.listener = depth_cls(on_data)
-        call("registerDataListener", session.listener)
-        if event_cls is not None:
-            session.event_listener = event_cls(on_event)
-            call("registerEventListener", session.event_listener)
-            session.info.event_listener = True
-        call("startCapture")
-        session.capturing = True
+        _register_listeners(session, on_data, on_event)
+        start_capture(session)
     except BaseException:
         session.close()
         raise
     return session
+
+
+def open_recording(roypy: Any, path: str, *, on_data: DataSink, on_event: EventSink) -> Session:
+    """Manager -> createCamera(path) -> initialize -> listeners, as for a camera; capture starts with
+    start_capture(). Nothing is configured: a recording plays the use case and exposure it was made with
+    (the exposure setters fail with LOGIC_ERROR during playback)."""
+    manager = roypy.CameraManager()
+    cam = manager.createCamera(path)
+    if cam is None:
+        raise CameraNotFoundError(f"CameraManager.createCamera({path!r}) gave no device")
+    call = SdkCaller(roypy, cam)
+    session = Session(roypy, manager, cam, call, _blank_info(roypy, path))
+    try:
+        call("initialize")  # FILE_NOT_FOUND, CALIBRATION_DATA_ERROR, ...: the recording cannot be played
+        _describe_recording(session)
+        _register_listeners(session, on_data, on_event)
+    except BaseException:
+        session.close()
+        raise
+    return session
+
+
+def start_capture(session: Session) -> None:
+    session.call("startCapture")
+    session.capturing = True
+
+
+def _register_listeners(session: Session, on_data: DataSink, on_event: EventSink) -> None:
+    depth_cls, event_cls = _listener_classes(session.roypy)
+    session.listener = depth_cls(on_data)
+    session.call("registerDataListener", session.listener)
+    if event_cls is not None:
+        session.event_listener = event_cls(on_event)
+        session.call("registerEventListener", session.event_listener)
+        session.info.event_listener = True
+
+
+def _describe_recording(session: Session) -> None:
+    call, info = session.call, session.info
+    info.camera_id = str(call("getId"))
+    info.camera_name = str(call("getCameraName"))
+    info.width = int(call("getMaxSensorWidth"))
+    info.height = int(call("getMaxSensorHeight"))
+    info.offered_use_cases = [str(u) for u in call("getUseCases")]
+    info.use_case = str(call("getCurrentUseCase"))
+    info.fps_nominal = session._fps(info.use_case)
+    info.exposure = "recorded"
+    info.lens = read_lens(session.cam)
 
 
 def _blank_info(roypy: Any, camera_id: str) -> SessionInfo:

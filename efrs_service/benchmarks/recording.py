@@ -2,10 +2,13 @@
 
 Frames come from the walk simulator when it is available, otherwise from `synthetic_frame`
 (a ToF-like view of level ground with 1 % range noise, the harder case for compression).
+The Foxglove-viewable channels' cost (`recording.viewable.*`) is what they add to the same
+frames and IMU samples written without them, at the default decimation.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import tempfile
 import time
@@ -15,7 +18,9 @@ import numpy as np
 
 from drivers.types import PICO_FLEXX_HEIGHT, PICO_FLEXX_WIDTH, DepthFrame, ImuSample
 from efrs_service.benchmarks.timing import BenchResult
+from efrs_service.config import PipelineConfig, ViewableChannelsConfig
 from efrs_service.recording import RecordingWriter
+from efrs_service.recording.viewable import ViewableChannels
 
 FRAME_PERIOD_NS = 22_222_222  # 45 fps
 IMU_PERIOD_NS = 10_000_000  # 100 Hz
@@ -89,6 +94,90 @@ def _measure(scene: str, frames: list[DepthFrame]) -> list[BenchResult]:
     ]
 
 
+Sensors = list[tuple[tuple[ImuSample, ...], DepthFrame]]
+
+
+def _walk_sensors(count: int) -> list[tuple[str, Sensors]]:
+    """The first `count` frames of the indoor (25 fps) and outdoor (15 fps) walks with their IMU
+    samples, and synthetic level ground (45 fps) with an IMU pitched as its camera is."""
+    scenes: list[tuple[str, Sensors]] = []
+    try:
+        from efrs_service.simulation.walk import WalkPlan, scenario
+    except ImportError:
+        pass
+    else:
+        for env in ("indoor", "outdoor"):
+            plan = WalkPlan(scenario(f"level_stairs_up_level_ramp_down_{env}", np.random.default_rng(0)), 0)
+            steps = itertools.islice(plan.steps(), count)
+            scenes.append((f"walk_{env}", [(step.imu, step.frame) for step in steps]))
+    rng = np.random.default_rng(0)
+    synthetic: Sensors = []
+    for i in range(count):
+        frame = synthetic_frame(i, rng)
+        # The default mount looks along the IMU's x: pitching the camera down turns the IMU about its y.
+        half = math.radians(35.0 + 10.0 * math.sin(i / 10.0)) / 2
+        quaternion = (math.cos(half), 0.0, math.sin(half), 0.0)
+        imu = tuple(ImuSample(frame.device_time_ns - k * IMU_PERIOD_NS, frame.host_time_ns - (2 + 10 * k) * 1_000_000,
+                              quaternion, packet_counter=2 * i + k) for k in (1, 0))  # fmt: skip
+        synthetic.append((imu, frame))
+    scenes.append(("synthetic_1pct_noise", synthetic))
+    return scenes
+
+
+def _write_both(sensors: Sensors, viewable: ViewableChannels) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Each frame (its IMU samples, then the frame) into a plain recording and into one with the
+    viewable channels, one right after the other, so that a load on the machine hits both alike:
+    the CPU ms of each, per frame, and each file's kB per frame."""
+    cpu_ms = np.empty((2, len(sensors)))
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = (Path(tmp) / "plain.mcap", Path(tmp) / "viewable.mcap")
+        with RecordingWriter(paths[0], source="bench") as plain, \
+                RecordingWriter(paths[1], source="bench", viewable=viewable) as with_viewable:  # fmt: skip
+            for i, (imu, frame) in enumerate(sensors):
+                for k, writer in enumerate((plain, with_viewable)):
+                    t0 = time.process_time_ns()
+                    for sample in imu:
+                        writer.write_imu(sample)
+                    writer.write_depth(frame)
+                    cpu_ms[k, i] = (time.process_time_ns() - t0) / 1e6
+        plain_kb, with_kb = (path.stat().st_size / len(sensors) / 1e3 for path in paths)
+    return cpu_ms[0], cpu_ms[1], plain_kb, with_kb
+
+
+def _encode_ms(sensors: Sensors, viewable: ViewableChannels) -> np.ndarray:
+    """CPU ms of each frame's viewable messages, for the frames that carry them (no writing)."""
+    out = []
+    for imu, frame in sensors:
+        for sample in imu:
+            viewable.add_imu(sample)
+        t0 = time.process_time_ns()
+        if viewable.frame_messages(frame, frame.host_time_ns):
+            out.append((time.process_time_ns() - t0) / 1e6)
+    return np.array(out)
+
+
+def _measure_viewable(scene: str, sensors: Sensors) -> list[BenchResult]:
+    config, pipeline = ViewableChannelsConfig(), PipelineConfig()
+    plain_ms, with_ms, plain_kb, with_kb = _write_both(sensors, ViewableChannels(config, pipeline))
+    encode_ms = _encode_ms(sensors, ViewableChannels(config, pipeline))
+    extra_ms = with_ms - plain_ms
+    mean_ms = float(extra_ms.mean())
+    extra_kb = with_kb - plain_kb
+    decimation = f"{config.cloud_rate_hz:g} Hz, stride {config.cloud_stride}"
+    return [
+        BenchResult(f"recording.viewable.cpu_per_frame.{scene}", "ms", float(np.median(extra_ms)),
+                    float(np.percentile(extra_ms, 99)), len(sensors), "mean <= 2 ms CPU extra per frame",
+                    mean_ms <= 2.0, {"mean_ms": round(mean_ms, 3), "decimation": decimation}),
+        BenchResult(f"recording.viewable.encode.{scene}", "ms", float(np.median(encode_ms)),
+                    float(np.percentile(encode_ms, 99)), len(encode_ms),
+                    "median <= 2 ms CPU for a frame that carries them (before compression)",
+                    float(np.median(encode_ms)) <= 2.0, {"share_of_frames": round(len(encode_ms) / len(sensors), 3)}),
+        BenchResult(f"recording.viewable.file_per_frame.{scene}", "kB", extra_kb, extra_kb, len(sensors),
+                    "<= 30 kB extra per frame", extra_kb <= 30.0,
+                    {"without_kB": round(plain_kb, 1), "with_kB": round(with_kb, 1), "decimation": decimation}),
+    ]
+
+
 def run(quick: bool) -> list[BenchResult]:
     count = 40 if quick else 300
     results: list[BenchResult] = []
@@ -96,4 +185,6 @@ def run(quick: bool) -> list[BenchResult]:
         results.extend(_measure(scene, frames))
     rng = np.random.default_rng(0)
     results.extend(_measure("synthetic_1pct_noise", [synthetic_frame(i, rng) for i in range(count)]))
+    for scene, sensors in _walk_sensors(count):
+        results.extend(_measure_viewable(scene, sensors))
     return results

@@ -11,7 +11,8 @@ from serial.tools import list_ports
 
 from drivers.xsens import messages as xm
 from drivers.xsens.errors import XsensConnectionError, XsensError
-from drivers.xsens.session import XbusSession
+from drivers.xsens.mtdata2 import item_name
+from drivers.xsens.session import EVERY_PACKET_HZ, XbusSession
 from efrs_service.errors import UsageError
 
 log = logging.getLogger(__name__)
@@ -49,7 +50,8 @@ def list_serial_ports() -> list[str]:
 
 
 def probe(url: str, baudrate: int, timeout_s: float) -> list[str]:
-    """Handshake only: GoToConfig, ReqDID, ReqProductCode, ReqFWRev. Restores Measurement if it was on."""
+    """Handshake only: GoToConfig, ReqDID, ReqProductCode, ReqFWRev, ReqOutputConfiguration (read, never
+    set). Restores Measurement if it was on."""
     session = XbusSession(url, baudrate)
     session.open()
     try:
@@ -61,6 +63,7 @@ def probe(url: str, baudrate: int, timeout_s: float) -> list[str]:
         was_measuring = session.goto_config(timeout_s=timeout_s) or streaming
         did, code, fw = session.identify()
         lines = [f"{url}: Xsens {code}", f"  device id  {did:08X}", f"  firmware   {fw}"]
+        lines += _output_lines(session)
         if was_measuring:
             session.transact("GoToMeasurement", xm.GOTO_MEASUREMENT)
             lines.append("  state      was measuring; put back into Measurement")
@@ -69,6 +72,19 @@ def probe(url: str, baudrate: int, timeout_s: float) -> list[str]:
         return lines
     finally:
         session.close()
+
+
+def _output_lines(session: XbusSession) -> list[str]:
+    """The stored output configuration, read only (a Set would write the MT's non-volatile memory)."""
+    try:
+        stored = xm.decode_output_configuration(session.transact("ReqOutputConfiguration", xm.OUTPUT_CONFIGURATION).data)
+    except XsensError as exc:
+        return [f"  outputs    not read: {exc}"]
+    lines = []
+    for i, (xdi, hz) in enumerate(stored):
+        rate = "every packet" if hz == EVERY_PACKET_HZ else f"{hz} Hz"
+        lines.append(f"  {'outputs' if i == 0 else '':<10} {item_name(xdi)}: {rate}")
+    return lines or ["  outputs    none"]
 
 
 def run(args: argparse.Namespace) -> int:

@@ -13,8 +13,13 @@ from efrs_service.errors import UsageError
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("process", help="run the pipeline over a recording or simulated walk")
-    p.add_argument("input", type=Path, help="a recording (.mcap) or a simulated walk (.npz)")
+    p.add_argument("input", type=Path, help="a recording (.mcap), a simulated walk (.npz), or a Royale recording "
+                   "(.rrf: needs pmd's Royale SDK)")
     p.add_argument("--out", type=Path, default=None, help="JSON lines output (default: standard output)")
+    p.add_argument("--imu", type=Path, default=None,
+                   help=".rrf only: a companion EFRS recording (.mcap) whose IMU is aligned to the frames by Unix time")
+    p.add_argument("--assume-level", action="store_true",
+                   help=".rrf only, without --imu: a fixed mount; a level IMU stands in (else frames are stale_imu)")
     p.set_defaults(func=run)
 
 
@@ -24,9 +29,12 @@ def run(args: argparse.Namespace) -> int:
 
     config = load_config(args.config)
     try:
-        stream = open_input(args.input)
+        stream = open_input(args.input, imu=args.imu, assume_level=args.assume_level)
     except InputError as exc:
         raise UsageError(str(exc)) from None
+    rrf = stream.meta.get("efrs.rrf") or {}
+    if rrf:
+        print(f"efrs: {args.input}: IMU: {rrf['imu']}", file=sys.stderr)
     out = args.out.open("w") if args.out else sys.stdout
     count = invalid = 0
     try:
@@ -39,5 +47,6 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if args.out:
             out.close()
-    print(f"processed {count} frames ({invalid} invalid) from {args.input}", file=sys.stderr)
+    print(f"processed {count} frames ({invalid} invalid) from {args.input}"
+          + (f" (IMU: {rrf['imu_kind']})" if rrf else ""), file=sys.stderr)  # fmt: skip
     return 0

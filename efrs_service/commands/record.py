@@ -209,8 +209,13 @@ def run(args: argparse.Namespace) -> int:
             except Exception as exc:
                 print(f"efrs record: cannot start the {kind} sensors: {exc}", file=sys.stderr)
                 return 1
+        viewable = None
+        if config.service.viewable.enabled:
+            from efrs_service.recording.viewable import ViewableChannels
+
+            viewable = ViewableChannels(config.service.viewable, config.pipeline)
         with RecordingWriter(args.out, source=kind, sensors=sensors,
-                             config=config.model_dump(mode="json")) as writer:
+                             config=config.model_dump(mode="json"), viewable=viewable) as writer:
             try:
                 if camera is not None and imu is not None:
                     record_sensors(writer, camera, imu, stop, args.duration, status.update)

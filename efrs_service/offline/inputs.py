@@ -71,16 +71,23 @@ def _open_recording(path: Path) -> SensorStream:
     return SensorStream(path, _read_through(path, reader.sensor_stream()), truths, transitions, reader.metadata())
 
 
-def open_input(path: Path | str) -> SensorStream:
+def open_input(path: Path | str, *, imu: Path | None = None, assume_level: bool = False) -> SensorStream:
+    """`imu` (a companion recording) and `assume_level` are for a Royale recording (.rrf) only."""
     path = Path(path)
+    if path.suffix.lower() == ".rrf" and not path.is_dir():
+        from efrs_service.offline.rrf_input import open_rrf
+
+        return open_rrf(path, imu, assume_level)
+    if imu is not None or assume_level:
+        raise InputError(f"{path}: --imu and --assume-level are for a Royale recording (.rrf); this input has its IMU")
     if path.is_dir():
-        raise InputError(f"{path}: is a directory, not a recording (.mcap) or a simulated walk (.npz)")
+        raise InputError(f"{path}: is a directory, not a recording (.mcap, .rrf) or a simulated walk (.npz)")
     if not path.is_file():
         raise InputError(f"{path}: no such file")
     openers = {".npz": _open_walk, ".mcap": _open_recording}
     opener = openers.get(path.suffix.lower())
     if opener is None:
-        raise InputError(f"{path}: unknown input type {path.suffix!r}; expected one of {sorted(openers)}")
+        raise InputError(f"{path}: unknown input type {path.suffix!r}; expected one of {sorted([*openers, '.rrf'])}")
     from efrs_service.recording import RecordingError
 
     try:

@@ -12,6 +12,15 @@ TOPIC_IMU = "/efrs/imu"
 TOPIC_ESTIMATE = "/efrs/estimate"
 TOPIC_TRUTH = "/efrs/truth"
 
+# Foxglove-viewable channels (recording/viewable.py): derived from the lossless ones, for viewing only.
+TOPIC_VIEWABLE_PREFIX = "/efrs/foxglove/"
+TOPIC_VIEWABLE_DEPTH = "/efrs/foxglove/depth"  # foxglove.RawImage 16UC1, mm
+TOPIC_VIEWABLE_CLOUD = "/efrs/foxglove/cloud"  # foxglove.PointCloud, camera frame
+TOPIC_VIEWABLE_SLAB = "/efrs/foxglove/slab"  # foxglove.PointCloud, ground frame
+TOPIC_VIEWABLE_IMAGE = "/efrs/foxglove/cnn_image"  # foxglove.RawImage mono8
+TOPIC_VIEWABLE_TF = "/efrs/foxglove/tf"  # foxglove.FrameTransforms ground -> imu -> camera
+VIEWABLE_ENCODING = "protobuf"  # schemas: foxglove-sdk's FileDescriptorSets (schema encoding protobuf)
+
 DEPTH_ENCODING = "efrs-depth-zrp1"
 RAYS_ENCODING = "efrs-rays-1"
 BINARY_SCHEMA_ENCODING = "efrs-binary"  # schema data is a human-readable layout description

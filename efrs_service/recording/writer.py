@@ -8,7 +8,7 @@ import threading
 import time
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zstandard
@@ -17,6 +17,9 @@ from mcap.writer import CompressionType, Writer
 from drivers.types import DepthFrame, ImuSample
 from efrs_service import __version__
 from efrs_service.recording import codec, schemas
+
+if TYPE_CHECKING:  # the viewable channels lean on perception; plain recordings never import it
+    from efrs_service.recording.viewable import ViewableChannels
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +38,9 @@ class RecordingWriter:
     Chunks close every `flush_interval_s` of recorded time and go to the OS at once; the file
     is fsynced every `fsync_interval_s` of wall time (None: never), so power loss or kill -9
     costs at most about a second.
+
+    `viewable`: Foxglove-viewable channels to write beside the lossless ones (None: none). They
+    are a view only: one that fails to encode is logged and left out, never the frame.
     """
 
     def __init__(
@@ -51,6 +57,7 @@ class RecordingWriter:
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         fsync_interval_s: float | None = 1.0,
         zstd_level: int = codec.ZSTD_LEVEL,
+        viewable: ViewableChannels | None = None,
     ) -> None:
         self.path = Path(path)
         self._sensors = sensors or {}
@@ -74,6 +81,8 @@ class RecordingWriter:
         self._last_flush_log_ns: int | None = None
         self._last_fsync = 0.0
         self._closed = False
+        self._viewable = viewable
+        self.viewable_failures = 0
 
     # -- lifecycle ---------------------------------------------------------------------
 
@@ -151,12 +160,16 @@ class RecordingWriter:
                 self._write_rays(self._rays, frame.host_time_ns)
             payload = codec.encode_depth(frame, self._rays, self._rays_id, self._compressor)
             self._add(mcap, schemas.TOPIC_DEPTH, frame.host_time_ns, payload, frame.sequence)
+            if self._viewable is not None:
+                self._write_viewable(mcap, self._viewable, frame)
 
     def write_imu(self, sample: ImuSample) -> None:
         payload = codec.encode_imu(sample)
         with self._lock:
             self._add(self._require_open(), schemas.TOPIC_IMU, sample.host_time_ns, payload,
                       sample.packet_counter or 0)
+            if self._viewable is not None:
+                self._viewable.add_imu(sample)
 
     def write_estimate(self, estimate: Any) -> None:
         """An Estimate (anything with `to_dict()`) or its dict; logged at the frame's receipt."""
@@ -200,6 +213,25 @@ class RecordingWriter:
             (schemas.TOPIC_TRUTH, "json", truth_schema),
         ):
             self._channels[topic] = self._mcap.register_channel(topic, encoding, schema_id)
+        if self._viewable is not None:
+            registered: dict[str, int] = {}
+            for topic, schema in self._viewable.channels():
+                if schema.name not in registered:
+                    registered[schema.name] = self._mcap.register_schema(schema.name, schema.encoding, schema.data)
+                self._channels[topic] = self._mcap.register_channel(topic, schemas.VIEWABLE_ENCODING,
+                                                                   registered[schema.name])
+
+    def _write_viewable(self, mcap: Writer, viewable: ViewableChannels, frame: DepthFrame) -> None:
+        try:
+            messages = viewable.frame_messages(frame, frame.host_time_ns + self._unix_offset_ns)
+        except Exception as exc:  # a view of the frame, which is already written: never worth losing it for
+            self.viewable_failures += 1
+            level = logging.WARNING if self.viewable_failures == 1 else logging.DEBUG
+            log.log(level, "%s: frame %d has no viewable channels (%d so far): %s", self.path, frame.sequence,
+                    self.viewable_failures, exc)  # fmt: skip
+            return
+        for topic, payload in messages:
+            self._add(mcap, topic, frame.host_time_ns, payload, frame.sequence)
 
     def _write_rays(self, rays: np.ndarray, host_time_ns: int) -> None:
         assert self._mcap is not None

@@ -12,7 +12,7 @@ from types import ModuleType
 from typing import Any
 
 from drivers.sensor import Camera, Imu
-from efrs_service.config import LiveSource, ReplaySource, SimulatedSource
+from efrs_service.config import LiveSource, ReplaySource, RrfSource, SimulatedSource
 
 
 class SensorSetupError(RuntimeError):
@@ -85,6 +85,27 @@ def open_replay(path: Path, timing: str, loop: bool = False) -> SensorPair:
     return SensorPair(camera, imu, "replay", description, camera.clock)
 
 
+def open_rrf(source: RrfSource, timing: str | None = None) -> SensorPair:
+    """A Royale recording through pmd's SDK: opened here, so a missing SDK or a bad file stops the start."""
+    from drivers.royale import RoyaleUnavailableError, RrfError
+    from efrs_service.sensing.rrf_sensors import RrfPlayback
+    from efrs_service.sensing.rrf_stream import RrfStreamError
+
+    path = source.resolved_path
+    try:
+        playback = RrfPlayback(source, timing=timing)
+        playback.check()
+    except (RrfError, RrfStreamError, ValueError) as exc:
+        raise SensorSetupError(f"rrf source: {exc}") from exc
+    except RoyaleUnavailableError as exc:
+        raise SensorSetupError(f"rrf source: {path}: a Royale recording can only be played by pmd's Royale SDK, "
+                               f"whose Python wrapper is not available here.\n{exc}") from exc  # fmt: skip
+    imu = {"companion": {"driver": "rrf-companion", "file": str(source.resolved_imu)},
+           "assumed level": {"driver": "assumed-level"}, "none": {"driver": "none"}}[playback.imu_kind]  # fmt: skip
+    description = {"camera": {"driver": "rrf", "file": str(path), **playback.info}, "imu": imu}
+    return SensorPair(playback.camera, playback.imu, "rrf", description, playback)
+
+
 def open_simulated(source: SimulatedSource, timing: str | None = None) -> SensorPair:
     from fakes.simulated import open_simulated as open_simulated_fakes
 
@@ -99,12 +120,16 @@ def open_simulated(source: SimulatedSource, timing: str | None = None) -> Sensor
     return SensorPair(camera, imu, "simulated", {"camera": what, "imu": what}, camera.clock)
 
 
-def open_sensors(source: LiveSource | ReplaySource | SimulatedSource, timing: str | None = None) -> SensorPair:
+def open_sensors(
+    source: LiveSource | ReplaySource | RrfSource | SimulatedSource, timing: str | None = None
+) -> SensorPair:
     """The sensors `source` configures, built but not connected. `timing` overrides a fake's pacing."""
     if isinstance(source, LiveSource):
         return open_live(source)
     if isinstance(source, ReplaySource):
         return open_replay(source.resolved_path, timing or source.timing, source.loop)
+    if isinstance(source, RrfSource):
+        return open_rrf(source, timing)
     if isinstance(source, SimulatedSource):
         return open_simulated(source, timing)
     raise SensorSetupError(f"unknown source kind {getattr(source, 'kind', source)!r}")

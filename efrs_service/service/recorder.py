@@ -13,15 +13,19 @@ import queue
 import re
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from stat import S_ISREG
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.threads import join_bounded
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.recording import RecordingWriter
 from efrs_service.service.message import EstimateMessage
+
+if TYPE_CHECKING:
+    from efrs_service.recording.viewable import ViewableChannels
 
 log = logging.getLogger(__name__)
 
@@ -74,8 +78,9 @@ class ActiveRecording:
 
 class Recorder:
     def __init__(self, directory: Path, max_duration_s: float, sensors: dict[str, Any], config: dict[str, Any],
-                 source: str) -> None:  # fmt: skip
+                 source: str, viewable: Callable[[], ViewableChannels | None] | None = None) -> None:  # fmt: skip
         self.directory = directory
+        self._viewable = viewable  # each recording's Foxglove-viewable channels, if any
         self.max_duration_s = max_duration_s
         self._sensors, self._config, self._source = sensors, config, source
         self._lock = threading.Lock()
@@ -111,7 +116,8 @@ class Recorder:
                 raise RecordingRequestError(f"recording {path.name!r} exists already; pick another name", 409) from None
             except OSError as exc:
                 raise RecordingRequestError(f"cannot write {path.name}: {exc.strerror}", 500) from None
-            writer = RecordingWriter(path, sensors=self._sensors, config=self._config, source=self._source)
+            writer = RecordingWriter(path, sensors=self._sensors, config=self._config, source=self._source,
+                                     viewable=self._viewable() if self._viewable is not None else None)  # fmt: skip
             try:
                 writer.open()
             except OSError as exc:

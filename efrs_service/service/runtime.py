@@ -19,8 +19,11 @@ from efrs_service import __version__
 from efrs_service.config import Config
 from efrs_service.perception.pipeline import Pipeline
 from efrs_service.perception.step import PerceptionStep
+from efrs_service.recording.viewable import ViewableChannels
 from efrs_service.sensing.factory import SensorPair, open_sensors
 from efrs_service.service.calibration import LiveCalibration
+from efrs_service.service.foxglove_live import HOST as FOXGLOVE_HOST
+from efrs_service.service.foxglove_live import FoxgloveLive
 from efrs_service.service.hub import Hub
 from efrs_service.service.loop import Clock, ProcessingLoop
 from efrs_service.service.message import EstimateMessage
@@ -85,7 +88,11 @@ class ServiceRuntime:
             config.service.recordings_dir, config.service.max_recording_s, self.sensors.description,
             # a recording carries the config it was made with, never the API token
             config.model_dump(mode="json", exclude={"service": {"api_token"}}), f"efrs serve ({self.sensors.kind})",
+            viewable=self._recording_viewable,
         )  # fmt: skip
+        viewable = config.service.viewable
+        self.foxglove = (FoxgloveLive(viewable, config.pipeline, viewable.live_port)
+                         if viewable.live_port is not None else None)  # fmt: skip
         self.loop = ProcessingLoop(self.sensors, self.step, config.service, self.hub.publish, clock=clock,
                                    on_frame=self._on_frame)  # fmt: skip
         self.calibration = LiveCalibration(config, self.loop.set_mount, clock)
@@ -97,18 +104,35 @@ class ServiceRuntime:
     def _on_frame(self, frame: DepthFrame, imu: tuple[ImuSample, ...], message: EstimateMessage) -> None:
         self.recorder.offer(frame, imu, message)
         self.calibration.offer(frame, imu, message)
+        if self.foxglove is not None:
+            # The mount and the pitch refined now, read on the loop thread that changes them.
+            self.foxglove.offer(frame, imu, message, self.step.pipeline.refiner.correction_deg, self.step.config)
+
+    def _recording_viewable(self) -> ViewableChannels | None:
+        viewable = self.config.service.viewable
+        return ViewableChannels(viewable, self.step.config) if viewable.enabled else None
 
     def start(self) -> None:
         for name, sensor in (("camera", self.sensors.camera), ("imu", self.sensors.imu)):
             connector = SensorConnector(name, sensor, self._stop)
             self.connectors[name] = connector
             connector.start()
+        if self.foxglove is not None:
+            try:
+                self.foxglove.start()
+            except RuntimeError as exc:  # the port was taken meanwhile: the prosthesis is served all the same
+                log.error("Foxglove WebSocket server not started on %s:%d: %s", FOXGLOVE_HOST,
+                          self.config.service.viewable.live_port, exc)  # fmt: skip
+                self.foxglove.stop()
+                self.foxglove = None
         self.loop.start()
         log.info("processing %s source at up to %.0f Hz", self.sensors.kind, self.config.service.max_rate_hz)
 
     def stop(self) -> None:
         self._stop.set()
         self.loop.stop()
+        if self.foxglove is not None:
+            self.foxglove.stop()
         for connector in self.connectors.values():
             connector.join(5.0)
         self.recorder.close()

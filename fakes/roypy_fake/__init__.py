@@ -7,6 +7,10 @@ fake's own capture thread at the use case's frame rate. The module's `fake_bus` 
 real API) holds the cameras and their test hooks: `unplug()`, `replug()`, `stall()`, `resume()`, `raise_event()`,
 `fail_next_starts()`, and `violations`, the API misuse the fake saw (calls from inside callbacks, a listener that
 was garbage-collected while registered, a DepthData kept past its callback, exceptions out of onNewData).
+
+`createCamera(path)` plays a recording as Royale plays an .rrf (`_replay`): frames at their recorded rate
+through the normal IDepthDataListener, `asReplay()` on Royale >= 4 flavours. Real .rrf is pmd's proprietary
+format, so the files are the fake's own (`write_fake_rrf`, layout in `_rrf_file`), never pmd's.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from fakes.roypy_fake import _status
 from fakes.roypy_fake._data import DepthData, ExposurePair, Flavour, make_depth_data
 from fakes.roypy_fake._device import FakeCameraDevice, IDepthDataListener, PythonEventListener, bind_manager
 from fakes.roypy_fake._hardware import PICO_FLEXX_USE_CASES, FakeBus, FakeCameraHardware, FakeUseCase
+from fakes.roypy_fake._rrf_file import FakeRrfFile, write_fake_rrf
 from fakes.roypy_fake._scene import FAKE_LENS, FrameSource, tilted_plane
 
 FLAVOURS: dict[str, Flavour] = {
@@ -72,10 +77,12 @@ __all__ = [
     "FakeBus",
     "FakeCameraDevice",
     "FakeCameraHardware",
+    "FakeRrfFile",
     "FakeUseCase",
     "Flavour",
     "FrameSource",
     "depth_data",
     "make_roypy",
     "tilted_plane",
+    "write_fake_rrf",
 ]

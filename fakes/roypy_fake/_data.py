@@ -20,6 +20,11 @@ class Flavour:
     python_event_listener: bool = False  # roypy.PythonEventListener (5.x)
     int_timestamp: bool = True  # DepthData.timeStamp as a Python int (>= 4)
 
+    @property
+    def replay_api(self) -> bool:
+        """ICameraDevice.asReplay() exists (Royale >= 4; 3.21 has none)."""
+        return self.version[0] >= 4
+
 
 class _SwigPointer:
     """What a SWIG wrapper hands out for a type it has no typemap for."""

@@ -62,6 +62,7 @@ class FakeCameraDevice:
         self._thread: threading.Thread | None = None
         self._sequence = 0
         self._stalled = False
+        self._dangling_reported = False
         self._pending_events: list[tuple[int, str, int]] = []
         hw._attach(self)
 
@@ -292,7 +293,6 @@ class FakeCameraDevice:
     # --- Royale's processing thread -------------------------------------------------------------
     def _capture_loop(self) -> None:
         next_t = time.monotonic()
-        dangling_reported = False
         while True:
             period = 1.0 / self._use_case.fps
             next_t += period
@@ -316,19 +316,22 @@ class FakeCameraDevice:
                 return
             if frame is None:
                 continue
-            ref = self._listener
-            listener = ref() if ref is not None else None
-            if listener is None:
-                if ref is not None and not dangling_reported:
-                    dangling_reported = True
-                    self._bus.record_violation(
-                        "the registered IDepthDataListener was garbage-collected while registered "
-                        "(the SDK would call through a dangling pointer)"
-                    )
-                continue
-            self._deliver(listener, frame)
+            listener = self._current_listener()
+            if listener is not None:
+                self._deliver(listener, frame)
 
-    def _deliver(self, listener: IDepthDataListener, frame: tuple[Any, Any]) -> None:
+    def _current_listener(self) -> IDepthDataListener | None:
+        ref = self._listener
+        listener = ref() if ref is not None else None
+        if listener is None and ref is not None and not self._dangling_reported:
+            self._dangling_reported = True
+            self._bus.record_violation(
+                "the registered IDepthDataListener was garbage-collected while registered "
+                "(the SDK would call through a dangling pointer)"
+            )
+        return listener
+
+    def _deliver(self, listener: IDepthDataListener, frame: tuple[Any, Any], time_stamp_us: int | None = None) -> None:
         points, confidence = frame
         uc = self._use_case
         stream = uc.streams[self._sequence % len(uc.streams)]
@@ -337,6 +340,7 @@ class FakeCameraDevice:
             self._flavour,
             points,
             confidence,
+            time_stamp_us=time_stamp_us,
             stream_id=stream,
             exposure_times=[200, self._exposure_time, self._exposure_time],
             on_violation=self._bus.record_violation,
@@ -365,6 +369,14 @@ class FakeCameraDevice:
             _callback_context.kind = None
 
 
+class LiveCameraDevice(FakeCameraDevice):
+    """A camera of a Royale >= 4 wrapper, where asReplay() exists but only a recording can be cast to IReplay."""
+
+    def asReplay(self) -> Any:
+        # What SWIG's failed dynamic cast gives; pmd's sample tells a camera from a recording by it.
+        raise SystemError("<built-in function ICameraDevice_asReplay> returned NULL without setting an exception")
+
+
 class CameraManagerBase:
     """`roypy.CameraManager(activationCode="")`; each fake module binds its own bus and flavour."""
 
@@ -381,9 +393,14 @@ class CameraManagerBase:
 
     def createCamera(self, camera_id: str) -> FakeCameraDevice | None:
         hw = self._bus.cameras.get(camera_id)
-        if hw is None or not hw.plugged:
+        if hw is None:
+            # Not a camera's id: perhaps a recording to play (the fake's own format, see _rrf_file).
+            from fakes.roypy_fake._replay import make_replay_device
+
+            return make_replay_device(camera_id, self._bus, self._flavour)
+        if not hw.plugged:
             return None  # the SDK hands back a null device for an unknown id
-        return FakeCameraDevice(hw, self._flavour)
+        return (LiveCameraDevice if self._flavour.replay_api else FakeCameraDevice)(hw, self._flavour)
 
     @staticmethod
     def getAccessLevel(activationCode: str = "") -> int:

@@ -150,6 +150,8 @@ class FakeBus:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self.cameras: dict[str, FakeCameraHardware] = {}
+        # The players of recordings (createCamera(path)): on no bus listing, but stopped by shutdown().
+        self._replays: weakref.WeakSet[FakeCameraHardware] = weakref.WeakSet()
         self._violations: list[str] = []
         self.managers_created = 0
         self.camera_list_calls = 0
@@ -179,6 +181,10 @@ class FakeBus:
             self.cameras[camera_id] = hw
         return hw
 
+    def add_replay(self, hw: FakeCameraHardware) -> None:
+        with self._lock:
+            self._replays.add(hw)
+
     def plugged_ids(self) -> list[str]:
         with self._lock:
             return [cid for cid, hw in self.cameras.items() if hw.plugged]
@@ -195,6 +201,8 @@ class FakeBus:
 
     def shutdown(self) -> None:
         """Stop every capture thread this bus started (test teardown; the SDK does this on unload)."""
-        for hw in list(self.cameras.values()):
+        with self._lock:
+            units = [*self.cameras.values(), *self._replays]
+        for hw in units:
             for device in hw.live_devices():
                 device._halt()

@@ -2,7 +2,10 @@
 
 Codes are `royale::CameraStatus` (include/royale/Status.hpp). Messages marked "dll" are the strings
 of Royale 4.11's royale.dll that roypy raises as RuntimeError text; the others are the header's
-comments, as the exact dll wording of those is not known.
+comments, as the exact dll wording of those is not known; "Status.cpp" ones are the texts of a public copy
+of Royale's getStatusString. FILE_NOT_FOUND and CALIBRATION_DATA_ERROR are the statuses the reference names
+for recordings (section 2.1); WRONG_DATA_FORMAT_FOUND, which the fake gives for a file it cannot read, is
+the fake's choice: the reference does not say which status Royale gives for that.
 """
 
 from __future__ import annotations
@@ -15,9 +18,12 @@ TIMEOUT = 1028
 LOGIC_ERROR = 2048
 NOT_IMPLEMENTED = 2049
 OUT_OF_BOUNDS = 2050
+FILE_NOT_FOUND = 4097
 DEVICE_IS_BUSY = 4100
+WRONG_DATA_FORMAT_FOUND = 4101
 USECASE_NOT_SUPPORTED = 5001
 DEVICE_NOT_INITIALIZED = 5004
+CALIBRATION_DATA_ERROR = 5005
 INSUFFICIENT_PRIVILEGES = 5006
 DEVICE_ALREADY_INITIALIZED = 5007
 EXPOSURE_MODE_INVALID = 5008
@@ -32,9 +38,14 @@ MESSAGES: dict[int, str] = {
     LOGIC_ERROR: "This does not make any sense here",
     NOT_IMPLEMENTED: "This feature is not implemented yet",
     OUT_OF_BOUNDS: "Setting/parameter is out of specified range",
+    FILE_NOT_FOUND: "Specified file was not found",  # Status.cpp
     DEVICE_IS_BUSY: "Another action is in progress",  # dll
+    WRONG_DATA_FORMAT_FOUND: (
+        "A resource was expected to be in one data format, but was in a different (recognisable) format"
+    ),  # Status.cpp
     USECASE_NOT_SUPPORTED: "This use case is not supported",  # dll
     DEVICE_NOT_INITIALIZED: "The device seems to be uninitialized",
+    CALIBRATION_DATA_ERROR: "The calibration data is not readable",  # Status.cpp
     INSUFFICIENT_PRIVILEGES: "The camera access level does not allow to call this operation",  # dll
     DEVICE_ALREADY_INITIALIZED: "The camera was already initialized",
     EXPOSURE_MODE_INVALID: "The current set exposure mode does not support this operation",  # dll
@@ -50,9 +61,12 @@ NAMES: dict[int, str] = {
     LOGIC_ERROR: "LOGIC_ERROR",
     NOT_IMPLEMENTED: "NOT_IMPLEMENTED",
     OUT_OF_BOUNDS: "OUT_OF_BOUNDS",
+    FILE_NOT_FOUND: "FILE_NOT_FOUND",
     DEVICE_IS_BUSY: "DEVICE_IS_BUSY",
+    WRONG_DATA_FORMAT_FOUND: "WRONG_DATA_FORMAT_FOUND",
     USECASE_NOT_SUPPORTED: "USECASE_NOT_SUPPORTED",
     DEVICE_NOT_INITIALIZED: "DEVICE_NOT_INITIALIZED",
+    CALIBRATION_DATA_ERROR: "CALIBRATION_DATA_ERROR",
     INSUFFICIENT_PRIVILEGES: "INSUFFICIENT_PRIVILEGES",
     DEVICE_ALREADY_INITIALIZED: "DEVICE_ALREADY_INITIALIZED",
     EXPOSURE_MODE_INVALID: "EXPOSURE_MODE_INVALID",
