@@ -25,6 +25,11 @@ def test_record_a_simulated_walk(tmp_path: Path, capsys: pytest.CaptureFixture[s
         assert 20 <= len(frames) <= 26  # 25 fps indoors
         assert len(r.truths()) == len(frames)
         assert len(list(r.imu_samples())) >= 90
+        # Each frame's estimate, after it, from the real pipeline: what Foxglove plots beside the cloud.
+        estimates = r.estimates()
+        assert [e["frame_host_time_ns"] for e in estimates] == [f.host_time_ns for f in frames]
+        assert sum(e["valid"] for e in estimates) >= len(frames) - 3
+        assert {e["filtered_class"] for e in estimates if e["valid"]} <= {"level_ground", "up_stairs", "unknown"}
         meta = r.metadata()
         assert meta["efrs.recording"]["source"] == "simulated"
         assert meta["efrs.config"]["pipeline"]["sync"]["method"] in ("latest", "slerp")
@@ -41,6 +46,14 @@ def test_record_from_the_replay_fakes_keeps_every_imu_sample(tmp_path: Path) -> 
     assert 8 <= len(frames) <= 14  # 15 fps outdoors, paced in real time
     counters = [s.packet_counter for s in imu]
     assert len(imu) >= 60 and counters == list(range(counters[0], counters[0] + len(counters)))
+
+
+def test_record_no_estimates_records_the_sensors_only(tmp_path: Path) -> None:
+    out = tmp_path / "raw.mcap"
+    assert main(["record", "--out", str(out), "--source", "simulated", "--duration", "0.5", "--fast",
+                 "--no-estimates"]) == 0  # fmt: skip
+    with RecordingReader(out) as r:
+        assert len(list(r.frames())) >= 10 and r.estimates() == []
 
 
 def test_ctrl_c_closes_the_recording_properly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -4,6 +4,10 @@ Sources: `live` (the pico flexx and the Xsens MTi named in the config's live sou
 `simulated` (the walk simulator, paced in real time unless --fast) or `replay` (a recording
 played back through the replay fakes). Stops on Ctrl-C, SIGTERM or --duration, and always
 closes the file properly. A status line (frames, rate, size) goes to stderr at most twice a second.
+
+Each frame's estimate goes in too (`/efrs/estimate`, so Foxglove plots the mode and the next
+change beside the cloud), unless --no-estimates: after its depth, so the lossless data never
+waits for the pipeline.
 """
 
 from __future__ import annotations
@@ -16,13 +20,16 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import Config, LiveSource, ReplaySource, load_config
 from efrs_service.errors import UsageError
+
+if TYPE_CHECKING:
+    from efrs_service.perception.step import PerceptionStep
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fast", action="store_true", help="simulated: do not pace to real time")
     p.add_argument("--replay", type=Path, default=None, help="replay source: the recording to play")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument("--no-estimates", action="store_true",
+                   help="record the sensors only, without running the pipeline on each frame")
     p.set_defaults(func=run)
 
 
@@ -94,10 +103,11 @@ class StatusLine:
 
 def record_sensors(
     writer: Any, camera: _Camera, imu: _Imu, stop: threading.Event, duration_s: float | None,
-    on_progress: Callable[[int, int], None] = lambda frames, imu: None,
+    on_progress: Callable[[int, int], None] = lambda frames, imu: None, step: PerceptionStep | None = None,
 ) -> tuple[int, int]:
     """Write every frame the camera delivers and every IMU sample (taken from the IMU's
-    history, so none is lost between frames) until `stop` or `duration_s`."""
+    history, so none is lost between frames) until `stop` or `duration_s`; with `step`, each
+    frame's estimate after it."""
     frames = samples = 0
     cursor = 0
     deadline = None if duration_s is None else time.monotonic() + duration_s
@@ -110,6 +120,8 @@ def record_sensors(
             log.warning("recording missed %d IMU samples (drained too late)", batch.missed)
         for s in batch.samples:
             writer.write_imu(s)
+            if step is not None:
+                step.add_imu(s)
             samples += 1
 
     while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
@@ -124,6 +136,8 @@ def record_sensors(
             break
         drain_imu()
         writer.write_depth(frame)
+        if step is not None:
+            writer.write_estimate(step.process(frame))
         frames += 1
         on_progress(frames, samples)
     drain_imu()
@@ -131,7 +145,7 @@ def record_sensors(
 
 
 def _record_simulated(writer: Any, config: Config, args: argparse.Namespace, stop: threading.Event,
-                      status: StatusLine) -> tuple[int, int]:
+                      status: StatusLine, step: PerceptionStep | None) -> tuple[int, int]:
     from efrs_service.simulation.walk import WalkPlan, scenario
 
     source = config.source
@@ -142,20 +156,24 @@ def _record_simulated(writer: Any, config: Config, args: argparse.Namespace, sto
     frames = samples = 0
     t0_wall = time.monotonic_ns()
     t0_host: int | None = None
-    for step in plan.steps():
+    for walk_step in plan.steps():
         if stop.is_set():
             break
         if t0_host is None:
-            t0_host = step.frame.host_time_ns
+            t0_host = walk_step.frame.host_time_ns
         if not args.fast:
-            due = t0_wall + (step.frame.host_time_ns - t0_host)
+            due = t0_wall + (walk_step.frame.host_time_ns - t0_host)
             if stop.wait(max(0.0, (due - time.monotonic_ns()) / 1e9)):
                 break
-        for s in step.imu:
+        for s in walk_step.imu:
             writer.write_imu(s)
-        samples += len(step.imu)
-        writer.write_depth(step.frame)
-        writer.write_truth(step.truth.to_dict(), step.frame.host_time_ns)
+            if step is not None:
+                step.add_imu(s)
+        samples += len(walk_step.imu)
+        writer.write_depth(walk_step.frame)
+        if step is not None:
+            writer.write_estimate(step.process(walk_step.frame))
+        writer.write_truth(walk_step.truth.to_dict(), walk_step.frame.host_time_ns)
         frames += 1
         status.update(frames, samples)
     return frames, samples
@@ -214,13 +232,18 @@ def run(args: argparse.Namespace) -> int:
             from efrs_service.recording.viewable import ViewableChannels
 
             viewable = ViewableChannels(config.service.viewable, config.pipeline)
+        step = None
+        if not args.no_estimates:
+            from efrs_service.perception.step import PerceptionStep
+
+            step = PerceptionStep(config.pipeline)
         with RecordingWriter(args.out, source=kind, sensors=sensors,
                              config=config.model_dump(mode="json"), viewable=viewable) as writer:
             try:
                 if camera is not None and imu is not None:
-                    record_sensors(writer, camera, imu, stop, args.duration, status.update)
+                    record_sensors(writer, camera, imu, stop, args.duration, status.update, step)
                 else:
-                    _record_simulated(writer, config, args, stop, status)
+                    _record_simulated(writer, config, args, stop, status, step)
             except KeyboardInterrupt:
                 log.debug("stopped by Ctrl-C")  # a normal way to end a recording
             frames, samples = writer.counts.get(TOPIC_DEPTH, 0), writer.counts.get(TOPIC_IMU, 0)
