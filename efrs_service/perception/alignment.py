@@ -165,6 +165,22 @@ def flying_mask(depth: np.ndarray, jump: float) -> np.ndarray:
 _ONES = np.ones((1, 3), dtype=np.float32)
 
 
+class SlabScratch:
+    """The two full-frame arrays `slab_columns` needs (each pixel's distance from the slab's
+    plane, and the slab mask), kept by a caller that processes frame after frame so that none is
+    allocated per frame. Resized when the frame's shape changes; one caller thread only."""
+
+    def __init__(self) -> None:
+        self.distance = np.empty((0, 0), dtype=np.float32)
+        self.mask = np.empty((0, 0), dtype=bool)
+
+    def arrays(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.distance.shape != (h, w):
+            self.distance = np.empty((h, w), dtype=np.float32)
+            self.mask = np.empty((h, w), dtype=bool)
+        return self.distance, self.mask
+
+
 def slab_columns(
     frame_points: np.ndarray,
     confidence: np.ndarray,
@@ -172,9 +188,10 @@ def slab_columns(
     half_width_m: float,
     max_range_m: float,
     flying_pixel_jump: float = 0.0,
+    scratch: SlabScratch | None = None,
 ) -> tuple[np.ndarray, int]:
     """`ground_slab` as a (2, M) float32 array, ground x in row 0 and ground z in row 1, and the
-    measured count.
+    measured count. With `scratch`, the full-frame intermediates live in its arrays.
 
     One pass over the frame computes the ground y of every pixel (the only row of the
     rotation the slab test needs); everything after works on the slab's pixels or on the
@@ -185,8 +202,9 @@ def slab_columns(
     if h * w == 0:
         return np.zeros((2, 0), dtype=np.float32), 0
     points = np.ascontiguousarray(frame_points, dtype=np.float32)
+    distance_out, mask_out = scratch.arrays(h, w) if scratch is not None else (None, None)
     # cv2.transform is a single SIMD pass over the interleaved xyz; numpy would take three.
-    distance = cv2.transform(points, r[1:2])
+    distance = cv2.transform(points, r[1:2], dst=distance_out)
     np.abs(distance, out=distance)
     if distance.max() < np.inf:
         # No NaN or inf anywhere (max propagates NaN): every confident pixel measured something.
@@ -194,7 +212,7 @@ def slab_columns(
     else:
         measured = int(np.count_nonzero((confidence != 0) & np.isfinite(distance)))
     # NaN fails the comparison, so non-finite points drop out here.
-    slab = np.less(distance, half_width_m)
+    slab = np.less(distance, half_width_m, out=mask_out)
     np.logical_and(slab, confidence, out=slab)
     if flying_pixel_jump > 0.0:
         left, top, width, height = cv2.boundingRect(slab.view(np.uint8))

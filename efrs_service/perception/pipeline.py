@@ -10,7 +10,13 @@ import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
 from efrs_service.config import ConfigError, FilterConfig, PipelineConfig
-from efrs_service.perception.alignment import OrientationError, ground_rotation, interleave, slab_columns
+from efrs_service.perception.alignment import (
+    OrientationError,
+    SlabScratch,
+    ground_rotation,
+    interleave,
+    slab_columns,
+)
 from efrs_service.perception.change_point import find_edges_in_rows
 from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.classifier import Classifier, load_classifier
@@ -79,10 +85,11 @@ class SideView:
 
 def side_view(
     frame: DepthFrame, imu: ImuSample | None, config: PipelineConfig, timings: dict[str, float] | None = None,
-    pitch_correction_deg: float = 0.0,
+    pitch_correction_deg: float = 0.0, scratch: SlabScratch | None = None,
 ) -> SideView | tuple[InvalidReason, int]:
     """Stages 1-3 (eqs. 1-3), or why the frame gives no image and how many slab points it had.
-    `pitch_correction_deg`: the mount's pitch as refined on level ground (`mount_refine`).
+    `pitch_correction_deg`: the mount's pitch as refined on level ground (`mount_refine`);
+    `scratch`: the caller's full-frame buffers, so that a stream of frames allocates none.
 
     The seam between geometry and classification: training takes its images here.
     """
@@ -102,7 +109,7 @@ def side_view(
     # passes below run several times faster on them.
     columns, measured = slab_columns(
         frame.points, frame.confidence, rotation, geometry.slab_half_width_m, geometry.max_range_m,
-        geometry.flying_pixel_jump,
+        geometry.flying_pixel_jump, scratch,
     )  # fmt: skip
     if measured == 0:
         return InvalidReason.NO_POINTS, 0
@@ -134,6 +141,7 @@ class Pipeline:
         self.unknown = UnknownGate(config.unknown)
         self.refiner = PitchRefiner(config.mount.refine)
         self.countdown = CountdownTracker(config.countdown)
+        self._scratch = SlabScratch()  # stage 1's full-frame buffers, reused frame after frame
         self._sequence = 0
         # Stages 1-3 of the last frame processed (None if it gave no image), for a live view.
         self.last_view: SideView | None = None
@@ -152,7 +160,7 @@ class Pipeline:
         timings: dict[str, float] = {}
         clock = time.perf_counter_ns
         t0 = clock()
-        view = side_view(frame, imu, self.config, timings, self.refiner.correction_deg)
+        view = side_view(frame, imu, self.config, timings, self.refiner.correction_deg, self._scratch)
         if not isinstance(view, SideView):
             reason, slab_points = view
             timings["total"] = (clock() - t0) / 1e6
