@@ -22,6 +22,7 @@ from efrs_service.config import load_config
 from efrs_service.offline.inputs import open_input
 from efrs_service.perception.alignment import (
     OrientationError,
+    SlabScratch,
     flying_mask,
     flying_pixels,
     ground_rotation,
@@ -185,10 +186,17 @@ def test_the_mount_refinement_runs_alike_in_both_pipelines(frames) -> None:
 
 
 def test_flying_mask_is_flying_pixels_of_every_pixel(frames) -> None:
+    scratch = SlabScratch()  # reused across frames and shapes, as the pipeline's is
     for frame, _, _ in frames[::7]:
         depth = frame.points[..., 2]
         expected = flying_pixels(depth.reshape(-1), np.arange(depth.size), depth.shape[1], GEOMETRY.flying_pixel_jump)
         np.testing.assert_array_equal(flying_mask(depth, GEOMETRY.flying_pixel_jump), expected.reshape(depth.shape))
+        np.testing.assert_array_equal(flying_mask(depth, GEOMETRY.flying_pixel_jump, scratch),
+                                      expected.reshape(depth.shape))  # fmt: skip
+        box = depth[17:120, 30:91]  # a patch, as the slab's bounding box is
+        expected = flying_pixels(np.ascontiguousarray(box).reshape(-1), np.arange(box.size), box.shape[1],
+                                 GEOMETRY.flying_pixel_jump)  # fmt: skip
+        np.testing.assert_array_equal(flying_mask(box, GEOMETRY.flying_pixel_jump, scratch), expected.reshape(box.shape))
     rng = np.random.default_rng(5)
     for h, w in [(1, 1), (1, 7), (7, 1), (2, 2), (3, 3), (2, 9), (9, 2), (40, 31)]:
         depth = rng.choice([0.0, 1.0, 1.02, 1.5, 2.0, np.nan, -1.5], size=(h, w)).astype(np.float32)

@@ -126,8 +126,35 @@ def flying_pixels(depth: np.ndarray, index: np.ndarray, width: int, jump: float)
     return horizontal | vertical
 
 
-def flying_mask(depth: np.ndarray, jump: float) -> np.ndarray:
+class SlabScratch:
+    """The full-frame arrays stage 1 needs (each pixel's distance from the slab's plane, the slab
+    mask, the flying-pixel test's intermediates), kept by a caller that processes frame after
+    frame so that none is allocated per frame. Resized when the frame's shape changes; one
+    caller thread only."""
+
+    def __init__(self) -> None:
+        self.distance = np.empty((0, 0), dtype=np.float32)
+        self.mask = np.empty((0, 0), dtype=bool)
+        self._buffers: dict[str, np.ndarray] = {}
+
+    def arrays(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.distance.shape != (h, w):
+            self.distance = np.empty((h, w), dtype=np.float32)
+            self.mask = np.empty((h, w), dtype=bool)
+        return self.distance, self.mask
+
+    def take(self, name: str, n: int, dtype: type) -> np.ndarray:
+        """A flat, contiguous array of `n` items of buffer `name`, grown (never shrunk) as needed."""
+        buffer = self._buffers.get(name)
+        if buffer is None or buffer.shape[0] < n or buffer.dtype != dtype:
+            buffer = self._buffers[name] = np.empty(max(n, 1), dtype=dtype)
+        return buffer[:n]
+
+
+def flying_mask(depth: np.ndarray, jump: float, scratch: SlabScratch | None = None) -> np.ndarray:
     """`flying_pixels` of every pixel of an (H, W) depth image at once, as an (H, W) bool image.
+    With `scratch`, every intermediate (and the result, valid until its next use) lives in its
+    buffers.
 
     On a patch cut from a larger image, the patch's border stands for the image's edge. The
     image is walked in raster order, so each neighbour is a shifted slice: every pass runs over
@@ -136,17 +163,22 @@ def flying_mask(depth: np.ndarray, jump: float) -> np.ndarray:
     likewise up and down.
     """
     h, w = depth.shape
-    flat = np.ascontiguousarray(depth).reshape(-1)
-    limit = np.abs(flat)
+    n = h * w
+    pool = scratch if scratch is not None else SlabScratch()
+    flat = pool.take("depth", n, np.float32)
+    np.copyto(flat.reshape(h, w), depth)
+    limit = np.abs(flat, out=pool.take("limit", n, np.float32))
     limit *= jump
     # Invalid pixels carry xyz = 0 (the DepthFrame contract): depth 0 is no evidence.
-    valid = flat != 0
-    flags = np.zeros(flat.shape, dtype=bool)
+    valid = np.not_equal(flat, 0, out=pool.take("valid", n, bool))
+    flags = pool.take("flags", n, bool)
+    flags[:] = False
     if w >= 3:
-        step = cv2.absdiff(flat[1:], flat[:-1]).reshape(-1)
+        step = cv2.absdiff(flat[1:], flat[:-1], dst=pool.take("step", n - 1, np.float32).reshape(-1, 1)).reshape(-1)
         # minimum propagates NaN, so a NaN on either side is no evidence, as in flying_pixels.
         horizontal = flags[1:-1]
-        np.greater(np.minimum(step[:-1], step[1:]), limit[1:-1], out=horizontal)
+        nearer = np.minimum(step[:-1], step[1:], out=pool.take("nearer", n - 2, np.float32))
+        np.greater(nearer, limit[1:-1], out=horizontal)
         horizontal &= valid[:-2]
         horizontal &= valid[2:]
         # Raster neighbours across a row's end are no neighbours.
@@ -154,8 +186,9 @@ def flying_mask(depth: np.ndarray, jump: float) -> np.ndarray:
         edges[:, 0] = False
         edges[:, -1] = False
     if h >= 3:
-        step = cv2.absdiff(flat[w:], flat[:-w]).reshape(-1)
-        vertical = np.minimum(step[:-w], step[w:]) > limit[w:-w]
+        step = cv2.absdiff(flat[w:], flat[:-w], dst=pool.take("step", n - w, np.float32).reshape(-1, 1)).reshape(-1)
+        nearer = np.minimum(step[:-w], step[w:], out=pool.take("nearer", n - 2 * w, np.float32))
+        vertical = np.greater(nearer, limit[w:-w], out=pool.take("vertical", n - 2 * w, bool))
         vertical &= valid[: -2 * w]
         vertical &= valid[2 * w :]
         flags[w:-w] |= vertical
@@ -163,22 +196,6 @@ def flying_mask(depth: np.ndarray, jump: float) -> np.ndarray:
 
 
 _ONES = np.ones((1, 3), dtype=np.float32)
-
-
-class SlabScratch:
-    """The two full-frame arrays `slab_columns` needs (each pixel's distance from the slab's
-    plane, and the slab mask), kept by a caller that processes frame after frame so that none is
-    allocated per frame. Resized when the frame's shape changes; one caller thread only."""
-
-    def __init__(self) -> None:
-        self.distance = np.empty((0, 0), dtype=np.float32)
-        self.mask = np.empty((0, 0), dtype=bool)
-
-    def arrays(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-        if self.distance.shape != (h, w):
-            self.distance = np.empty((h, w), dtype=np.float32)
-            self.mask = np.empty((h, w), dtype=bool)
-        return self.distance, self.mask
 
 
 def slab_columns(
@@ -221,7 +238,7 @@ def slab_columns(
             # then those of the whole image, at a fraction of its size.
             bottom, right = min(top + height + 1, h), min(left + width + 1, w)
             top, left = max(top - 1, 0), max(left - 1, 0)
-            flags = flying_mask(np.ascontiguousarray(points[top:bottom, left:right, 2]), flying_pixel_jump)
+            flags = flying_mask(points[top:bottom, left:right, 2], flying_pixel_jump, scratch)
             box = slab[top:bottom, left:right]
             np.logical_and(box, np.logical_not(flags, out=flags), out=box)
     # Whole 12-byte pixels in one boolean selection, several times faster than (N, 3) rows.
