@@ -313,6 +313,12 @@ class PipelineConfig(_Strict):
         """This configuration with another mount rotation in use (a calibration's result)."""
         return self.model_copy(update={"mount": self.mount.with_rotation(camera_to_imu)})
 
+    def with_precision(self, precision: Literal["fp32", "int8"]) -> PipelineConfig:
+        """This configuration with the shipped model of `precision` as its CNN."""
+        classifier = self.classifier.model_copy(update={"precision": precision, "model": SHIPPED_MODELS[precision],
+                                                        "metadata": None})  # fmt: skip
+        return self.model_copy(update={"classifier": classifier})
+
 
 class SimulatedSource(_Strict):
     kind: Literal["simulated"] = "simulated"

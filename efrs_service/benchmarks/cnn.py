@@ -41,12 +41,6 @@ def paced_ms(fn: Callable[[Any], object], items: Sequence[Any], period_s: float)
     return out
 
 
-def _with_precision(config: PipelineConfig, precision: str) -> PipelineConfig:
-    classifier = config.classifier.model_copy(update={"precision": precision, "model": SHIPPED_MODELS[precision],
-                                                      "metadata": None})  # fmt: skip
-    return config.model_copy(update={"classifier": classifier})
-
-
 def _classifiers(config: PipelineConfig) -> dict[str, OnnxClassifier]:
     """The configured model, and the shipped model of the other precision when it is there."""
     configured = config.classifier.precision
@@ -54,10 +48,32 @@ def _classifiers(config: PipelineConfig) -> dict[str, OnnxClassifier]:
     for precision in SHIPPED_MODELS:
         if precision != configured:
             if (PROJECT_ROOT / SHIPPED_MODELS[precision]).is_file():
-                out[precision] = load_classifier(_with_precision(config, precision))
+                out[precision] = load_classifier(config.with_precision(precision))
             else:
                 log.warning("no %s model at %s: timing %s only", precision, SHIPPED_MODELS[precision], configured)
     return dict(sorted(out.items()))
+
+
+def _versus_paper(config: PipelineConfig, pipeline: Pipeline, pairs: Sequence, repeat: int) -> BenchResult:
+    """The production pipeline (its configured CNN, every check and the countdown) against the
+    paper's as written (`paper_pipeline`, fp32), call by call on the same frames."""
+    from efrs_service.benchmarks.paper_pipeline import PaperPipeline
+    from efrs_service.benchmarks.pipeline import interleaved_ms
+
+    paper = PaperPipeline(config)
+    for frame, imu, _ in pairs[:10]:
+        paper.process(frame, imu)
+    pipeline.reset()
+    new, old = interleaved_ms(pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: paper.process(p[0], p[1]),
+                              repeat)  # fmt: skip
+    result = summarize_ms("pipeline: whole, with CNN, against the paper's as written (interleaved)", new)
+    paper_median = float(np.median(old))
+    result.extra["paper_median_ms"] = round(paper_median, 4)
+    result.extra["paper_p99_ms"] = round(float(np.percentile(old, 99)), 4)
+    speedup = paper_median / result.median if result.median > 0 else float("nan")
+    result.extra["speedup"] = round(speedup, 2)
+    result.target, result.passed = "speed-up >= 4x", bool(speedup >= 4.0)
+    return result
 
 
 def run(quick: bool) -> list[BenchResult]:
@@ -95,6 +111,7 @@ def run(quick: bool) -> list[BenchResult]:
     cold.extra["back_to_back_median_ms"] = round(results[-1].median, 4)
     cold.extra["paced_over_back_to_back"] = round(cold.median / results[-1].median, 2)
     results.append(cold)
+    results.append(_versus_paper(config, pipeline, pairs, repeat=1 if quick else 3))
     for r in results:
         r.extra["frames"] = len(pairs)
         r.extra["intra_op_threads"] = config.classifier.intra_op_threads
