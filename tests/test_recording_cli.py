@@ -48,12 +48,23 @@ def test_record_from_the_replay_fakes_keeps_every_imu_sample(tmp_path: Path) -> 
     assert len(imu) >= 60 and counters == list(range(counters[0], counters[0] + len(counters)))
 
 
-def test_record_no_estimates_records_the_sensors_only(tmp_path: Path) -> None:
-    out = tmp_path / "raw.mcap"
+def test_record_no_estimates_no_viewable_records_the_sensors_only(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    def topics(path: Path) -> set[str]:
+        with open(path, "rb") as f:
+            return {c.topic for c in make_reader(f).get_summary().channels.values()}
+
+    out, viewable = tmp_path / "raw.mcap", tmp_path / "viewable.mcap"
     assert main(["record", "--out", str(out), "--source", "simulated", "--duration", "0.5", "--fast",
-                 "--no-estimates"]) == 0  # fmt: skip
+                 "--no-estimates", "--no-viewable"]) == 0  # fmt: skip
     with RecordingReader(out) as r:
         assert len(list(r.frames())) >= 10 and r.estimates() == []
+    assert not any(t.startswith("/efrs/foxglove/") for t in topics(out))
+    assert main(["record", "--out", str(viewable), "--source", "simulated", "--duration", "0.5", "--fast"]) == 0
+    assert {t for t in topics(viewable) if t.startswith("/efrs/foxglove/")} == {
+        "/efrs/foxglove/tf", "/efrs/foxglove/depth", "/efrs/foxglove/cloud", "/efrs/foxglove/slab",
+        "/efrs/foxglove/cnn_image"}  # fmt: skip
 
 
 def test_ctrl_c_closes_the_recording_properly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

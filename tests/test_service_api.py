@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from mcap.reader import make_reader
 
 from efrs_service.config import Config, LiveSource, ReplaySource, ServiceConfig
 from efrs_service.recording import RecordingReader
@@ -160,6 +161,32 @@ def test_recording_names_that_would_leave_the_directory_get_400(client: TestClie
     response = client.post("/api/v1/recordings", json={"name": name}, headers=AUTH)
     assert response.status_code in (400, 422), response.text
     assert client.get("/api/v1/recordings").json()["current"] is None
+
+
+def _foxglove_topics(path: Path) -> set[str] | None:
+    """The recording's Foxglove-viewable topics, or None while its summary is not written yet."""
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # the mcap reader's own errors for a file still being closed
+        return None
+    if summary is None:
+        return None
+    return {c.topic for c in summary.channels.values() if c.topic.startswith("/efrs/foxglove/")}
+
+
+def test_each_recording_may_have_the_foxglove_channels_or_not(client: TestClient, tmp_path: Path) -> None:
+    topics = {}
+    for name, viewable in (("plain", False), ("viewable", True), ("default", None)):
+        body = {"name": name, "duration_s": 0.4, **({} if viewable is None else {"viewable": viewable})}
+        assert client.post("/api/v1/recordings", json=body, headers=AUTH).status_code == 201
+        wait_for(lambda: client.get("/api/v1/recordings").json()["current"] is None, 3, f"recording {name} to end")
+        # The writer closes the file (its summary last) on the recorder's thread, just after.
+        topics[name] = wait_for(lambda n=name: _foxglove_topics(tmp_path / "recordings" / f"{n}.mcap"), 3,
+                                f"recording {name}'s summary", lambda t: t is not None)  # fmt: skip
+    assert topics["plain"] == set() and len(topics["viewable"]) == 5
+    assert topics["default"] == topics["viewable"]  # service.viewable.enabled is on by default
+    assert client.post("/api/v1/recordings", json={"viewable": "maybe"}, headers=AUTH).status_code == 422
 
 
 def test_a_recording_with_a_duration_stops_by_itself(client: TestClient) -> None:

@@ -59,6 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fast", action="store_true", help="simulated: do not pace to real time")
     p.add_argument("--replay", type=Path, default=None, help="replay source: the recording to play")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument("--viewable", action=argparse.BooleanOptionalAction, default=None,
+                   help="write the Foxglove-viewable channels (default: service.viewable.enabled)")
     p.add_argument("--no-estimates", action="store_true",
                    help="record the sensors only, without running the pipeline on each frame")
     p.set_defaults(func=run)
@@ -228,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"efrs record: cannot start the {kind} sensors: {exc}", file=sys.stderr)
                 return 1
         viewable = None
-        if config.service.viewable.enabled:
+        if config.service.viewable.enabled if args.viewable is None else args.viewable:
             from efrs_service.recording.viewable import ViewableChannels
 
             viewable = ViewableChannels(config.service.viewable, config.pipeline)

@@ -48,6 +48,9 @@ class RecordingRequest(BaseModel):
 
     name: str | None = Field(None, min_length=1, max_length=100, description="file name without .mcap (default: a timestamp)")
     duration_s: float | None = Field(None, gt=0, description="stop by itself after this long")
+    viewable: bool | None = Field(
+        None, description="write the Foxglove-viewable channels beside the lossless ones (default: service.viewable.enabled)"
+    )
 
 
 class CalibrationRequest(BaseModel):
@@ -250,7 +253,7 @@ def create_app(config: Config, *, sensors: SensorPair | None = None, runtime: Se
     async def start_recording(request: Request, body: RecordingRequest | None = None) -> dict[str, Any]:
         body = body or RecordingRequest()
         try:
-            active = await asyncio.to_thread(rt_of(request).recorder.start, body.name, body.duration_s)
+            active = await asyncio.to_thread(rt_of(request).recorder.start, body.name, body.duration_s, body.viewable)
         except RecordingRequestError as exc:
             raise HTTPException(exc.status, str(exc)) from None
         return active.describe()

@@ -78,9 +78,11 @@ class ActiveRecording:
 
 class Recorder:
     def __init__(self, directory: Path, max_duration_s: float, sensors: dict[str, Any], config: dict[str, Any],
-                 source: str, viewable: Callable[[], ViewableChannels | None] | None = None) -> None:  # fmt: skip
+                 source: str, viewable: Callable[[bool | None], ViewableChannels | None] | None = None,
+                 ) -> None:  # fmt: skip
         self.directory = directory
-        self._viewable = viewable  # each recording's Foxglove-viewable channels, if any
+        # Each recording's Foxglove-viewable channels, if any: the request's choice (None: config's).
+        self._viewable = viewable
         self.max_duration_s = max_duration_s
         self._sensors, self._config, self._source = sensors, config, source
         self._lock = threading.Lock()
@@ -93,7 +95,7 @@ class Recorder:
     def current(self) -> ActiveRecording | None:
         return self._active
 
-    def start(self, name: str | None, duration_s: float | None) -> ActiveRecording:
+    def start(self, name: str | None, duration_s: float | None, viewable: bool | None = None) -> ActiveRecording:
         if duration_s is not None and not 0 < duration_s <= self.max_duration_s:
             raise RecordingRequestError(f"duration_s must be in (0, {self.max_duration_s:g}] s, got {duration_s:g}", 400)
         name = name or time.strftime("efrs-%Y%m%d-%H%M%S")
@@ -117,7 +119,7 @@ class Recorder:
             except OSError as exc:
                 raise RecordingRequestError(f"cannot write {path.name}: {exc.strerror}", 500) from None
             writer = RecordingWriter(path, sensors=self._sensors, config=self._config, source=self._source,
-                                     viewable=self._viewable() if self._viewable is not None else None)  # fmt: skip
+                                     viewable=self._viewable(viewable) if self._viewable is not None else None)  # fmt: skip
             try:
                 writer.open()
             except OSError as exc:

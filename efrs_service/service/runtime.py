@@ -108,9 +108,11 @@ class ServiceRuntime:
             # The mount and the pitch refined now, read on the loop thread that changes them.
             self.foxglove.offer(frame, imu, message, self.step.pipeline.refiner.correction_deg, self.step.config)
 
-    def _recording_viewable(self) -> ViewableChannels | None:
+    def _recording_viewable(self, wanted: bool | None) -> ViewableChannels | None:
+        """A recording's Foxglove-viewable channels: as the request asks, else as config says."""
         viewable = self.config.service.viewable
-        return ViewableChannels(viewable, self.step.config) if viewable.enabled else None
+        enabled = viewable.enabled if wanted is None else wanted
+        return ViewableChannels(viewable, self.step.config) if enabled else None
 
     def start(self) -> None:
         for name, sensor in (("camera", self.sensors.camera), ("imu", self.sensors.imu)):
