@@ -106,6 +106,10 @@ pipeline:
     replace_after_s: 0.3       # a farther change replaces a tracked one unseen in view this long
     settled_speed_sd_mps: 0.08 # no time until the speed's sd is below this
     min_speed_mps: 0.2         # standing (slower than this): no time
+    # The published sds add what the filter does not model, in proportion: chosen so that about
+    # 68 % / 95 % of the errors fall within 1 / 2 sd on the tuning seeds (54 % / 84 % without).
+    time_model_sd: 0.1         # of the time: the pace changes before the change is reached
+    distance_model_sd: 0.02    # of the distance: levelling and range-scale errors
     resync_s: 1.5              # the filter's class, held this long with no change tracked, is underfoot
   filter:
     # raw | median_causal | hmm (online) | median_centred (offline only, `efrs evaluate`)

@@ -191,6 +191,14 @@ class CountdownConfig(_Strict):
     replace_after_s: float = Field(0.3, gt=0.0, le=10.0, description="another change replaces one unseen this long")
     settled_speed_sd_mps: float = Field(0.08, gt=0.0, le=2.0, description="the speed's sd below which a time is given")
     min_speed_mps: float = Field(0.2, gt=0.0, le=5.0, description="slower than this, no time is given")
+    time_model_sd: float = Field(
+        0.1, ge=0.0, le=1.0, description="the published time's sd adds this fraction of the time: a walker's pace "
+        "changes before the change is reached, which a constant-velocity filter does not know"
+    )
+    distance_model_sd: float = Field(
+        0.02, ge=0.0, le=1.0, description="the published distance's sd adds this fraction of the distance (levelling "
+        "and range-scale errors the filter does not know)"
+    )
     resync_s: float = Field(1.5, gt=0.0, le=60.0, description="the filter's class, held this long with no change "
                                                              "tracked, is taken as the terrain underfoot")
 

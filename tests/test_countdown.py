@@ -174,7 +174,9 @@ def test_a_change_is_reported_once_confirmed_and_timed_once_the_speed_settles() 
     reported = [(d, c) for _, d, c in rows if c.distance_m is not None]
     assert len(reported) == len(rows) - (config.confirm_hits - 1)
     assert all(c.to_class is UP_STAIRS and abs(c.distance_m - d) < 0.02 for d, c in reported)
-    assert all(c.distance_sd_m is not None and 0 < c.distance_sd_m < 0.02 for _, c in reported)
+    # The filter's own sd (under 2 cm here) with what it cannot model, in proportion to the distance.
+    model = config.distance_model_sd
+    assert all(model * d <= c.distance_sd_m < model * d + 0.02 for d, c in reported)
     # A prior speed of 1 +- 0.5 m/s is no time: it is given only once the edge's motion settled it.
     assert reported[0][1].time_s is None and reported[0][1].speed_mps is None
     timed = [(d, c) for d, c in reported if c.time_s is not None]
@@ -182,7 +184,7 @@ def test_a_change_is_reported_once_confirmed_and_timed_once_the_speed_settles() 
     for d, c in timed:
         assert c.speed_mps == pytest.approx(1.1, abs=0.05)
         assert c.time_s == pytest.approx(d / 1.1, abs=0.05)
-        assert c.time_sd_s is not None and 0 < c.time_sd_s < 0.1
+        assert c.time_sd_s is not None and config.time_model_sd * c.time_s <= c.time_sd_s < config.time_model_sd * c.time_s + 0.05
 
 
 def test_passing_the_change_puts_its_terrain_underfoot_and_carries_the_speed_as_a_guess() -> None:
@@ -243,6 +245,9 @@ def test_a_simulated_walk_reports_the_change_close_to_its_truth(stairs_walk) -> 
     assert distance["class_right"] >= 0.95, distance
     assert time["count"] >= 5 and time["median"] <= 0.15, time
     assert silent["frames"] >= 20 and silent["share"] >= 0.97, silent
+    # The published sds cover the errors about as a calibrated sd would (68 % / 95 %).
+    assert distance["within_1sd"] >= 0.55 and distance["within_2sd"] >= 0.85, distance
+    assert time["within_1sd"] >= 0.55 and time["within_2sd"] >= 0.85, time
 
 
 def test_the_countdown_is_null_or_whole_per_frame(stairs_walk) -> None:

@@ -40,13 +40,19 @@ def reach(t_s: np.ndarray, view_end_m: np.ndarray, window_s: float = REACH_S) ->
     return out
 
 
-def _errors(values: list[np.ndarray]) -> dict[str, Any]:
+def _errors(values: list[np.ndarray], sds: list[np.ndarray] | None = None) -> dict[str, Any]:
+    """|error| median and p90, the median signed error, and (with `sds`) the shares of errors
+    within 1 and 2 of their own published sds (a calibrated sd: about 68 % and 95 %)."""
     e = np.abs(np.concatenate(values)) if values else np.zeros(0)
     if not e.size:
-        return {"count": 0, "median": None, "p90": None, "bias": None}
+        return {"count": 0, "median": None, "p90": None, "bias": None, "within_1sd": None, "within_2sd": None}
     signed = np.concatenate(values)
-    return {"count": int(e.size), "median": float(np.median(e)), "p90": float(np.percentile(e, 90)),
-            "bias": float(np.median(signed))}  # fmt: skip
+    out = {"count": int(e.size), "median": float(np.median(e)), "p90": float(np.percentile(e, 90)),
+           "bias": float(np.median(signed)), "within_1sd": None, "within_2sd": None}  # fmt: skip
+    if sds is not None:
+        sd = np.concatenate(sds)
+        out["within_1sd"], out["within_2sd"] = float(np.mean(e <= sd)), float(np.mean(e <= 2 * sd))
+    return out
 
 
 def _label(value: float) -> str:
@@ -62,6 +68,8 @@ def countdown_metrics(sequences: list[LabelledSequence]) -> dict[str, Any] | Non
         return None
     distance_errors: list[np.ndarray] = []
     time_errors: list[np.ndarray] = []
+    distance_sds: list[np.ndarray] = []
+    time_sds: list[np.ndarray] = []
     distance_frames = time_frames = class_right = silent = no_change = 0
     by_kind: dict[str, dict[str, list]] = {}
     for seq in usable:
@@ -74,11 +82,13 @@ def countdown_metrics(sequences: list[LabelledSequence]) -> dict[str, Any] | Non
         distance_frames += int(in_distance.sum())
         hit = in_distance & reported
         distance_errors.append(est[hit, 0] - true_m[hit])
+        distance_sds.append(est[hit, 1])
         class_right += int((est[hit, 2] == true_to[hit]).sum())
         in_time = within & np.isfinite(true_s) & (true_s >= TIME_RANGE_S[0]) & (true_s <= TIME_RANGE_S[1])
         time_frames += int(in_time.sum())
         timed = in_time & np.isfinite(est[:, 3])
         time_errors.append(est[timed, 3] - true_s[timed])
+        time_sds.append(est[timed, 4])
         quiet = seq.pure & ~within
         no_change += int(quiet.sum())
         silent += int((quiet & ~reported).sum())
@@ -90,8 +100,8 @@ def countdown_metrics(sequences: list[LabelledSequence]) -> dict[str, Any] | Non
                 row["distance"].append(est[i, 0] - true_m[i])
             if in_time[i] and np.isfinite(est[i, 3]):
                 row["time"].append(est[i, 3] - true_s[i])
-    distance = _errors(distance_errors)
-    time = _errors(time_errors)
+    distance = _errors(distance_errors, distance_sds)
+    time = _errors(time_errors, time_sds)
     kinds = {
         kind: {"frames": len(row["frames"]), "distance_given": len(row["distance"]) / len(row["frames"]),
                "distance": _errors([np.asarray(row["distance"], float)]), "time": _errors([np.asarray(row["time"], float)])}

@@ -404,15 +404,19 @@ def _countdown_md(countdown: dict[str, Any] | None) -> list[str]:
          "0.3-1.5 m ahead, time from 1.5 s to 0.3 s out, both on frames whose change lies within the view's "
          "reach (the farthest slab point of the last second: a knee camera's view swings with the gait). "
          "Given: the share of those frames with a value (a time waits for the speed to settle). Silent: pure "
-         "frames with no change within reach that report no distance.", "",
-         "| set | distance given | distance error median / p90 (m) | class right | time given | "
-         "time error median / p90 (s) | time bias (s) | silent |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+         "frames with no change within reach that report no distance. Within 1 / 2 sd: the shares of errors "
+         "no larger than once and twice their own published sd (a calibrated sd gives about 68 % / 95 %).", "",
+         "| set | distance given | distance error median / p90 (m) | within 1 / 2 sd | class right | time given | "
+         "time error median / p90 (s) | within 1 / 2 sd | time bias (s) | silent |",
+         "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for name, m in countdown["sets"].items():
         d, t = m["distance"], m["time"]
         L.append(f"| {name} ({m['sequences']} walks) | {_pct(d['given'])} ({d['count']}/{d['frames']}) | "
-                 f"{_num(d['median'], '.3f')} / {_num(d['p90'], '.3f')} | {_pct(d['class_right'])} | "
+                 f"{_num(d['median'], '.3f')} / {_num(d['p90'], '.3f')} | {_pct(d['within_1sd'])} / "
+                 f"{_pct(d['within_2sd'])} | {_pct(d['class_right'])} | "
                  f"{_pct(t['given'])} ({t['count']}/{t['frames']}) | {_num(t['median'], '.3f')} / "
-                 f"{_num(t['p90'], '.3f')} | {_num(t['bias'], '+.3f')} | {_pct(m['silent']['share'])} "
+                 f"{_num(t['p90'], '.3f')} | {_pct(t['within_1sd'])} / {_pct(t['within_2sd'])} | "
+                 f"{_num(t['bias'], '+.3f')} | {_pct(m['silent']['share'])} "
                  f"({m['silent']['frames']}) |")  # fmt: skip
     for name, m in countdown["sets"].items():
         L += ["", f"By the class beyond the change ({name}):", "",

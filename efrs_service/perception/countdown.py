@@ -232,12 +232,17 @@ class CountdownTracker:
     def _report(self, track: _Track | None, t_s: float) -> Countdown:
         if track is None or track.hits < self.config.confirm_hits:
             return Countdown(speed_mps=self._settled_speed(t_s))
+        cfg = self.config
         distance = max(float(track.x[0]), 0.0)
-        distance_sd = math.sqrt(float(track.p[0, 0]))
+        filter_sd = math.sqrt(float(track.p[0, 0]))
         speed, speed_var = float(track.x[1]), float(track.p[1, 1])
         time = time_sd = None
-        if math.sqrt(speed_var) <= self.config.settled_speed_sd_mps and speed >= self.config.min_speed_mps:
+        if math.sqrt(speed_var) <= cfg.settled_speed_sd_mps and speed >= cfg.min_speed_mps:
             time = distance / speed
-            time_sd = math.sqrt(distance_sd**2 / speed**2 + distance**2 * speed_var / speed**4)
+            time_sd = math.hypot(math.sqrt(filter_sd**2 / speed**2 + distance**2 * speed_var / speed**4),
+                                 cfg.time_model_sd * time)  # fmt: skip
+        # What the filter cannot know (the pace changing ahead, levelling and range-scale errors)
+        # is added in proportion, so that the sds a controller plans with cover the errors.
+        distance_sd = math.hypot(filter_sd, cfg.distance_model_sd * distance)
         return Countdown(distance, distance_sd, track.to_class, time, time_sd,
                          speed if math.sqrt(speed_var) <= self.config.settled_speed_sd_mps else None)  # fmt: skip
