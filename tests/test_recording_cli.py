@@ -48,6 +48,21 @@ def test_record_from_the_replay_fakes_keeps_every_imu_sample(tmp_path: Path) -> 
     assert len(imu) >= 60 and counters == list(range(counters[0], counters[0] + len(counters)))
 
 
+def test_a_failing_pipeline_costs_estimates_never_the_recording(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                caplog: pytest.LogCaptureFixture) -> None:  # fmt: skip
+    from efrs_service.perception.step import PerceptionStep
+
+    def broken(self, frame):
+        raise RuntimeError("a pipeline bug")
+
+    monkeypatch.setattr(PerceptionStep, "process", broken)
+    out = tmp_path / "kept.mcap"
+    assert main(["record", "--out", str(out), "--source", "simulated", "--duration", "0.5", "--fast"]) == 0
+    with RecordingReader(out) as r:
+        assert len(list(r.frames())) >= 10 and r.estimates() == [] and len(r.truths()) >= 10
+    assert "no estimate recorded (the pipeline failed, 1 so far: a pipeline bug)" in caplog.text
+
+
 def test_record_no_estimates_no_viewable_records_the_sensors_only(tmp_path: Path) -> None:
     from mcap.reader import make_reader
 

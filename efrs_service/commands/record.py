@@ -105,10 +105,10 @@ class StatusLine:
 
 def record_sensors(
     writer: Any, camera: _Camera, imu: _Imu, stop: threading.Event, duration_s: float | None,
-    on_progress: Callable[[int, int], None] = lambda frames, imu: None, step: PerceptionStep | None = None,
+    on_progress: Callable[[int, int], None] = lambda frames, imu: None, estimates: EstimateRecorder | None = None,
 ) -> tuple[int, int]:
     """Write every frame the camera delivers and every IMU sample (taken from the IMU's
-    history, so none is lost between frames) until `stop` or `duration_s`; with `step`, each
+    history, so none is lost between frames) until `stop` or `duration_s`; with `estimates`, each
     frame's estimate after it."""
     frames = samples = 0
     cursor = 0
@@ -122,8 +122,8 @@ def record_sensors(
             log.warning("recording missed %d IMU samples (drained too late)", batch.missed)
         for s in batch.samples:
             writer.write_imu(s)
-            if step is not None:
-                step.add_imu(s)
+            if estimates is not None:
+                estimates.add_imu(s)
             samples += 1
 
     while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
@@ -138,16 +138,39 @@ def record_sensors(
             break
         drain_imu()
         writer.write_depth(frame)
-        if step is not None:
-            writer.write_estimate(step.process(frame))
+        if estimates is not None:
+            estimates.frame(frame)
         frames += 1
         on_progress(frames, samples)
     drain_imu()
     return frames, samples
 
 
+class EstimateRecorder:
+    """Each frame's estimate after its depth. A pipeline failure costs that estimate only: the
+    sensors' data, already written, is what a recording is for."""
+
+    def __init__(self, writer: Any, step: PerceptionStep) -> None:
+        self.writer, self.step = writer, step
+        self.failures = 0
+
+    def add_imu(self, sample: ImuSample) -> None:
+        self.step.add_imu(sample)
+
+    def frame(self, frame: DepthFrame) -> None:
+        try:
+            estimate = self.step.process(frame)
+        except Exception as exc:  # the pipeline's bug must not end a recording
+            self.failures += 1
+            log.log(logging.WARNING if self.failures <= 3 or self.failures % 100 == 0 else logging.DEBUG,
+                    "frame %d: no estimate recorded (the pipeline failed, %d so far: %s)", frame.sequence,
+                    self.failures, exc)  # fmt: skip
+            return
+        self.writer.write_estimate(estimate)
+
+
 def _record_simulated(writer: Any, config: Config, args: argparse.Namespace, stop: threading.Event,
-                      status: StatusLine, step: PerceptionStep | None) -> tuple[int, int]:
+                      status: StatusLine, estimates: EstimateRecorder | None) -> tuple[int, int]:
     from efrs_service.simulation.walk import WalkPlan, scenario
 
     source = config.source
@@ -169,12 +192,12 @@ def _record_simulated(writer: Any, config: Config, args: argparse.Namespace, sto
                 break
         for s in walk_step.imu:
             writer.write_imu(s)
-            if step is not None:
-                step.add_imu(s)
+            if estimates is not None:
+                estimates.add_imu(s)
         samples += len(walk_step.imu)
         writer.write_depth(walk_step.frame)
-        if step is not None:
-            writer.write_estimate(step.process(walk_step.frame))
+        if estimates is not None:
+            estimates.frame(walk_step.frame)
         writer.write_truth(walk_step.truth.to_dict(), walk_step.frame.host_time_ns)
         frames += 1
         status.update(frames, samples)
@@ -241,11 +264,12 @@ def run(args: argparse.Namespace) -> int:
             step = PerceptionStep(config.pipeline)
         with RecordingWriter(args.out, source=kind, sensors=sensors,
                              config=config.model_dump(mode="json"), viewable=viewable) as writer:
+            estimates = EstimateRecorder(writer, step) if step is not None else None
             try:
                 if camera is not None and imu is not None:
-                    record_sensors(writer, camera, imu, stop, args.duration, status.update, step)
+                    record_sensors(writer, camera, imu, stop, args.duration, status.update, estimates)
                 else:
-                    _record_simulated(writer, config, args, stop, status, step)
+                    _record_simulated(writer, config, args, stop, status, estimates)
             except KeyboardInterrupt:
                 log.debug("stopped by Ctrl-C")  # a normal way to end a recording
             frames, samples = writer.counts.get(TOPIC_DEPTH, 0), writer.counts.get(TOPIC_IMU, 0)
