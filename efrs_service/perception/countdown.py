@@ -42,6 +42,13 @@ class Countdown:
     time_sd_s: float | None = None
     speed_mps: float | None = None
 
+    def estimate_fields(self) -> dict[str, float | str | None]:
+        """The Estimate's (and the message's) names for these values."""
+        return {"transition_distance_m": self.distance_m, "transition_distance_sd_m": self.distance_sd_m,
+                "transition_to": self.to_class.label if self.to_class is not None else None,
+                "time_to_transition_s": self.time_s, "time_to_transition_sd_s": self.time_sd_s,
+                "walking_speed_mps": self.speed_mps}  # fmt: skip
+
 
 def _ramp_class(slope_deg: float, min_deg: float) -> Terrain:
     if slope_deg >= min_deg:

@@ -235,12 +235,7 @@ class Pipeline:
             window_near_m=window.x_min,
             window_far_m=window_far_m,
             camera_pitch_deg=view.camera_pitch_deg,
-            transition_distance_m=countdown.distance_m,
-            transition_distance_sd_m=countdown.distance_sd_m,
-            transition_to=countdown.to_class.label if countdown.to_class is not None else None,
-            time_to_transition_s=countdown.time_s,
-            time_to_transition_sd_s=countdown.time_sd_s,
-            walking_speed_mps=countdown.speed_mps,
+            **countdown.estimate_fields(),
             timings_ms=timings,
         )
 
