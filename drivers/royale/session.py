@@ -198,6 +198,14 @@ def read_lens(cam: Any) -> dict[str, float] | None:
     return {str(k): float(v) for k, v in raw.items()}
 
 
+def _created(roypy: Any, manager: Any, id_or_path: str) -> Session:
+    """createCamera(id_or_path) as a Session (nothing initialised or registered yet)."""
+    cam = manager.createCamera(id_or_path)
+    if cam is None:
+        raise CameraNotFoundError(f"CameraManager.createCamera({id_or_path!r}) gave no device")
+    return Session(roypy, manager, cam, SdkCaller(roypy, cam), _blank_info(roypy, id_or_path))
+
+
 def open_session(
     roypy: Any,
     *,
@@ -224,11 +232,7 @@ def open_session(
         raise CameraNotFoundError(f"camera {camera_id} is not connected (connected: {connected or 'none'})")
     else:
         chosen = camera_id
-    cam = manager.createCamera(chosen)
-    if cam is None:
-        raise CameraNotFoundError(f"CameraManager.createCamera({chosen!r}) gave no device")
-    call = SdkCaller(roypy, cam)
-    session = Session(roypy, manager, cam, call, _blank_info(roypy, chosen))
+    session = _created(roypy, manager, chosen)
     try:
         _configure(session, use_case, exposure)
         _register_listeners(session, on_data, on_event)
@@ -244,11 +248,8 @@ def open_recording(roypy: Any, path: str, *, on_data: DataSink, on_event: EventS
     start_capture(). Nothing is configured: a recording plays the use case and exposure it was made with
     (the exposure setters fail with LOGIC_ERROR during playback)."""
     manager = roypy.CameraManager()
-    cam = manager.createCamera(path)
-    if cam is None:
-        raise CameraNotFoundError(f"CameraManager.createCamera({path!r}) gave no device")
-    call = SdkCaller(roypy, cam)
-    session = Session(roypy, manager, cam, call, _blank_info(roypy, path))
+    session = _created(roypy, manager, path)
+    call = session.call
     try:
         call("initialize")  # FILE_NOT_FOUND, CALIBRATION_DATA_ERROR, ...: the recording cannot be played
         _describe_recording(session)
