@@ -27,31 +27,15 @@ from efrs_service.recording import RecordingReader, schemas
 from efrs_service.service.foxglove_live import FoxgloveLive
 from efrs_service.service.message import Reason, SensorsHealth, sensor_health, without_frame
 from efrs_service.service.runtime import ServiceRuntime
-
-descriptor_pb2 = pytest.importorskip("google.protobuf.descriptor_pb2", reason="protobuf decodes the messages")
-from google.protobuf import descriptor_pool, message_factory  # noqa: E402
+from tests.foxglove_support import VIEWABLE_SCHEMAS, message_class
 
 ROOT = Path(__file__).resolve().parent.parent
 BUNDLED = ROOT / "fakes" / "recordings" / "indoor_level_stairs_up_level_ramp_down.mcap"
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 MESSAGE_DATA = 0x01  # binary opcode: subscription id u32, log time u64, payload
-EXPECTED = {
-    schemas.TOPIC_VIEWABLE_DEPTH: "foxglove.RawImage",
-    schemas.TOPIC_VIEWABLE_CLOUD: "foxglove.PointCloud",
-    schemas.TOPIC_VIEWABLE_SLAB: "foxglove.PointCloud",
-    schemas.TOPIC_VIEWABLE_IMAGE: "foxglove.RawImage",
-    schemas.TOPIC_VIEWABLE_TF: "foxglove.FrameTransforms",
-    schemas.TOPIC_ESTIMATE: "efrs.Estimate",
-}
+EXPECTED = {**VIEWABLE_SCHEMAS, schemas.TOPIC_ESTIMATE: "efrs.Estimate"}
 
 pytestmark = pytest.mark.timeout(60)
-
-
-def message_class(name: str, descriptor_set: bytes) -> Any:
-    pool = descriptor_pool.DescriptorPool()
-    for file in descriptor_pb2.FileDescriptorSet.FromString(descriptor_set).file:
-        pool.Add(file)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
 
 
 async def next_json(ws: Any, deadline: float) -> dict[str, Any]:

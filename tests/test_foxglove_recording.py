@@ -24,20 +24,12 @@ from efrs_service.recording import RecordingReader, RecordingWriter, schemas
 from efrs_service.recording import viewable as viewable_module
 from efrs_service.recording.viewable import RateGate, ViewableChannels
 from efrs_service.simulation.walk import WalkPlan, scenario
-
-descriptor_pb2 = pytest.importorskip("google.protobuf.descriptor_pb2", reason="protobuf decodes the messages")
-from google.protobuf import descriptor_pool, message_factory  # noqa: E402
+from tests.foxglove_support import VIEWABLE_SCHEMAS, message_class
 
 ROOT = Path(__file__).resolve().parent.parent
 OFFSET = 1_700_000_000 * 10**9
 FRAMES = 40  # 1.6 s of the indoor walk at 25 fps
-EXPECTED = {
-    schemas.TOPIC_VIEWABLE_DEPTH: "foxglove.RawImage",
-    schemas.TOPIC_VIEWABLE_CLOUD: "foxglove.PointCloud",
-    schemas.TOPIC_VIEWABLE_SLAB: "foxglove.PointCloud",
-    schemas.TOPIC_VIEWABLE_IMAGE: "foxglove.RawImage",
-    schemas.TOPIC_VIEWABLE_TF: "foxglove.FrameTransforms",
-}
+EXPECTED = VIEWABLE_SCHEMAS
 Sensors = list[tuple[tuple[ImuSample, ...], DepthFrame]]
 
 
@@ -77,14 +69,6 @@ def read_all(path: Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, list
     return schemas_by_topic, channels, messages
 
 
-def message_class(schema: Any) -> Any:
-    """The protobuf class of an MCAP schema record, built from its FileDescriptorSet alone."""
-    pool = descriptor_pool.DescriptorPool()
-    for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
-        pool.Add(file)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
-
-
 def paired_imu(samples: list[ImuSample], host_time_ns: int, max_age_ns: int) -> ImuSample | None:
     received = [s for s in samples if s.host_time_ns <= host_time_ns]
     newest = max(received, key=lambda s: s.host_time_ns, default=None)
@@ -102,7 +86,7 @@ def check_viewable(path: Path, frames: list[DepthFrame], samples: list[ImuSample
     for topic, name in EXPECTED.items():
         assert found_schemas[topic].name == name and found_schemas[topic].encoding == "protobuf", topic
         assert channels[topic].message_encoding == "protobuf", topic
-    decoded = {topic: {m.log_time: message_class(found_schemas[topic]).FromString(m.data) for m in messages[topic]}
+    decoded = {topic: {m.log_time: message_class(found_schemas[topic].name, found_schemas[topic].data).FromString(m.data) for m in messages[topic]}
                for topic in EXPECTED}  # fmt: skip
     gate = RateGate(config.cloud_rate_hz)
     carried = [f for f in frames if gate.take(f.host_time_ns)]
