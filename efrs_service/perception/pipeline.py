@@ -180,8 +180,7 @@ class Pipeline:
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = view.window_far_m if view.window_far_m is not None else float(window.points[:, 0].max())
         checks = self.config.unknown
-        beyond = beyond_window(view.slab, window_far_m)
-        shape = window_shape(window.points, beyond) if checks.enabled else None
+        shape = window_shape(window.points, beyond_window(view.slab, window_far_m)) if checks.enabled else None
         # A view no class describes is no evidence about the terrain: the filter holds its mode.
         seen = view_reason(shape, checks) if shape is not None else None
         if seen is None:
