@@ -85,7 +85,7 @@ def test_one_riser_is_found_where_it_stands(riser_m: float) -> None:
     assert first.x_m == pytest.approx(riser_m, abs=0.02)
     assert first.rise_m == pytest.approx(0.17, abs=0.02)
     found = next_change(profile, LEVEL, 3.0)
-    assert found is not None and found[0] == pytest.approx(riser_m, abs=0.02) and found[1] is UP_STAIRS
+    assert found is not None and found[0].x_m == pytest.approx(riser_m, abs=0.02) and found[1] is UP_STAIRS
 
 
 def test_a_down_flight_starts_at_its_first_nosing() -> None:
@@ -93,7 +93,7 @@ def test_a_down_flight_starts_at_its_first_nosing() -> None:
     assert profile.edges[0].kind is EdgeKind.STEP_DOWN and profile.edges[0].rise_m < -0.1
     found = next_change(profile, LEVEL, 3.0)
     assert found is not None and found[1] is DOWN_STAIRS
-    assert found[0] == pytest.approx(0.9, abs=0.03)
+    assert found[0].x_m == pytest.approx(0.9, abs=0.03)
 
 
 def test_a_single_step_is_a_curb_not_stairs() -> None:
@@ -113,7 +113,7 @@ def test_one_slope_break_is_found_and_read_as_a_ramp(slope_deg: float, expected:
     assert breaks[0].x_m == pytest.approx(1.0, abs=0.08)
     assert breaks[0].slope_after_deg - breaks[0].slope_before_deg == pytest.approx(slope_deg, abs=1.0)
     found = next_change(profile, LEVEL, 3.0)
-    assert found is not None and found[1] is expected and found[0] == pytest.approx(1.0, abs=0.08)
+    assert found is not None and found[1] is expected and found[0].x_m == pytest.approx(1.0, abs=0.08)
 
 
 def test_from_a_ramp_the_change_is_where_it_levels_out() -> None:
@@ -123,7 +123,7 @@ def test_from_a_ramp_the_change_is_where_it_levels_out() -> None:
                              surface(rng, 1.2, 2.4, FLOOR_Z + rise, FLOOR_Z + rise)])  # fmt: skip
     profile = edges_of(points)
     found = next_change(profile, UP_RAMP, 3.0)
-    assert found is not None and found[1] is LEVEL and found[0] == pytest.approx(1.2, abs=0.08)
+    assert found is not None and found[1] is LEVEL and found[0].x_m == pytest.approx(1.2, abs=0.08)
     # The same break read from level ground would be a descent: the underfoot decides the reading.
     assert next_change(profile, LEVEL, 3.0) is not None
 
@@ -134,7 +134,7 @@ def test_on_a_flight_the_change_is_the_last_riser_before_a_landing() -> None:
     top = FLOOR_Z + 3 * 0.17
     points = np.concatenate([points, surface(rng, 1.4, 2.4, top, top)])
     found = next_change(edges_of(points), UP_STAIRS, 3.0)
-    assert found is not None and found[1] is LEVEL and found[0] == pytest.approx(1.1, abs=0.02)
+    assert found is not None and found[1] is LEVEL and found[0].x_m == pytest.approx(1.1, abs=0.02)
     # A flight that runs out of view has no end in view yet.
     assert next_change(edges_of(up_flight(rng, 0.5, steps=6)), UP_STAIRS, 3.0) is None
 

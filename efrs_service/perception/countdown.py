@@ -58,7 +58,7 @@ def _ramp_class(slope_deg: float, min_deg: float) -> Terrain:
     return Terrain.LEVEL_GROUND
 
 
-def _flight_end(edges: tuple[Edge, ...], far_m: float, rising: bool, min_deg: float) -> tuple[float, Terrain] | None:
+def _flight_end(edges: tuple[Edge, ...], far_m: float, rising: bool, min_deg: float) -> tuple[Edge, Terrain] | None:
     """On a flight: its last riser, where a landing (or a ramp) runs on for LANDING_M."""
     kind = EdgeKind.STEP_UP if rising else EdgeKind.STEP_DOWN
     for i, edge in enumerate(edges):
@@ -70,11 +70,11 @@ def _flight_end(edges: tuple[Edge, ...], far_m: float, rising: bool, min_deg: fl
         run_end = following.x_m if following is not None else far_m
         if run_end - edge.x_m >= LANDING_M and (following is None or following.kind is not kind
                                                 or following.x_m - edge.x_m > FLIGHT_GAP_M):  # fmt: skip
-            return edge.x_m, _ramp_class(edge.slope_after_deg, min_deg)
+            return edge, _ramp_class(edge.slope_after_deg, min_deg)
     return None
 
 
-def next_change(profile: Profile, underfoot: Terrain, min_break_deg: float) -> tuple[float, Terrain] | None:
+def next_change(profile: Profile, underfoot: Terrain, min_break_deg: float) -> tuple[Edge, Terrain] | None:
     """The first edge at which the terrain stops being `underfoot`, and the class beyond it."""
     edges = profile.edges
     if underfoot.is_stairs:
@@ -83,17 +83,17 @@ def next_change(profile: Profile, underfoot: Terrain, min_break_deg: float) -> t
         if edge.kind is EdgeKind.BREAK:
             turn = edge.slope_after_deg - edge.slope_before_deg
             if underfoot is Terrain.LEVEL_GROUND:
-                return edge.x_m, Terrain.UP_RAMP if turn > 0 else Terrain.DOWN_RAMP
+                return edge, Terrain.UP_RAMP if turn > 0 else Terrain.DOWN_RAMP
             # On a ramp, a break that levels it out; a break steeper the same way is the same ramp.
             if (underfoot is Terrain.UP_RAMP) == (turn < 0):
-                return edge.x_m, _ramp_class(edge.slope_after_deg, min_break_deg)
+                return edge, _ramp_class(edge.slope_after_deg, min_break_deg)
             continue
         rising = edge.kind is EdgeKind.STEP_UP
         following = next((e for e in edges[i + 1 :] if e.kind is not EdgeKind.BREAK), None)
         if following is not None and following.kind is edge.kind and following.x_m - edge.x_m <= FLIGHT_GAP_M:
-            return edge.x_m, Terrain.UP_STAIRS if rising else Terrain.DOWN_STAIRS
+            return edge, Terrain.UP_STAIRS if rising else Terrain.DOWN_STAIRS
         if following is None and profile.far_m - edge.x_m < FLIGHT_GAP_M:
-            return edge.x_m, Terrain.UP_STAIRS if rising else Terrain.DOWN_STAIRS  # the flight runs out of view
+            return edge, Terrain.UP_STAIRS if rising else Terrain.DOWN_STAIRS  # the flight runs out of view
         # One step and then a run on: a curb, which changes no class.
     return None
 
@@ -148,10 +148,10 @@ class CountdownTracker:
         self._class_since: tuple[Terrain, float] | None = None
         self._no_track_since: float | None = None
 
-    def _measurement_sd(self, profile: Profile, x_m: float) -> float:
-        edge = min(profile.edges, key=lambda e: abs(e.x_m - x_m))
+    @staticmethod
+    def _measurement_sd(edge: Edge) -> float:
         base, per_m = _EDGE_SD_M[edge.kind]
-        return base + per_m * x_m
+        return base + per_m * edge.x_m
 
     def _resync(self, t_s: float, decided: Terrain | None) -> None:
         """The terrain underfoot from the filter's class, at the start and after a change was lost:
@@ -193,8 +193,8 @@ class CountdownTracker:
             and (profile.near_m + _VIEW_MARGIN_M <= track.x[0] <= profile.far_m - _VIEW_MARGIN_M)
         )
         if found is not None:
-            x_m, to_class = found
-            sd = self._measurement_sd(profile, x_m)  # type: ignore[arg-type]
+            edge, to_class = found
+            x_m, sd = edge.x_m, self._measurement_sd(edge)
             if track is not None and track.to_class is to_class and track.gate(x_m, sd) <= cfg.gate_sd:
                 track.correct(x_m, sd, t_s)
             elif (
