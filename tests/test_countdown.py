@@ -149,7 +149,7 @@ def test_too_few_points_give_no_profile() -> None:
 
 def riser_profile(x_m: float, near_m: float = 0.4, far_m: float = 2.4) -> Profile:
     edges = (Edge(x_m, EdgeKind.STEP_UP, 0.0, 0.0, 0.17), Edge(x_m + 0.3, EdgeKind.STEP_UP, 0.0, 0.0, 0.17))
-    return Profile(edges, near_m, far_m, 0.0)
+    return Profile(edges, near_m, far_m)
 
 
 FPS = 25.0
@@ -210,7 +210,7 @@ def test_an_edge_that_vanishes_in_plain_view_is_dropped() -> None:
     tracker = CountdownTracker(config)
     rows = walk_towards(tracker, 1.8, 1.0, 0.4)
     assert rows[-1][2].distance_m is not None
-    empty = Profile((), 0.4, 2.4, 0.0)  # the view covers where the edge should be, and shows none
+    empty = Profile((), 0.4, 2.4)  # the view covers where the edge should be, and shows none
     t = rows[-1][0]
     gone = [tracker.update(t + k / FPS, empty, LEVEL) for k in range(1, int(FPS))]
     assert gone[-1].distance_m is None and tracker.underfoot is LEVEL
@@ -220,7 +220,7 @@ def test_an_edge_that_vanishes_in_plain_view_is_dropped() -> None:
 
 def test_a_curb_or_unknown_underfoot_reports_nothing() -> None:
     tracker = CountdownTracker(CountdownConfig())
-    curb = Profile((Edge(1.0, EdgeKind.STEP_UP, 0.0, 0.0, 0.12),), 0.4, 2.4, 0.0)
+    curb = Profile((Edge(1.0, EdgeKind.STEP_UP, 0.0, 0.0, 0.12),), 0.4, 2.4)
     assert all(tracker.update(k / FPS, curb, LEVEL).distance_m is None for k in range(20))
     fresh = CountdownTracker(CountdownConfig())
     assert all(fresh.update(k / FPS, riser_profile(1.5), None).distance_m is None for k in range(5))

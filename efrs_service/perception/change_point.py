@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import statistics
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -61,17 +62,6 @@ class Profile:
     edges: tuple[Edge, ...]
     near_m: float  # the first filled column
     far_m: float  # the last filled column
-    near_slope_deg: float | None  # the slope of the first level (before any edge)
-
-
-def _median(values: np.ndarray) -> float:
-    """The median of a few values (np.median's overhead is ten times a small sort's)."""
-    ordered = sorted(values.tolist())
-    return (
-        float(ordered[len(ordered) // 2])
-        if len(ordered) % 2
-        else 0.5 * (ordered[len(ordered) // 2 - 1] + ordered[len(ordered) // 2])
-    )
 
 
 def _line(n: float, sx: float, sz: float, sxx: float, sxz: float, szz: float) -> tuple[float, float]:
@@ -143,7 +133,7 @@ def _riser_x(x: np.ndarray, z: np.ndarray, x_guess: float, z_low: float, z_high:
     quarter = 0.25 * (z_high - z_low)
     face = (z > z_low + quarter) & (z < z_high - quarter) & (np.abs(x - x_guess) < RISER_SEARCH_M)
     on_face = x[face]
-    return _median(on_face) if on_face.size >= MIN_FACE_POINTS else x_guess
+    return statistics.median(on_face.tolist()) if on_face.size >= MIN_FACE_POINTS else x_guess
 
 
 def _nosing_x(x: np.ndarray, z: np.ndarray, x_guess: float, z_mid: float) -> float:
@@ -211,8 +201,8 @@ def find_edges_in_rows(x_all: np.ndarray, z_all: np.ndarray, x_from: float, x_to
     for i, (a, b) in enumerate(runs):
         if i > 0:
             pa, pb = runs[i - 1]
-            rise = _median(lowest[a : min(b, a + 3)]) - _median(lowest[max(pa, pb - 3) : pb])
-            z_before = _median(lowest[max(pa, pb - 3) : pb])
+            z_before = statistics.median(lowest[max(pa, pb - 3) : pb].tolist())
+            rise = statistics.median(lowest[a : min(b, a + 3)].tolist()) - z_before
             if rise > 0:  # a riser stands where the higher level starts
                 x_edge = _riser_x(x, z, 0.5 * (col_x[pb - 1] + col_x[a]), z_before, z_before + rise)
             else:  # the upper level's nosing; the riser below it is hidden
@@ -222,5 +212,4 @@ def find_edges_in_rows(x_all: np.ndarray, z_all: np.ndarray, x_from: float, x_to
         brk = _break_in_run(moments, col_x, a, b, MIN_NEAR_SIDE_M if i == 0 else MIN_SIDE_M)
         if brk is not None:
             edges.append(brk)
-    first_slope = edges[0].slope_before_deg if edges else slopes[0]
-    return Profile(tuple(edges), float(col_x[0] - 0.5 * COLUMN_M), float(col_x[-1] + 0.5 * COLUMN_M), first_slope)
+    return Profile(tuple(edges), float(col_x[0] - 0.5 * COLUMN_M), float(col_x[-1] + 0.5 * COLUMN_M))
