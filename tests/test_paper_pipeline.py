@@ -66,6 +66,6 @@ def test_the_cnn_bench_reports_the_speedup_over_the_paper_pipeline() -> None:
     results = {r.name: r for r in cnn.run(quick=True)}
     row = results["pipeline: whole, with CNN, against the paper's as written (interleaved)"]
     assert row.target == "speed-up >= 4x" and row.count > 50 and 0 < row.median <= row.p99
-    assert row.extra["paper_median_ms"] > 0
-    assert math.isclose(row.extra["speedup"], row.extra["paper_median_ms"] / row.median, rel_tol=0.01, abs_tol=0.01)
+    assert row.extra["reference_median_ms"] > 0  # the paper's pipeline is this row's reference
+    assert math.isclose(row.extra["speedup"], row.extra["reference_median_ms"] / row.median, rel_tol=0.01, abs_tol=0.01)
     assert row.passed is (row.extra["speedup"] >= 4.0)

@@ -58,21 +58,17 @@ def _versus_paper(config: PipelineConfig, pipeline: Pipeline, pairs: Sequence, r
     """The production pipeline (its configured CNN, every check and the countdown) against the
     paper's as written (`paper_pipeline`, fp32), call by call on the same frames."""
     from efrs_service.benchmarks.paper_pipeline import PaperPipeline
-    from efrs_service.benchmarks.pipeline import interleaved_ms
+    from efrs_service.benchmarks.pipeline import interleaved_ms, versus_reference
 
     paper = PaperPipeline(config)
     for frame, imu, _ in pairs[:10]:
         paper.process(frame, imu)
     pipeline.reset()
-    new, old = interleaved_ms(pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: paper.process(p[0], p[1]),
-                              repeat)  # fmt: skip
-    result = summarize_ms("pipeline: whole, with CNN, against the paper's as written (interleaved)", new)
-    paper_median = float(np.median(old))
-    result.extra["paper_median_ms"] = round(paper_median, 4)
-    result.extra["paper_p99_ms"] = round(float(np.percentile(old, 99)), 4)
-    speedup = paper_median / result.median if result.median > 0 else float("nan")
-    result.extra["speedup"] = round(speedup, 2)
-    result.target, result.passed = "speed-up >= 4x", bool(speedup >= 4.0)
+    result = versus_reference(
+        "pipeline: whole, with CNN, against the paper's as written (interleaved)",
+        interleaved_ms(pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: paper.process(p[0], p[1]), repeat),
+    )  # fmt: skip
+    result.target, result.passed = "speed-up >= 4x", bool(result.extra["speedup"] >= 4.0)
     return result
 
 

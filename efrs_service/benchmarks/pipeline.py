@@ -66,7 +66,7 @@ def interleaved_ms(
     return np.asarray(new_ns) / 1e6, np.asarray(old_ns) / 1e6
 
 
-def _versus_reference(
+def versus_reference(
     name: str, samples: tuple[np.ndarray, np.ndarray], median_max: float | None = None, p99_max: float | None = None
 ) -> BenchResult:
     new, old = samples
@@ -143,21 +143,21 @@ def run(quick: bool) -> list[BenchResult]:
     d, min_points = config.stairs.inlier_distance_m, config.stairs.min_line_points
 
     results = [
-        _versus_reference("pipeline: align + slab (stages 1-2)", interleaved_ms(pairs, align, old_align, repeat),
+        versus_reference("pipeline: align + slab (stages 1-2)", interleaved_ms(pairs, align, old_align, repeat),
                           median_max=0.15),
-        _versus_reference("pipeline: window + image (stage 3)", interleaved_ms(
+        versus_reference("pipeline: window + image (stage 3)", interleaved_ms(
             columns, lambda c: window_image(c[0], *image_args),
             lambda c: reference.binary_image(reference.crop_window(c[1], geometry.window_m), *image_args[1:]), repeat,
         ), median_max=0.05),
-        _versus_reference("pipeline: slope (stage 5)", interleaved_ms(
+        versus_reference("pipeline: slope (stage 5)", interleaved_ms(
             windows, lambda w: slope_deg(w.points), lambda w: reference.slope_deg(w.points), repeat)),
-        _versus_reference("pipeline: stairs (stage 6)", interleaved_ms(
+        versus_reference("pipeline: stairs (stage 6)", interleaved_ms(
             stair_windows, lambda w: estimate_stairs(w.points, d, min_points),
             lambda w: reference.estimate_stairs(w.points, d, min_points), repeat,
         ), median_max=0.1),
         _unknown_checks(windows, slabs, repeat),
         _countdown_cost(config, pairs, repeat),
-        _versus_reference("pipeline: whole, without CNN", interleaved_ms(
+        versus_reference("pipeline: whole, without CNN", interleaved_ms(
             pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: old_pipeline.process(p[0], p[1]), repeat,
         ), median_max=0.35, p99_max=3.0),
     ]  # fmt: skip
