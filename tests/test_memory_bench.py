@@ -53,8 +53,7 @@ def test_stage_one_with_scratch_allocates_no_full_frame_array_and_gives_the_same
     without = slab_columns(frame.points, frame.confidence, rotation, *SLAB_ARGS)
     assert with_scratch[1] == without[1] and np.array_equal(with_scratch[0], without[0])
     n = without[0].shape[1]
-    box_pixels = int(np.count_nonzero(scratch.mask))
-    assert 0 < box_pixels < h * w  # a slab, not the whole frame
+    assert 0 < n < h * w  # a slab, not the whole frame
 
     def stage(use: SlabScratch | None) -> memory._AllocationWatch:
         return watched(lambda: slab_columns(frame.points, frame.confidence, rotation, *SLAB_ARGS, use), h * w)

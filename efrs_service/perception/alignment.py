@@ -129,19 +129,11 @@ def flying_pixels(depth: np.ndarray, index: np.ndarray, width: int, jump: float)
 class SlabScratch:
     """The full-frame arrays stage 1 needs (each pixel's distance from the slab's plane, the slab
     mask, the flying-pixel test's intermediates), kept by a caller that processes frame after
-    frame so that none is allocated per frame. Resized when the frame's shape changes; one
-    caller thread only."""
+    frame so that none is allocated per frame. Grown when a frame needs more; one caller
+    thread only."""
 
     def __init__(self) -> None:
-        self.distance = np.empty((0, 0), dtype=np.float32)
-        self.mask = np.empty((0, 0), dtype=bool)
         self._buffers: dict[str, np.ndarray] = {}
-
-    def arrays(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-        if self.distance.shape != (h, w):
-            self.distance = np.empty((h, w), dtype=np.float32)
-            self.mask = np.empty((h, w), dtype=bool)
-        return self.distance, self.mask
 
     def take(self, name: str, n: int, dtype: type) -> np.ndarray:
         """A flat, contiguous array of `n` items of buffer `name`, grown (never shrunk) as needed."""
@@ -219,7 +211,10 @@ def slab_columns(
     if h * w == 0:
         return np.zeros((2, 0), dtype=np.float32), 0
     points = np.ascontiguousarray(frame_points, dtype=np.float32)
-    distance_out, mask_out = scratch.arrays(h, w) if scratch is not None else (None, None)
+    distance_out = mask_out = None
+    if scratch is not None:
+        distance_out = scratch.take("distance", h * w, np.float32).reshape(h, w)
+        mask_out = scratch.take("mask", h * w, bool).reshape(h, w)
     # cv2.transform is a single SIMD pass over the interleaved xyz; numpy would take three.
     distance = cv2.transform(points, r[1:2], dst=distance_out)
     np.abs(distance, out=distance)
