@@ -23,7 +23,13 @@ COPY drivers ./drivers
 COPY efrs_service ./efrs_service
 COPY fakes ./fakes
 COPY models ./models
-RUN pip install --no-cache-dir .
+# The change-point edge search is a C extension (setup.py): the slim image has no compiler, so one
+# is installed for the build and removed with it, in one layer.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && pip install --no-cache-dir . \
+    && apt-get purge -y --auto-remove gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
 # service.recordings_dir is relative to the working directory, which root owns.
 RUN install -d -o efrs -g efrs /app/recordings
 

@@ -1,5 +1,7 @@
 """Build hook only; the project's metadata lives in pyproject.toml.
 
+It compiles the one C extension (the change-point edge search) and bundles the data files.
+
 The default config and the paths it names are relative to the project root. A checkout is its own
 root, but an installed package has no checkout beside it, so a regular (non-editable) build copies
 those files into `efrs_service/_bundled/` with the root's layout; `efrs_service.config.PROJECT_ROOT`
@@ -10,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from setuptools import setup
+from setuptools import Extension, setup
 from setuptools.command.build_py import build_py
 
 ROOT = Path(__file__).resolve().parent
@@ -50,4 +52,9 @@ class BuildPyWithBundle(build_py):
         return [*super().get_source_files(), *bundled_files()]
 
 
-setup(cmdclass={"build_py": BuildPyWithBundle})
+# The change-point edge search in C (issue 14's per-frame budget is below numpy's call overhead);
+# plain C99 and the CPython API, so only a C compiler is needed to build it.
+EDGES = Extension("efrs_service.perception._edges", sources=["efrs_service/perception/_edges.c"],
+                  extra_compile_args=["-O3", "-std=c99", "-Wall", "-Werror"])
+
+setup(cmdclass={"build_py": BuildPyWithBundle}, ext_modules=[EDGES])

@@ -50,6 +50,14 @@ def test_copies_only_what_exists_and_installs_the_project() -> None:
     assert any(op == "RUN" and "pip install" in arg and "." in arg.split() for op, arg in INSTRUCTIONS)
 
 
+def test_a_compiler_is_there_for_the_c_extension_and_gone_after() -> None:
+    """setup.py builds `efrs_service/perception/_edges.c`; the slim base image has no gcc."""
+    assert "ext_modules" in (ROOT / "setup.py").read_text()
+    install = next(arg for op, arg in INSTRUCTIONS if op == "RUN" and "pip install" in arg)
+    assert install.index("apt-get install") < install.index("gcc") < install.index("pip install")
+    assert install.index("pip install") < install.index("apt-get purge")
+
+
 def test_no_privileged_and_no_bundled_roypy() -> None:
     code = "\n".join(f"{op} {arg}" for op, arg in INSTRUCTIONS)
     assert "--privileged" not in code

@@ -12,10 +12,11 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from efrs_service.benchmarks import reference
+from efrs_service.benchmarks import reference, reference_edges
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms
 from efrs_service.config import PipelineConfig, load_config
 from efrs_service.perception.alignment import ground_rotation, ground_slab, slab_columns
+from efrs_service.perception.change_point import find_edges_in_rows
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
 from efrs_service.perception.pipeline import Pipeline
 from efrs_service.perception.projection import window_image
@@ -157,6 +158,13 @@ def run(quick: bool) -> list[BenchResult]:
         ), median_max=0.1),
         _unknown_checks(windows, slabs, repeat),
         _countdown_cost(config, pairs, repeat),
+        # The search alone, compiled against its numpy form, on each frame's slab from its nearest point.
+        versus_reference("pipeline: next change's edge search (C vs numpy)", interleaved_ms(
+            [c for c, _ in columns if c.shape[1]],
+            lambda c: find_edges_in_rows(c[0], c[1], float(c[0].min()), float(c[0].min()) + config.countdown.search_m),
+            lambda c: reference_edges.find_edges_in_rows(c[0], c[1], float(c[0].min()),
+                                                         float(c[0].min()) + config.countdown.search_m), repeat,
+        )),
         versus_reference("pipeline: whole, without CNN", interleaved_ms(
             pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: old_pipeline.process(p[0], p[1]), repeat,
         ), median_max=0.35, p99_max=3.0),
