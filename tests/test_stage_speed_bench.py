@@ -20,6 +20,7 @@ def test_pipeline_bench_reports_each_stage_against_the_reference() -> None:
         "pipeline: stairs (stage 6)",
         "pipeline: unknown checks (window shape)",
         "pipeline: next change (edges + tracker)",
+        "pipeline: next change's edge search (C vs numpy)",
         "pipeline: whole, without CNN",
     ]
     for r in results:
