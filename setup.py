@@ -1,6 +1,7 @@
 """Build hook only; the project's metadata lives in pyproject.toml.
 
-It compiles the one C extension (the change-point edge search) and bundles the data files.
+It compiles the C extensions (the per-frame kernels of stages 1-3 and the change-point edge search)
+and bundles the data files.
 
 The default config and the paths it names are relative to the project root. A checkout is its own
 root, but an installed package has no checkout beside it, so a regular (non-editable) build copies
@@ -52,9 +53,12 @@ class BuildPyWithBundle(build_py):
         return [*super().get_source_files(), *bundled_files()]
 
 
-# The change-point edge search in C (issue 14's per-frame budget is below numpy's call overhead);
-# plain C99 and the CPython API, so only a C compiler is needed to build it.
-EDGES = Extension("efrs_service.perception._edges", sources=["efrs_service/perception/_edges.c"],
-                  extra_compile_args=["-O3", "-std=c99", "-Wall", "-Werror"])
+# Per-frame kernels in C, where numpy's passes and call overheads exceed the frame's budget (issues
+# 13 and 14); plain C99 and the CPython API, so only a C compiler is needed to build them.
+KERNELS = [
+    Extension(f"efrs_service.perception.{name}", sources=[f"efrs_service/perception/{name}.c"],
+              extra_compile_args=["-O3", "-std=c99", "-Wall", "-Werror"])
+    for name in ("_edges", "_stages")
+]
 
-setup(cmdclass={"build_py": BuildPyWithBundle}, ext_modules=[EDGES])
+setup(cmdclass={"build_py": BuildPyWithBundle}, ext_modules=KERNELS)

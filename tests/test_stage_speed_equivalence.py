@@ -22,8 +22,6 @@ from efrs_service.config import load_config
 from efrs_service.offline.inputs import open_input
 from efrs_service.perception.alignment import (
     OrientationError,
-    SlabScratch,
-    flying_mask,
     flying_pixels,
     ground_rotation,
     ground_slab,
@@ -185,23 +183,34 @@ def test_the_mount_refinement_runs_alike_in_both_pipelines(frames) -> None:
     assert new.refiner.updates > 50
 
 
-def test_flying_mask_is_flying_pixels_of_every_pixel(frames) -> None:
-    scratch = SlabScratch()  # reused across frames and shapes, as the pipeline's is
-    for frame, _, _ in frames[::7]:
-        depth = frame.points[..., 2]
-        expected = flying_pixels(depth.reshape(-1), np.arange(depth.size), depth.shape[1], GEOMETRY.flying_pixel_jump)
-        np.testing.assert_array_equal(flying_mask(depth, GEOMETRY.flying_pixel_jump), expected.reshape(depth.shape))
-        np.testing.assert_array_equal(flying_mask(depth, GEOMETRY.flying_pixel_jump, scratch),
-                                      expected.reshape(depth.shape))  # fmt: skip
-        box = depth[17:120, 30:91]  # a patch, as the slab's bounding box is
-        expected = flying_pixels(np.ascontiguousarray(box).reshape(-1), np.arange(box.size), box.shape[1],
-                                 GEOMETRY.flying_pixel_jump)  # fmt: skip
-        np.testing.assert_array_equal(flying_mask(box, GEOMETRY.flying_pixel_jump, scratch), expected.reshape(box.shape))
+def _flat_scene(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points at ground y = 0 under the identity rotation, whose x names the pixel (raster index + 1,
+    in cm) and whose z is `depth`: every confident finite pixel is in the slab, so what the compiled
+    pass drops beyond range is exactly its flying-pixel test."""
+    h, w = depth.shape
+    points = np.zeros((h, w, 3), dtype=np.float32)
+    points[..., 0] = (np.arange(h * w, dtype=np.float32).reshape(h, w) + 1) * 0.01
+    points[..., 2] = depth
+    return points, (depth != 0).astype(np.uint8)
+
+
+def test_the_compiled_flying_pixel_test_is_flying_pixels(frames) -> None:
     rng = np.random.default_rng(5)
-    for h, w in [(1, 1), (1, 7), (7, 1), (2, 2), (3, 3), (2, 9), (9, 2), (40, 31)]:
-        depth = rng.choice([0.0, 1.0, 1.02, 1.5, 2.0, np.nan, -1.5], size=(h, w)).astype(np.float32)
-        expected = flying_pixels(depth.reshape(-1), np.arange(depth.size), w, 0.05).reshape(h, w)
-        np.testing.assert_array_equal(flying_mask(depth, 0.05), expected)
+    depths = [frame.points[..., 2] for frame, _, _ in frames[::7]]
+    depths += [rng.choice([0.0, 1.0, 1.02, 1.5, 2.0, np.nan, -1.5], size=shape).astype(np.float32)
+               for shape in [(1, 1), (1, 7), (7, 1), (2, 2), (3, 3), (2, 9), (9, 2), (40, 31)]]  # fmt: skip
+    for depth in depths:
+        points, confidence = _flat_scene(depth)
+        h, w = depth.shape
+        columns, measured = slab_columns(points, confidence, np.eye(3), 0.1, 1e6, GEOMETRY.flying_pixel_jump)
+        index = np.arange(h * w)
+        flat = depth.reshape(-1)
+        expected = (flat != 0) & np.isfinite(flat)
+        assert measured == int(expected.sum())
+        expected &= ~flying_pixels(flat, index, w, GEOMETRY.flying_pixel_jump)
+        kept = np.rint(columns[0] * 100).astype(np.intp) - 1
+        np.testing.assert_array_equal(kept, index[expected])
+        np.testing.assert_array_equal(columns[1], flat[expected])
 
 
 def _damaged(frame: DepthFrame, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

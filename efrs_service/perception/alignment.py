@@ -10,8 +10,9 @@ from __future__ import annotations
 import functools
 import math
 
-import cv2
 import numpy as np
+
+from efrs_service.perception._stages import slab_rows
 
 
 class OrientationError(ValueError):
@@ -127,10 +128,9 @@ def flying_pixels(depth: np.ndarray, index: np.ndarray, width: int, jump: float)
 
 
 class SlabScratch:
-    """The full-frame arrays stage 1 needs (each pixel's distance from the slab's plane, the slab
-    mask, the flying-pixel test's intermediates), kept by a caller that processes frame after
-    frame so that none is allocated per frame. Grown when a frame needs more; one caller
-    thread only."""
+    """The full-frame array stage 1 needs (its pass's output, room for every pixel), kept by a
+    caller that processes frame after frame so that none is allocated per frame. Grown when a
+    frame needs more; one caller thread only."""
 
     def __init__(self) -> None:
         self._buffers: dict[str, np.ndarray] = {}
@@ -143,53 +143,6 @@ class SlabScratch:
         return buffer[:n]
 
 
-def flying_mask(depth: np.ndarray, jump: float, scratch: SlabScratch | None = None) -> np.ndarray:
-    """`flying_pixels` of every pixel of an (H, W) depth image at once, as an (H, W) bool image.
-    With `scratch`, every intermediate (and the result, valid until its next use) lives in its
-    buffers.
-
-    On a patch cut from a larger image, the patch's border stands for the image's edge. The
-    image is walked in raster order, so each neighbour is a shifted slice: every pass runs over
-    contiguous memory. A pixel's left and right differences are the same pair differences
-    shifted by one, so one pass (cv2.absdiff: |a - b|, rounded as numpy rounds it) serves both,
-    likewise up and down.
-    """
-    h, w = depth.shape
-    n = h * w
-    pool = scratch if scratch is not None else SlabScratch()
-    flat = pool.take("depth", n, np.float32)
-    np.copyto(flat.reshape(h, w), depth)
-    limit = np.abs(flat, out=pool.take("limit", n, np.float32))
-    limit *= jump
-    # Invalid pixels carry xyz = 0 (the DepthFrame contract): depth 0 is no evidence.
-    valid = np.not_equal(flat, 0, out=pool.take("valid", n, bool))
-    flags = pool.take("flags", n, bool)
-    flags[:] = False
-    if w >= 3:
-        step = cv2.absdiff(flat[1:], flat[:-1], dst=pool.take("step", n - 1, np.float32).reshape(-1, 1)).reshape(-1)
-        # minimum propagates NaN, so a NaN on either side is no evidence, as in flying_pixels.
-        horizontal = flags[1:-1]
-        nearer = np.minimum(step[:-1], step[1:], out=pool.take("nearer", n - 2, np.float32))
-        np.greater(nearer, limit[1:-1], out=horizontal)
-        horizontal &= valid[:-2]
-        horizontal &= valid[2:]
-        # Raster neighbours across a row's end are no neighbours.
-        edges = flags.reshape(h, w)
-        edges[:, 0] = False
-        edges[:, -1] = False
-    if h >= 3:
-        step = cv2.absdiff(flat[w:], flat[:-w], dst=pool.take("step", n - w, np.float32).reshape(-1, 1)).reshape(-1)
-        nearer = np.minimum(step[:-w], step[w:], out=pool.take("nearer", n - 2 * w, np.float32))
-        vertical = np.greater(nearer, limit[w:-w], out=pool.take("vertical", n - 2 * w, bool))
-        vertical &= valid[: -2 * w]
-        vertical &= valid[2 * w :]
-        flags[w:-w] |= vertical
-    return flags.reshape(h, w)
-
-
-_ONES = np.ones((1, 3), dtype=np.float32)
-
-
 def slab_columns(
     frame_points: np.ndarray,
     confidence: np.ndarray,
@@ -200,63 +153,26 @@ def slab_columns(
     scratch: SlabScratch | None = None,
 ) -> tuple[np.ndarray, int]:
     """`ground_slab` as a (2, M) float32 array, ground x in row 0 and ground z in row 1, and the
-    measured count. With `scratch`, the full-frame intermediates live in its arrays.
+    measured count. With `scratch`, the one full-frame buffer (the pass's output) is its.
 
-    One pass over the frame computes the ground y of every pixel (the only row of the
-    rotation the slab test needs); everything after works on the slab's pixels or on the
-    bounding box of the slab in the image.
+    One compiled pass over the frame (`_stages.c`): for each confident pixel the ground y (the only
+    row of the rotation the slab test needs), the slab, flying-pixel and range tests, then x and z.
     """
     h, w = confidence.shape
-    r = np.asarray(rotation, dtype=np.float32)
     if h * w == 0:
         return np.zeros((2, 0), dtype=np.float32), 0
     points = np.ascontiguousarray(frame_points, dtype=np.float32)
-    distance_out = mask_out = None
-    if scratch is not None:
-        distance_out = scratch.take("distance", h * w, np.float32).reshape(h, w)
-        mask_out = scratch.take("mask", h * w, bool).reshape(h, w)
-    # cv2.transform is a single SIMD pass over the interleaved xyz; numpy would take three.
-    distance = cv2.transform(points, r[1:2], dst=distance_out)
-    np.abs(distance, out=distance)
-    if distance.max() < np.inf:
-        # No NaN or inf anywhere (max propagates NaN): every confident pixel measured something.
-        measured = int(np.count_nonzero(confidence))
-    else:
-        measured = int(np.count_nonzero((confidence != 0) & np.isfinite(distance)))
-    # NaN fails the comparison, so non-finite points drop out here.
-    slab = np.less(distance, half_width_m, out=mask_out)
-    np.logical_and(slab, confidence, out=slab)
-    if flying_pixel_jump > 0.0:
-        left, top, width, height = cv2.boundingRect(slab.view(np.uint8))
-        if width:
-            # The slab's bounding box and a pixel of context: the flags inside the box are
-            # then those of the whole image, at a fraction of its size.
-            bottom, right = min(top + height + 1, h), min(left + width + 1, w)
-            top, left = max(top - 1, 0), max(left - 1, 0)
-            flags = flying_mask(points[top:bottom, left:right, 2], flying_pixel_jump, scratch)
-            box = slab[top:bottom, left:right]
-            np.logical_and(box, np.logical_not(flags, out=flags), out=box)
-    # Whole 12-byte pixels in one boolean selection, several times faster than (N, 3) rows.
-    selected = points.reshape(-1).view(np.dtype((np.void, 12)))[slab.reshape(-1)]
-    selected = selected.view(np.float32).reshape(-1, 1, 3)
-    n = selected.shape[0]
+    if confidence.dtype == np.bool_:
+        confidence = confidence.view(np.uint8)
+    elif confidence.dtype != np.uint8:
+        confidence = (confidence != 0).view(np.uint8)  # not the DepthFrame contract, but clear enough
+    r = np.ascontiguousarray(rotation, dtype=np.float32)
+    out = scratch.take("slab", 2 * h * w, np.float32) if scratch is not None else np.empty(2 * h * w, np.float32)
+    n, measured = slab_rows(points, np.ascontiguousarray(confidence), r, half_width_m, max_range_m,
+                            flying_pixel_jump, out)  # fmt: skip
     columns = np.empty((2, n), dtype=np.float32)
-    if n == 0:
-        return columns, measured
-    cv2.transform(selected, r[0:1], dst=columns[0].reshape(-1, 1))
-    cv2.transform(selected, r[2:3], dst=columns[1].reshape(-1, 1))
-    # The range test without squaring every point when it cannot fail: a slab point's |p|^2 is
-    # x^2 + z^2 plus y^2 < half_width^2, so if every sqrt(x^2 + z^2) stays below `inner` (margins
-    # of 1e-5, far above float32 rounding) every 0 < |p| <= max_range holds, as computed below too.
-    inner = math.sqrt(max(max_range_m**2 * (1 - 1e-5) - (half_width_m * (1 + 1e-5)) ** 2, 0.0)) * (1 - 1e-5)
-    nearest, farthest = cv2.minMaxLoc(cv2.magnitude(columns[0], columns[1]))[:2]
-    if nearest > 1e-10 and farthest < inner:
-        return columns, measured
-    range_sq = cv2.transform(cv2.multiply(selected, selected), _ONES).reshape(-1)
-    keep = range_sq <= max_range_m * max_range_m
-    keep &= range_sq > 0.0
-    if not keep.all():
-        columns = np.ascontiguousarray(columns[:, keep])
+    columns[0] = out[:n]
+    columns[1] = out[h * w : h * w + n]
     return columns, measured
 
 

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from efrs_service.perception._stages import window_rows
+
 
 def side_view_slab(points_ground: np.ndarray, half_width_m: float) -> np.ndarray:
     """(N, 3) ground points -> (M, 2) (x, z) of those within |y| < half_width (eq. 2)."""
@@ -86,25 +88,15 @@ def window_image(
     columns: np.ndarray, window_m: float, pixel_m: float, size: int
 ) -> tuple[Window, np.ndarray, float | None]:
     """`crop_window` and `binary_image` of a slab at once, from its finite x and z as the rows of
-    a (2, N) float32 array; and the window's farthest x (None for no points)."""
+    a (2, N) float32 array; and the window's farthest x (None for no points).
+
+    Compiled (`_stages.c`): numpy's form needed a dozen whole-slab temporaries for three passes.
+    """
     image = np.zeros((size, size), dtype=np.uint8)
-    if columns.shape[1] == 0:
-        return Window(np.zeros((0, 2), dtype=columns.dtype), 0.0, 0.0), image, None
-    x, z = columns[0], columns[1]
-    inside, x_min, z_min = window_mask(x, z, window_m)
-    if not inside.all():
-        # Row by row: boolean selection along the second axis of a 2D array is many times slower.
-        x, z = x[inside], z[inside]
-    cols = ((x - x_min) / pixel_m).astype(np.intp)
-    rows = ((z - z_min) / pixel_m).astype(np.intp)
-    flat = rows * size
-    flat += cols
-    # Every window point lies at or beyond the corner (x_min and z_min are minima over it), so
-    # no index is negative; only the far edges can round onto pixel `size`.
-    if cols.max() >= size or rows.max() >= size:
-        flat = flat[(cols < size) & (rows < size)]
-    image.reshape(-1)[flat] = 1
-    points = np.empty((x.shape[0], 2), dtype=x.dtype)
-    points[:, 0] = x
-    points[:, 1] = z
-    return Window(points, x_min, z_min), image, float(x.max())
+    n = columns.shape[1]
+    if n == 0:
+        return Window(np.zeros((0, 2), dtype=np.float32), 0.0, 0.0), image, None
+    rows = np.ascontiguousarray(columns, dtype=np.float32)
+    points = np.empty((n, 2), dtype=np.float32)
+    k, x_min, z_min, x_far = window_rows(rows[0], rows[1], window_m, pixel_m, image, points)
+    return Window(points[:k], x_min, z_min), image, x_far
