@@ -11,7 +11,7 @@ $(BIN)/python:
 	$(BIN)/pip install --quiet --upgrade pip
 
 # setup.py compiles the edge search's C extension in place: a changed source rebuilds it.
-BUILD_INPUTS := pyproject.toml setup.py $(wildcard efrs_service/perception/*.c)
+BUILD_INPUTS := pyproject.toml setup.py $(wildcard efrs_service/perception/*.c efrs_service/perception/*.h)
 
 $(RUN_STAMP): $(BUILD_INPUTS) | $(BIN)/python
 	$(BIN)/pip install --quiet -e .

@@ -57,8 +57,8 @@ class BuildPyWithBundle(build_py):
 # 13 and 14); plain C99 and the CPython API, so only a C compiler is needed to build them.
 KERNELS = [
     Extension(f"efrs_service.perception.{name}", sources=[f"efrs_service/perception/{name}.c"],
-              extra_compile_args=["-O3", "-std=c99", "-Wall", "-Werror"])
-    for name in ("_edges", "_stages")
+              depends=["efrs_service/perception/_profile.h"], extra_compile_args=["-O3", "-std=c99", "-Wall", "-Werror"])
+    for name in ("_edges", "_shape", "_stages")
 ]
 
 setup(cmdclass={"build_py": BuildPyWithBundle}, ext_modules=KERNELS)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from efrs_service.perception._stages import slab_rows, window_rows
 
 H, W = 4, 5

@@ -18,14 +18,14 @@ def test_pipeline_bench_reports_each_stage_against_the_reference() -> None:
         "pipeline: window + image (stage 3)",
         "pipeline: slope (stage 5)",
         "pipeline: stairs (stage 6)",
-        "pipeline: unknown checks (window shape)",
+        "pipeline: unknown checks (window shape, C vs numpy)",
         "pipeline: next change (edges + tracker)",
         "pipeline: next change's edge search (C vs numpy)",
         "pipeline: whole, without CNN",
     ]
     for r in results:
         assert r.unit == "ms" and r.count > 0 and 0 < r.median <= r.p99, r
-        if r.name in ("pipeline: unknown checks (window shape)", "pipeline: next change (edges + tracker)"):
+        if r.name == "pipeline: next change (edges + tracker)":
             assert "reference_median_ms" not in r.extra  # new since the reference froze: nothing to compare with
             continue
         assert r.extra["reference_median_ms"] > 0 and r.extra["reference_p99_ms"] > 0, r

@@ -254,7 +254,7 @@ def test_every_scene_kind_draws_and_renders() -> None:
 
 
 def test_the_running_median_network_is_the_median_of_five() -> None:
-    from efrs_service.perception.unknown import running_median5
+    from efrs_service.benchmarks.reference_shape import running_median5
 
     rng = np.random.default_rng(3)
     for n in (3, 5, 6, 40):

@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from efrs_service.benchmarks import reference, reference_edges
+from efrs_service.benchmarks import reference, reference_edges, reference_shape
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms
 from efrs_service.config import PipelineConfig, load_config
 from efrs_service.perception.alignment import ground_rotation, ground_slab, slab_columns
@@ -22,7 +22,7 @@ from efrs_service.perception.pipeline import Pipeline
 from efrs_service.perception.projection import window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
-from efrs_service.perception.unknown import beyond_window, window_shape
+from efrs_service.perception.unknown import beyond_window, slab_window_shape
 
 
 def _constant_classifier(image: np.ndarray) -> np.ndarray:
@@ -77,19 +77,6 @@ def versus_reference(
     result.extra["reference_p99_ms"] = round(float(np.percentile(old, 99)), 4)
     result.extra["speedup"] = round(reference_median / result.median, 2) if result.median > 0 else float("nan")
     return result
-
-
-def _unknown_checks(windows: Sequence, slabs: Sequence[np.ndarray], repeat: int) -> BenchResult:
-    """The unknown answer's window shape (perception/unknown.py) as every frame runs it: the
-    window with the slab's points past its far end."""
-    clock = time.perf_counter_ns
-    samples = []
-    for _ in range(repeat):
-        for w, slab in zip(windows, slabs, strict=True):
-            t0 = clock()
-            window_shape(w.points, beyond_window(slab, float(w.points[:, 0].max())))
-            samples.append(clock() - t0)
-    return summarize_ms("pipeline: unknown checks (window shape)", np.asarray(samples) / 1e6)
 
 
 def _countdown_cost(config: PipelineConfig, pairs: Sequence, repeat: int) -> BenchResult:
@@ -156,7 +143,13 @@ def run(quick: bool) -> list[BenchResult]:
             stair_windows, lambda w: estimate_stairs(w.points, d, min_points),
             lambda w: reference.estimate_stairs(w.points, d, min_points), repeat,
         ), median_max=0.1),
-        _unknown_checks(windows, slabs, repeat),
+        # The unknown answer's window shape as every frame runs it (the window, and the slab's points
+        # past its far end), compiled against its numpy form.
+        versus_reference("pipeline: unknown checks (window shape, C vs numpy)", interleaved_ms(
+            [(w.points, s, c) for w, s, (c, _) in zip(windows, slabs, columns, strict=True) if w.points.shape[0]],
+            lambda ws: slab_window_shape(ws[0], ws[2], float(ws[0][:, 0].max())),
+            lambda ws: reference_shape.window_shape(ws[0], beyond_window(ws[1], float(ws[0][:, 0].max()))), repeat,
+        )),
         _countdown_cost(config, pairs, repeat),
         # The search alone, compiled against its numpy form, on each frame's slab from its nearest point.
         versus_reference("pipeline: next change's edge search (C vs numpy)", interleaved_ms(

@@ -12,9 +12,9 @@ import statistics
 
 import numpy as np
 
+from efrs_service.benchmarks.reference_shape import running_median5
 from efrs_service.perception import change_point as c
 from efrs_service.perception.change_point import Edge, EdgeKind, Profile
-from efrs_service.perception.unknown import running_median5
 
 
 def _line(n: float, sx: float, sz: float, sxx: float, sxz: float, szz: float) -> tuple[float, float]:

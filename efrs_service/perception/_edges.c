@@ -16,6 +16,8 @@ kind: 0 step up, 1 step down, 2 slope break. x and z: 1-D float32 or float64 buf
 #include <stdlib.h>
 #include <string.h>
 
+#include "_profile.h"
+
 #define COLUMN_M 0.02
 #define STEP_M 0.05             /* a height change this large between neighbouring columns is a step */
 #define MIN_RUN_COLUMNS 3       /* a level is a surface only if several columns share it */
@@ -68,21 +70,6 @@ static double median_of_range(const double *values, Py_ssize_t from, Py_ssize_t 
 }
 
 static double degrees_atan(double slope) { return atan(slope) * (180.0 / M_PI); }
-
-/* unknown.running_median5's min/max network, the ends repeated. */
-static void running_median5(const double *values, Py_ssize_t n, double *out) {
-    if (n < 5) {
-        memcpy(out, values, (size_t)n * sizeof(double));
-        return;
-    }
-    for (Py_ssize_t i = 0; i < n; i++) {
-        Py_ssize_t ia = i - 2 < 0 ? 0 : i - 2, ib = i - 1 < 0 ? 0 : i - 1;
-        Py_ssize_t ic = i + 1 > n - 1 ? n - 1 : i + 1, id = i + 2 > n - 1 ? n - 1 : i + 2;
-        double a = values[ia], b = values[ib], c = values[ic], d = values[id], e = values[i];
-        double low = fmax(fmin(a, b), fmin(c, d)), high = fmin(fmax(a, b), fmax(c, d));
-        out[i] = fmax(fmin(low, high), fmin(fmax(low, high), e));
-    }
-}
 
 /* Slope and residual sum of squares of the least-squares line z = a + b x from its moments. */
 static void line_fit(const double *m, double *slope, double *residual) {
@@ -183,17 +170,6 @@ static double nosing_x(const Profile *p, double x_guess, double z_mid) {
     return density > 0 ? fmin(hi + after / density, x_guess + COLUMN_M) : x_guess;
 }
 
-typedef struct {
-    const char *data;
-    Py_ssize_t stride;
-    int is_float;
-} Row;
-
-static double row_at(const Row *row, Py_ssize_t i) {
-    const char *item = row->data + i * row->stride;
-    return row->is_float ? (double)*(const float *)item : *(const double *)item;
-}
-
 /* As numpy compares a float32 row with a Python float: in float32. */
 static int row_in(const Row *row, Py_ssize_t i, double x_from, double x_to) {
     if (row->is_float) {
@@ -242,26 +218,6 @@ static Py_ssize_t select_points(const Row *xs, const Row *zs, Py_ssize_t n, doub
     }
     p->n = kept;
     return -1;
-}
-
-static int get_row(PyObject *object, Py_buffer *view, Row *row, const char *name) {
-    if (!PyObject_CheckBuffer(object)) {
-        PyErr_Format(PyExc_TypeError, "find_edges: %s must be a 1-D float32 or float64 array, got %.100s", name,
-                     Py_TYPE(object)->tp_name);
-        return -1;
-    }
-    if (PyObject_GetBuffer(object, view, PyBUF_STRIDES | PyBUF_FORMAT) < 0) return -1;
-    const char *format = view->format ? view->format : "B";
-    if (*format == '<' || *format == '=' || *format == '@') format++;
-    int is_float = strcmp(format, "f") == 0, is_double = strcmp(format, "d") == 0;
-    if (view->ndim != 1 || !(is_float || is_double)) {
-        PyErr_Format(PyExc_TypeError, "find_edges: %s must be a 1-D float32 or float64 array, got %d-D format '%s'",
-                     name, view->ndim, view->format ? view->format : "B");
-        PyBuffer_Release(view);
-        return -1;
-    }
-    *row = (Row){(const char *)view->buf, view->strides[0], is_float};
-    return 0;
 }
 
 /* The profile's columns from the kept points: counts, lowest points, surface moments. Returns the
@@ -425,8 +381,8 @@ static PyObject *find_edges(PyObject *self, PyObject *const *args, Py_ssize_t na
     }
     Py_buffer xv, zv;
     Row xs, zs;
-    if (get_row(args[0], &xv, &xs, "x") < 0) return NULL;
-    if (get_row(args[1], &zv, &zs, "z") < 0) {
+    if (get_row(args[0], &xv, &xs, "find_edges", "x") < 0) return NULL;
+    if (get_row(args[1], &zv, &zs, "find_edges", "z") < 0) {
         PyBuffer_Release(&xv);
         return NULL;
     }

@@ -27,7 +27,7 @@ from efrs_service.perception.mount_refine import PitchRefiner, pitch_rotation
 from efrs_service.perception.projection import Window, window_image
 from efrs_service.perception.slope import slope_deg
 from efrs_service.perception.stairs import estimate_stairs
-from efrs_service.perception.unknown import UnknownGate, beyond_window, class_reason, view_reason, window_shape
+from efrs_service.perception.unknown import UnknownGate, class_reason, slab_window_shape, view_reason
 
 
 class FrameError(ValueError):
@@ -180,7 +180,8 @@ class Pipeline:
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = view.window_far_m if view.window_far_m is not None else float(window.points[:, 0].max())
         checks = self.config.unknown
-        shape = window_shape(window.points, beyond_window(view.slab, window_far_m)) if checks.enabled else None
+        rows = view.columns if view.columns is not None else view.slab.T
+        shape = slab_window_shape(window.points, rows, window_far_m) if checks.enabled else None
         # A view no class describes is no evidence about the terrain: the filter holds its mode.
         seen = view_reason(shape, checks) if shape is not None else None
         if seen is None:

@@ -1,0 +1,272 @@
+/* The unknown answer's window shape (unknown.window_shape) in one compiled pass (issue 13: the
+stages without the CNN <= 0.35 ms; the numpy form took ~0.13 ms per frame in ~60 small calls).
+
+The same algorithm as the numpy form, frozen in efrs_service/benchmarks/reference_shape.py as
+the tests' oracle, in the same floating-point order, so that both agree to the last bit: the
+points' grid indices in float32 as numpy computes them on float32 rows, heights and spans in
+double as numpy does on integer rows times a Python float. A column's lowest and highest
+occupied rows need no grid: its minimum and maximum row index.
+
+window_shape(x, z, beyond_x, beyond_z, beyond_after, beyond_to) -> (extent_m, tallest_face_m, floor_depth_m,
+                                                                    fall_after_rise_m, single_step_m, levels)
+x, z: the window's points (N >= 1); beyond_x, beyond_z: points of which those with
+beyond_after < x <= beyond_to (compared as numpy compares the row with a Python float) carry the
+profile on: the whole slab and the window's far end, or points already chosen and +-inf. The
+chosen must lie no nearer than the window's nearest point. 1-D float32 or float64 buffers, any
+stride; the window's points and every beyond candidate finite.
+*/
+#include "_profile.h"
+
+#define COLUMN_M 0.02
+#define ROW_M 0.01
+#define MAX_POINTS 2000
+#define MAX_BEYOND_POINTS 1000
+#define MIN_COLUMN_POINTS 3
+#define NEAR_M 0.05
+#define MIN_LEVEL_COLUMNS 3
+#define DROP_COLUMNS 3
+#define STEP_M 0.05
+
+typedef struct {
+    Row x, z;
+    Py_ssize_t n, step; /* points, and the thinning stride over them */
+} Points;
+
+/* numpy's even stride over the raster order: every ceil(n / most)-th point once n > most. */
+static Points thinned(Row x, Row z, Py_ssize_t n, Py_ssize_t most) {
+    Py_ssize_t step = n > most ? (n + most - 1) / most : 1;
+    return (Points){x, z, (n + step - 1) / step, step};
+}
+
+/* As numpy casts a row to float32 (ascontiguousarray / astype). */
+static float at32(const Row *row, Py_ssize_t i) {
+    const char *item = row->data + i * row->stride;
+    return row->is_float ? *(const float *)item : (float)*(const double *)item;
+}
+
+/* As numpy compares a row with a Python float: a float32 row in float32. */
+static int in_range(const Row *row, Py_ssize_t i, double after, double to) {
+    if (row->is_float) {
+        float v = *(const float *)(row->data + i * row->stride);
+        return v > (float)after && v <= (float)to;
+    }
+    double v = *(const double *)(row->data + i * row->stride);
+    return v > after && v <= to;
+}
+
+/* The beyond candidates in (after, to], thinned as the numpy form thins the selection, as float32
+   (x, z) pairs into `out` (room for MAX_BEYOND_POINTS). Returns their count, or -1 with an error. */
+static Py_ssize_t select_beyond(const Row *x, const Row *z, Py_ssize_t m, double after, double to, float *out) {
+    Py_ssize_t chosen = 0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        if (!isfinite(row_at(x, i)) || !isfinite(row_at(z, i))) {
+            PyErr_Format(PyExc_ValueError, "window_shape: beyond point %zd is not finite", i);
+            return -1;
+        }
+        chosen += in_range(x, i, after, to);
+    }
+    Py_ssize_t step = chosen > MAX_BEYOND_POINTS ? (chosen + MAX_BEYOND_POINTS - 1) / MAX_BEYOND_POINTS : 1;
+    Py_ssize_t kept = 0, seen = 0;
+    for (Py_ssize_t i = 0; i < m; i++) {
+        if (!in_range(x, i, after, to)) continue;
+        if (seen++ % step == 0) out[2 * kept] = at32(x, i), out[2 * kept + 1] = at32(z, i), kept++;
+    }
+    return kept;
+}
+
+typedef struct {
+    Py_ssize_t *count, *bottom, *top;
+    double *lowest, *profile, *column_x;
+} Columns;
+
+static void free_columns(Columns *c) {
+    PyMem_Free(c->count), PyMem_Free(c->bottom), PyMem_Free(c->top);
+    PyMem_Free(c->lowest), PyMem_Free(c->profile), PyMem_Free(c->column_x);
+}
+
+/* unknown._levels: how many levels the longest run of steps one way climbs or descends, and, for
+   exactly two levels, how far the far one runs. */
+static void levels_of(const double *lowest, const double *column_x, Py_ssize_t n, Py_ssize_t *runs, long *levels,
+                      double *single) {
+    *single = 0.0;
+    if (n < 2) {
+        *levels = (long)n;
+        return;
+    }
+    Py_ssize_t n_runs = 0, start = 0;
+    for (Py_ssize_t end = 1; end <= n; end++) {
+        if (end < n && !(fabs(lowest[end] - lowest[end - 1]) >= STEP_M)) continue;
+        if (end - start >= MIN_LEVEL_COLUMNS) {
+            if (n_runs && fabs(lowest[start] - lowest[runs[2 * n_runs - 1] - 1]) < STEP_M)
+                runs[2 * n_runs - 1] = end; /* one surface, split by a stray column */
+            else
+                runs[2 * n_runs] = start, runs[2 * n_runs + 1] = end, n_runs++;
+        }
+        start = end;
+    }
+    if (n_runs < 2) {
+        *levels = (long)n_runs;
+        return;
+    }
+    long longest = 1, chain = 1;
+    int before = lowest[runs[2]] > lowest[runs[1] - 1];
+    for (Py_ssize_t k = 2; k < n_runs; k++) {
+        int after = lowest[runs[2 * k]] > lowest[runs[2 * k - 1] - 1];
+        chain = after == before ? chain + 1 : 1;
+        longest = chain > longest ? chain : longest;
+        before = after;
+    }
+    if (n_runs == 2) *single = column_x[n - 1] - column_x[runs[2]];
+    *levels = longest + 1;
+}
+
+/* The i-th point of the window's (thinned) points followed by the beyond points, as float32. */
+static void point_at(const Points *window, const float *beyond, Py_ssize_t i, float *x, float *z) {
+    if (i < window->n) {
+        *x = at32(&window->x, i * window->step), *z = at32(&window->z, i * window->step);
+    } else {
+        *x = beyond[2 * (i - window->n)], *z = beyond[2 * (i - window->n) + 1];
+    }
+}
+
+static PyObject *shape(const Points *window, const float *beyond, Py_ssize_t n_beyond) {
+    const float column_scale = (float)(1.0 / COLUMN_M), row_scale = (float)(1.0 / ROW_M);
+    float x0 = INFINITY, z0 = INFINITY, x_far = -INFINITY, z_low = INFINITY;
+    double x_far_raw = -INFINITY; /* the window's farthest x in its own precision, for the extent */
+    for (Py_ssize_t i = 0; i < window->n; i++) {
+        Py_ssize_t at = i * window->step;
+        float x = at32(&window->x, at), z = at32(&window->z, at);
+        double raw = row_at(&window->x, at);
+        if (!isfinite(raw) || !isfinite(row_at(&window->z, at))) {
+            PyErr_Format(PyExc_ValueError, "window_shape: window point %zd is not finite", at);
+            return NULL;
+        }
+        x0 = fminf(x0, x), z0 = fminf(z0, z), x_far = fmaxf(x_far, x), x_far_raw = fmax(x_far_raw, raw);
+    }
+    z_low = z0;
+    for (Py_ssize_t i = 0; i < n_beyond; i++) {
+        if (beyond[2 * i] < x0) {
+            PyErr_SetString(PyExc_ValueError, "window_shape: a beyond point is nearer than the window's nearest point");
+            return NULL;
+        }
+        z_low = fminf(z_low, beyond[2 * i + 1]);
+    }
+    Py_ssize_t window_cols = (Py_ssize_t)(((double)x_far - (double)x0) * (1.0 / COLUMN_M)) + 1;
+    Py_ssize_t n_cols = 0, n_rows = 0;
+    for (Py_ssize_t i = 0; i < window->n + n_beyond; i++) {
+        float x, z;
+        point_at(window, beyond, i, &x, &z);
+        Py_ssize_t column = (Py_ssize_t)((x - x0) * column_scale);
+        Py_ssize_t row = (Py_ssize_t)((z - z_low) * row_scale);
+        n_cols = column + 1 > n_cols ? column + 1 : n_cols, n_rows = row + 1 > n_rows ? row + 1 : n_rows;
+    }
+    Columns c = {0};
+    Py_ssize_t *runs = NULL;
+    PyObject *result = NULL;
+    c.count = PyMem_Calloc((size_t)n_cols, sizeof(Py_ssize_t));
+    c.bottom = PyMem_Malloc((size_t)n_cols * sizeof(Py_ssize_t));
+    c.top = PyMem_Malloc((size_t)n_cols * sizeof(Py_ssize_t));
+    c.lowest = PyMem_Malloc((size_t)n_cols * sizeof(double));
+    c.profile = PyMem_Malloc((size_t)n_cols * sizeof(double));
+    c.column_x = PyMem_Malloc((size_t)n_cols * sizeof(double));
+    runs = PyMem_Malloc((size_t)(n_cols + 1) * sizeof(Py_ssize_t));
+    if (!c.count || !c.bottom || !c.top || !c.lowest || !c.profile || !c.column_x || !runs) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t k = 0; k < n_cols; k++) c.bottom[k] = n_rows, c.top[k] = -1;
+    for (Py_ssize_t i = 0; i < window->n + n_beyond; i++) {
+        float x, z;
+        point_at(window, beyond, i, &x, &z);
+        Py_ssize_t column = (Py_ssize_t)((x - x0) * column_scale);
+        Py_ssize_t row = (Py_ssize_t)((z - z_low) * row_scale);
+        c.count[column]++;
+        c.bottom[column] = row < c.bottom[column] ? row : c.bottom[column];
+        c.top[column] = row > c.top[column] ? row : c.top[column];
+    }
+    double tallest = 0.0;
+    Py_ssize_t n_filled = 0;
+    for (Py_ssize_t k = 0; k < n_cols; k++) {
+        if (c.count[k] < MIN_COLUMN_POINTS) continue;
+        if (k < window_cols) tallest = fmax(tallest, (double)(c.top[k] - c.bottom[k]) * ROW_M);
+        c.lowest[n_filled] = (double)z_low + (double)c.bottom[k] * ROW_M;
+        c.column_x[n_filled++] = (double)k * COLUMN_M;
+    }
+    /* The lowest points of the nearest columns: the floor under the next step (or the window's
+       lowest point when no column is filled). */
+    Py_ssize_t n_near = (Py_ssize_t)nearbyint(NEAR_M / COLUMN_M); /* Python's round: half to even */
+    n_near = n_near < 1 ? 1 : n_near;
+    double floor_depth;
+    if (n_filled) {
+        Py_ssize_t m = n_near < n_filled ? n_near : n_filled;
+        double sum = 0.0;
+        for (Py_ssize_t k = 0; k < m; k++) sum += c.lowest[k];
+        floor_depth = -(sum / (double)m);
+    } else {
+        floor_depth = -(double)z0;
+    }
+    running_median5(c.lowest, n_filled, c.profile);
+    double fall = 0.0, highest = -INFINITY;
+    int any_drop = 0;
+    for (Py_ssize_t k = 0; n_filled > 1 && k < n_filled; k++) {
+        highest = fmax(highest, c.profile[k]);
+        if (!(highest - c.profile[0] >= STEP_M)) continue;
+        double recent = c.profile[k];
+        for (Py_ssize_t lag = 1; lag <= DROP_COLUMNS && lag <= k; lag++) recent = fmax(recent, c.profile[k - lag]);
+        double drop = recent - c.profile[k];
+        fall = any_drop ? fmax(fall, drop) : drop, any_drop = 1;
+    }
+    long levels;
+    double single;
+    levels_of(c.profile, c.column_x, n_filled, runs, &levels, &single);
+    result = Py_BuildValue("(dddddl)", x_far_raw - (double)x0, tallest, floor_depth, fall, single, levels);
+done:
+    free_columns(&c);
+    PyMem_Free(runs);
+    return result;
+}
+
+static PyObject *window_shape(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 6) {
+        PyErr_Format(PyExc_TypeError, "window_shape takes 6 arguments (x, z, beyond_x, beyond_z, beyond_after, "
+                     "beyond_to), got %zd", nargs);
+        return NULL;
+    }
+    double after = PyFloat_AsDouble(args[4]), to = PyFloat_AsDouble(args[5]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer views[4];
+    Row rows[4];
+    static const char *names[4] = {"x", "z", "beyond_x", "beyond_z"};
+    int held = 0;
+    PyObject *result = NULL;
+    for (; held < 4; held++)
+        if (get_row(args[held], &views[held], &rows[held], "window_shape", names[held]) < 0) goto done;
+    Py_ssize_t n = views[0].shape[0], m = views[2].shape[0];
+    if (views[1].shape[0] != n || views[3].shape[0] != m || n == 0) {
+        PyErr_Format(PyExc_ValueError, "window_shape: x and z need the same number (>= 1) of values, and beyond_x "
+                     "and beyond_z the same number; got %zd, %zd, %zd, %zd", n, views[1].shape[0], m, views[3].shape[0]);
+        goto done;
+    }
+    Points window = thinned(rows[0], rows[1], n, MAX_POINTS);
+    float beyond[2 * MAX_BEYOND_POINTS];
+    Py_ssize_t n_beyond = select_beyond(&rows[2], &rows[3], m, after, to, beyond);
+    if (n_beyond >= 0) result = shape(&window, beyond, n_beyond);
+done:
+    while (held-- > 0) PyBuffer_Release(&views[held]);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"window_shape", (PyCFunction)(void (*)(void))window_shape, METH_FASTCALL,
+     "window_shape(x, z, beyond_x, beyond_z, beyond_after, beyond_to) -> (extent_m, tallest_face_m, floor_depth_m, "
+     "fall_after_rise_m, single_step_m, levels)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module_def = {
+    PyModuleDef_HEAD_INIT, "_shape", "The unknown answer's window shape, compiled (see unknown.window_shape).", -1,
+    methods,
+};
+
+PyMODINIT_FUNC PyInit__shape(void) { return PyModule_Create(&module_def); }
