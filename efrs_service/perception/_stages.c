@@ -30,6 +30,7 @@ window_rows(x, z, window_m, pixel_m, image, points_out) -> (k, x_min, z_min, x_f
 */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <float.h>
 #include <math.h>
 #include <string.h>
 
@@ -89,6 +90,107 @@ static int is_flying(const float *points, Py_ssize_t h, Py_ssize_t w, Py_ssize_t
     return horizontal | vertical;
 }
 
+typedef struct {
+    float r[9]; /* ground <- camera, row-major */
+    float half, jump, range_sq_max;
+    const float *points;
+    const unsigned char *confidence;
+    Py_ssize_t h, w;
+} Slab;
+
+/* One pixel's tests and output: the row's tail, after its blocks of four. */
+static Py_ssize_t slab_pixel(const Slab *s, Py_ssize_t row, Py_ssize_t col, float *out_x, float *out_z, Py_ssize_t n,
+                             Py_ssize_t *measured) {
+    Py_ssize_t i = row * s->w + col;
+    if (!s->confidence[i]) return n;
+    const float *q = s->points + 3 * i, *r = s->r;
+    float y = r[3] * q[0] + r[4] * q[1] + r[5] * q[2];
+    if (!isfinite(y)) return n; /* a NaN or infinite coordinate measured nothing */
+    ++*measured;
+    if (!(fabsf(y) < s->half)) return n;
+    if (s->jump > 0 && is_flying(s->points, s->h, s->w, row, col, s->jump)) return n;
+    float range_sq = q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
+    if (!(range_sq <= s->range_sq_max && range_sq > 0)) return n;
+    out_x[n] = r[0] * q[0] + r[1] * q[1] + r[2] * q[2];
+    out_z[n] = r[6] * q[0] + r[7] * q[1] + r[8] * q[2];
+    return n + 1;
+}
+
+/* Four pixels at a time in the compiler's portable vectors (SSE on x86, NEON on ARM), with the
+   same float32 operations, lane by lane and in the same order, as `slab_pixel`: the result is bit
+   for bit the same. Most blocks hold no slab pixel and cost one test. Blocks stay within a row, so
+   the flying-pixel test's left and right neighbours are the block's own depths shifted by one. */
+typedef float v4f __attribute__((vector_size(16)));
+typedef int v4i __attribute__((vector_size(16)));
+typedef unsigned long long v2u64 __attribute__((vector_size(16)));
+typedef unsigned char v4u8 __attribute__((vector_size(4)));
+
+static inline v4f v4_abs(v4f v) { return (v4f)((v4i)v & 0x7fffffff); }
+static inline v4f v4_splat(float v) { return (v4f){v, v, v, v}; }
+
+/* On x86-64 a second copy for AVX2 (its three-operand encoding spills less), chosen when the module
+   loads; AVX2 brings no FMA, so the arithmetic is unchanged. */
+#if defined(__x86_64__) && defined(__GNUC__) && defined(__linux__)
+#define VECTOR_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define VECTOR_CLONES
+#endif
+
+VECTOR_CLONES
+static Py_ssize_t slab_row(const Slab *s, Py_ssize_t row, float *restrict out_x, float *restrict out_z,
+                           Py_ssize_t n, Py_ssize_t *measured) {
+    const Py_ssize_t w = s->w;
+    const float *r = s->r;
+    const v4f r3 = v4_splat(r[3]), r4 = v4_splat(r[4]), r5 = v4_splat(r[5]);
+    const float *above = s->points + 3 * (row > 0 ? row - 1 : row) * w;
+    const float *below = s->points + 3 * (row < s->h - 1 ? row + 1 : row) * w;
+    const float *line = s->points + 3 * row * w;
+    const unsigned char *conf = s->confidence + row * w;
+    Py_ssize_t col = 0;
+    v4i finite = {0, 0, 0, 0};
+    for (; col + 4 <= w; col += 4) {
+        const float *q = line + 3 * col;
+        v4f a, b, c; /* x0 y0 z0 x1 | y1 z1 x2 y2 | z2 x3 y3 z3 */
+        memcpy(&a, q, sizeof a), memcpy(&b, q + 4, sizeof b), memcpy(&c, q + 8, sizeof c);
+        v4f x = __builtin_shufflevector(__builtin_shufflevector(a, b, 0, 3, 6, 6), c, 0, 1, 2, 5);
+        v4f y = __builtin_shufflevector(__builtin_shufflevector(a, b, 1, 4, 7, 7), c, 0, 1, 2, 6);
+        v4f z = __builtin_shufflevector(__builtin_shufflevector(a, b, 2, 5, 5, 5), c, 0, 1, 4, 7);
+        v4u8 bytes;
+        memcpy(&bytes, conf + col, sizeof bytes);
+        v4i confident = __builtin_convertvector(bytes, v4i) != 0;
+        v4f ground_y = r3 * x + r4 * y + r5 * z;
+        v4i counted = confident & (v4_abs(ground_y) <= FLT_MAX);
+        finite -= counted;
+        v4i keep = counted & (v4_abs(ground_y) < s->half);
+        v2u64 any = (v2u64)keep;
+        if (!(any[0] | any[1])) continue;
+        v4f range_sq = x * x + y * y + z * z;
+        keep &= (range_sq <= s->range_sq_max) & (range_sq > 0);
+        if (s->jump > 0) {
+            v4f limit = s->jump * v4_abs(z);
+            v4f left = {col > 0 ? line[3 * col - 1] : z[0], z[0], z[1], z[2]};
+            v4f right = {z[1], z[2], z[3], col + 4 < w ? line[3 * col + 14] : z[3]};
+            const float *u = above + 3 * col + 2, *d = below + 3 * col + 2;
+            v4f up = {u[0], u[3], u[6], u[9]}, down = {d[0], d[3], d[6], d[9]};
+            v4i horizontal = (left != 0) & (right != 0) & (v4_abs(z - left) > limit) & (v4_abs(right - z) > limit);
+            v4i vertical = (up != 0) & (down != 0) & (v4_abs(z - up) > limit) & (v4_abs(down - z) > limit);
+            keep &= ~(horizontal | vertical);
+        }
+        v4f ground_x = v4_splat(r[0]) * x + v4_splat(r[1]) * y + v4_splat(r[2]) * z;
+        v4f ground_z = v4_splat(r[6]) * x + v4_splat(r[7]) * y + v4_splat(r[8]) * z;
+        /* Every lane written, the count advanced by those kept: no branch on an irregular outcome.
+           The writes past the count stay inside `out` (n + 3 < H * W: n counts earlier pixels). */
+        for (int lane = 0; lane < 4; lane++) {
+            out_x[n] = ground_x[lane];
+            out_z[n] = ground_z[lane];
+            n -= keep[lane];
+        }
+    }
+    *measured += finite[0] + finite[1] + finite[2] + finite[3];
+    for (; col < w; col++) n = slab_pixel(s, row, col, out_x, out_z, n, measured);
+    return n;
+}
+
 static PyObject *slab_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
     if (nargs != 7) {
@@ -119,32 +221,14 @@ static PyObject *slab_rows(PyObject *self, PyObject *const *args, Py_ssize_t nar
                      2 * n_pixels, out.view.len / (Py_ssize_t)sizeof(float));
         goto done;
     }
-    const float *restrict p = points.view.buf, *r = rotation.view.buf;
-    const unsigned char *restrict conf = confidence.view.buf;
-    float *restrict out_x = out.view.buf, *restrict out_z = out_x + n_pixels;
-    /* In registers: the outputs could alias the rotation's buffer as far as the compiler knows. */
-    const float r0 = r[0], r1 = r[1], r2 = r[2], r3 = r[3], r4 = r[4], r5 = r[5], r6 = r[6], r7 = r[7], r8 = r[8];
+    const float *r = rotation.view.buf;
     /* float32 as numpy compares a float32 array with a Python float; the squared range bound in
        double, as numpy squares the Python float. */
-    float half = (float)half_width, jump32 = (float)jump, range_sq_max = (float)(max_range * max_range);
+    const Slab slab = {{r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]}, (float)half_width, (float)jump,
+                       (float)(max_range * max_range), points.view.buf, confidence.view.buf, h, w};
+    float *out_x = out.view.buf;
     Py_ssize_t n = 0, measured = 0;
-    for (Py_ssize_t row = 0; row < h; row++) {
-        for (Py_ssize_t col = 0; col < w; col++) {
-            Py_ssize_t i = row * w + col;
-            if (!conf[i]) continue;
-            const float *restrict q = p + 3 * i;
-            float y = r3 * q[0] + r4 * q[1] + r5 * q[2];
-            if (!isfinite(y)) continue;  /* a NaN or infinite coordinate measured nothing */
-            measured++;
-            if (!(fabsf(y) < half)) continue;
-            if (jump32 > 0 && is_flying(p, h, w, row, col, jump32)) continue;
-            float range_sq = q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
-            if (!(range_sq <= range_sq_max && range_sq > 0)) continue;
-            out_x[n] = r0 * q[0] + r1 * q[1] + r2 * q[2];
-            out_z[n] = r6 * q[0] + r7 * q[1] + r8 * q[2];
-            n++;
-        }
-    }
+    for (Py_ssize_t row = 0; row < h; row++) n = slab_row(&slab, row, out_x, out_x + n_pixels, n, &measured);
     result = Py_BuildValue("(nn)", n, measured);
 done:
     release(&points);
