@@ -58,7 +58,7 @@ class BuildPyWithBundle(build_py):
 KERNELS = [
     Extension(f"efrs_service.perception.{name}", sources=[f"efrs_service/perception/{name}.c"],
               depends=["efrs_service/perception/_profile.h"], extra_compile_args=["-O3", "-std=c99", "-Wall", "-Werror"])
-    for name in ("_edges", "_shape", "_stages")
+    for name in ("_edges", "_shape", "_sparse_cnn", "_stages")
 ]
 
 setup(cmdclass={"build_py": BuildPyWithBundle}, ext_modules=KERNELS)

@@ -283,6 +283,10 @@ class ClassifierConfig(_Strict):
     )
     metadata: Path | None = Field(None, description="the model's JSON metadata (default: the model path with .json)")
     intra_op_threads: int = Field(1, ge=1, le=64, description="onnxruntime threads for one inference")
+    engine: Literal["onnxruntime", "sparse"] = Field(
+        "onnxruntime", description="onnxruntime: the model as a whole graph; sparse: the fp32 network computed only "
+        "where the binary image has something (perception/sparse_cnn.py), same probabilities to float32 rounding"
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -294,6 +298,13 @@ class ClassifierConfig(_Strict):
             if isinstance(precision, str) and precision in SHIPPED_MODELS:
                 return {**data, "model": str(SHIPPED_MODELS[precision])}
         return data
+
+    @model_validator(mode="after")
+    def _sparse_runs_fp32(self) -> ClassifierConfig:
+        if self.engine == "sparse" and self.precision != "fp32":
+            raise ValueError(f"engine: sparse computes the fp32 network; precision is {self.precision!r} "
+                             "(set precision: fp32, or engine: onnxruntime for the int8 model)")  # fmt: skip
+        return self
 
     @property
     def model_path(self) -> Path:
@@ -321,10 +332,13 @@ class PipelineConfig(_Strict):
         """This configuration with another mount rotation in use (a calibration's result)."""
         return self.model_copy(update={"mount": self.mount.with_rotation(camera_to_imu)})
 
-    def with_precision(self, precision: Literal["fp32", "int8"]) -> PipelineConfig:
-        """This configuration with the shipped model of `precision` as its CNN."""
-        classifier = self.classifier.model_copy(update={"precision": precision, "model": SHIPPED_MODELS[precision],
-                                                        "metadata": None})  # fmt: skip
+    def with_precision(self, precision: Literal["fp32", "int8"],
+                       engine: Literal["onnxruntime", "sparse"] = "onnxruntime") -> PipelineConfig:  # fmt: skip
+        """This configuration with the shipped model of `precision` as its CNN, run by `engine`."""
+        classifier = ClassifierConfig.model_validate({
+            **self.classifier.model_dump(), "precision": precision, "model": str(SHIPPED_MODELS[precision]),
+            "metadata": None, "engine": engine,
+        })  # fmt: skip
         return self.model_copy(update={"classifier": classifier})
 
 

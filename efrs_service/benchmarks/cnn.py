@@ -1,4 +1,5 @@
-"""The CNN alone (onnxruntime, one intra-op thread), fp32 and int8 interleaved, and the whole pipeline with it."""
+"""The CNN alone, each engine interleaved image by image (onnxruntime fp32 and int8 with one intra-op
+thread, the sparse fp32 engine), and the whole pipeline with the configured one."""
 
 from __future__ import annotations
 
@@ -12,13 +13,15 @@ import numpy as np
 from efrs_service.benchmarks.pipeline import simulated_frames
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms, time_calls
 from efrs_service.config import PROJECT_ROOT, SHIPPED_MODELS, PipelineConfig, load_config
-from efrs_service.perception.classifier import OnnxClassifier, load_classifier
+from efrs_service.perception.classifier import CheckedModel, load_classifier
 from efrs_service.perception.pipeline import Pipeline, SideView, side_view
 
 log = logging.getLogger(__name__)
 
-# Per image, one intra-op thread: fp32 the first model card's target, int8 the quantization's.
-MEDIAN_MAX_MS = {"fp32": 0.5, "int8": 0.15}
+# Per image, one intra-op thread: fp32 the first model card's target, int8 the quantization's (issue
+# 13's for the CNN, which the sparse engine takes on in fp32).
+MEDIAN_MAX_MS = {"fp32": 0.5, "int8": 0.15, "fp32 sparse": 0.15}
+ENGINES = (("fp32", "onnxruntime"), ("int8", "onnxruntime"), ("fp32", "sparse"))
 # A camera at 45 fps: what the live loop sees between frames.
 CAMERA_PERIOD_S = 1 / 45
 
@@ -41,16 +44,23 @@ def paced_ms(fn: Callable[[Any], object], items: Sequence[Any], period_s: float)
     return out
 
 
-def _classifiers(config: PipelineConfig) -> dict[str, OnnxClassifier]:
-    """The configured model, and the shipped model of the other precision when it is there."""
-    configured = config.classifier.precision
+def engine_label(config: PipelineConfig) -> str:
+    c = config.classifier
+    return c.precision if c.engine == "onnxruntime" else f"{c.precision} {c.engine}"
+
+
+def _classifiers(config: PipelineConfig) -> dict[str, CheckedModel]:
+    """The configured model and engine, and every other shipped model and engine when the model is there."""
+    configured = engine_label(config)
     out = {configured: load_classifier(config)}
-    for precision in SHIPPED_MODELS:
-        if precision != configured:
-            if (PROJECT_ROOT / SHIPPED_MODELS[precision]).is_file():
-                out[precision] = load_classifier(config.with_precision(precision))
-            else:
-                log.warning("no %s model at %s: timing %s only", precision, SHIPPED_MODELS[precision], configured)
+    for precision, engine in ENGINES:
+        other = config.with_precision(precision, engine)
+        if engine_label(other) == configured:
+            continue
+        if (PROJECT_ROOT / SHIPPED_MODELS[precision]).is_file():
+            out[engine_label(other)] = load_classifier(other)
+        else:
+            log.warning("no %s model at %s: timing %s only", precision, SHIPPED_MODELS[precision], configured)
     return dict(sorted(out.items()))
 
 
@@ -72,11 +82,15 @@ def _versus_paper(config: PipelineConfig, pipeline: Pipeline, pairs: Sequence, r
     return result
 
 
+def _what(label: str) -> str:
+    return "sparse engine (C)" if label.endswith("sparse") else "onnxruntime inference"
+
+
 def run(quick: bool) -> list[BenchResult]:
     config = load_config().pipeline  # the shipped model and filter, as the service runs them
     pairs = simulated_frames(quick)
     classifiers = _classifiers(config)
-    pipeline = Pipeline(config, classifier=classifiers[config.classifier.precision])
+    pipeline = Pipeline(config, classifier=classifiers[engine_label(config)])
     views = (side_view(frame, imu, config) for frame, imu, _ in pairs)
     images = [view.image for view in views if isinstance(view, SideView)]
     repeat = 2 if quick else 10
@@ -95,9 +109,8 @@ def run(quick: bool) -> list[BenchResult]:
         for frame, imu, _ in pairs:
             whole.extend(time_calls(lambda f=frame, i=imu: pipeline.process(f, i), 1, warmup=0))
     results = [
-        summarize_ms(f"cnn {precision}: onnxruntime inference, 1 image", np.asarray(values),
-                     median_max=MEDIAN_MAX_MS[precision])
-        for precision, values in samples.items()
+        summarize_ms(f"cnn {label}: {_what(label)}, 1 image", np.asarray(values), median_max=MEDIAN_MAX_MS[label])
+        for label, values in samples.items()
     ]  # fmt: skip
     results.append(summarize_ms("pipeline: whole, with CNN", np.asarray(whole), median_max=1.5, p99_max=4.0))
     pipeline.reset()
@@ -114,6 +127,6 @@ def run(quick: bool) -> list[BenchResult]:
     for r, precision in zip(results, samples, strict=False):
         r.extra["model"] = classifiers[precision].model_path.name
     for r in results[-2:]:
-        r.extra["precision"] = config.classifier.precision
+        r.extra["precision"] = engine_label(config)
         r.extra["filter"] = getattr(pipeline.filter, "name", config.filter.kind)
     return results

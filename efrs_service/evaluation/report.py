@@ -30,7 +30,7 @@ from efrs_service.evaluation.unknown_scenes import (
     unknown_section,
 )
 from efrs_service.perception.classes import CLASS_NAMES, Terrain
-from efrs_service.perception.classifier import OnnxClassifier, load_classifier
+from efrs_service.perception.classifier import CheckedModel, load_classifier
 from efrs_service.perception.filters import HmmForwardFilter
 from efrs_service.perception.pipeline import Pipeline, build_hmm
 
@@ -60,7 +60,7 @@ class EvaluationOptions:
     scene_seed: int = 13000
 
 
-def _paper_db(classifier: OnnxClassifier, config: PipelineConfig, out: Path) -> dict[str, Any]:
+def _paper_db(classifier: CheckedModel, config: PipelineConfig, out: Path) -> dict[str, Any]:
     from efrs_service.simulation.paper_db import iter_database, sample_image
     from efrs_service.simulation.paper_eval import evaluate_paper_features
     from efrs_service.training.dataset import paper_val_t

@@ -1,4 +1,4 @@
-"""The terrain classifier: the paper's CNN (section II.E) run by onnxruntime.
+"""The terrain classifier: the paper's CNN (section II.E), run by onnxruntime or the sparse engine.
 
 A binary window image in, five class probabilities out. The model file comes with a JSON
 metadata file written by `efrs train` (fp32) or `efrs quantize` (int8); the service refuses a model
@@ -8,6 +8,7 @@ bytes do not match the hash.
 
 from __future__ import annotations
 
+import abc
 import hashlib
 import json
 import logging
@@ -97,24 +98,50 @@ def disabled_optimizers(metadata: dict[str, Any], path: Path) -> list[str]:
     return names
 
 
-class OnnxClassifier:
-    """The trained CNN in one onnxruntime session, created once. Not thread-safe (one buffer)."""
+class CheckedModel(abc.ABC):
+    """A model file's bytes and metadata, checked against each other and the configuration; an
+    engine that runs it is a subclass."""
 
     def __init__(self, model_path: Path | str, metadata_path: Path | str | None, config: PipelineConfig) -> None:
         self.model_path = Path(model_path)
         self.metadata_path = Path(metadata_path) if metadata_path is not None else self.model_path.with_suffix(".json")
         try:
-            blob = self.model_path.read_bytes()
+            self.blob = self.model_path.read_bytes()
         except OSError as exc:
             raise ModelError(f"{self.model_path}: cannot read model ({exc.strerror})") from None
         self.metadata = _read_metadata(self.metadata_path)
         check_metadata(self.metadata, self.metadata_path, config)
-        digest = hashlib.sha256(blob).hexdigest()
-        if digest != self.metadata["sha256"]:
+        self.digest = hashlib.sha256(self.blob).hexdigest()
+        if self.digest != self.metadata["sha256"]:
             raise ModelError(
-                f"{self.model_path}: file hash {digest[:12]}... does not match {self.metadata_path.name}'s "
+                f"{self.model_path}: file hash {self.digest[:12]}... does not match {self.metadata_path.name}'s "
                 f"{str(self.metadata['sha256'])[:12]}... (truncated, replaced or not the model this metadata describes)"
             )
+        self.precision = metadata_precision(self.metadata, self.metadata_path)
+        self.size = config.geometry.image_size
+
+    @abc.abstractmethod
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """(S, S) image -> the five class probabilities."""
+
+    def check_image(self, image: np.ndarray) -> None:
+        if image.shape != (self.size, self.size):
+            raise ValueError(f"image must be ({self.size}, {self.size}), got {image.shape}")
+
+    def predict_batch(self, images: np.ndarray) -> np.ndarray:
+        """(N, S, S) uint8 -> (N, 5) probabilities (offline evaluation), one image at a time."""
+        out = np.empty((images.shape[0], NUM_CLASSES), dtype=np.float32)
+        for i, image in enumerate(images):
+            out[i] = self(image)
+        return out
+
+
+class OnnxClassifier(CheckedModel):
+    """The trained CNN in one onnxruntime session, created once. Not thread-safe (one buffer)."""
+
+    def __init__(self, model_path: Path | str, metadata_path: Path | str | None, config: PipelineConfig) -> None:
+        super().__init__(model_path, metadata_path, config)
+        blob, digest = self.blob, self.digest
         options = ort.SessionOptions()
         options.intra_op_num_threads = config.classifier.intra_op_threads
         options.inter_op_num_threads = 1
@@ -124,7 +151,6 @@ class OnnxClassifier:
         # The service feeds one image at a time; fixing the exported free batch dimension lets
         # onnxruntime plan static shapes (about 5 % faster per image on this model).
         options.add_free_dimension_override_by_name("batch", 1)
-        self.precision = metadata_precision(self.metadata, self.metadata_path)
         names = disabled_optimizers(self.metadata, self.metadata_path)
         extra = {"disabled_optimizers": names} if names else {}
         try:
@@ -142,7 +168,6 @@ class OnnxClassifier:
             )
         if len(out_shape) != 2 or out_shape[1] != NUM_CLASSES:
             raise ModelError(f"{self.model_path}: output shape {out_shape}, expected [N, {NUM_CLASSES}]")
-        self.size = size
         self._input_name, self._output_names = inputs[0].name, [outputs[0].name]
         self._buffer = np.zeros((1, 1, size, size), dtype=np.float32)
         self._plane = self._buffer[0, 0]
@@ -150,19 +175,33 @@ class OnnxClassifier:
                  digest[:12], config.classifier.intra_op_threads)  # fmt: skip
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        if image.shape != (self.size, self.size):
-            raise ValueError(f"image must be ({self.size}, {self.size}), got {image.shape}")
+        self.check_image(image)
         # One conversion into the preallocated input; onnxruntime reads the buffer in place.
         np.copyto(self._plane, image, casting="unsafe")
         return self.session.run(self._output_names, {self._input_name: self._buffer})[0][0]
 
-    def predict_batch(self, images: np.ndarray) -> np.ndarray:
-        """(N, S, S) uint8 -> (N, 5) probabilities (offline evaluation), one image at a time."""
-        out = np.empty((images.shape[0], NUM_CLASSES), dtype=np.float32)
-        for i, image in enumerate(images):
-            out[i] = self(image)
-        return out
+
+class SparseClassifier(CheckedModel):
+    """The fp32 model's network computed where the image has something (perception/sparse_cnn.py)."""
+
+    def __init__(self, model_path: Path | str, metadata_path: Path | str | None, config: PipelineConfig) -> None:
+        super().__init__(model_path, metadata_path, config)
+        from efrs_service.perception.sparse_cnn import IMAGE_SIZE, NetworkError, SparseNetwork
+
+        if self.size != IMAGE_SIZE:
+            raise ModelError(f"{self.model_path}: the sparse engine computes {IMAGE_SIZE} x {IMAGE_SIZE} images, "
+                             f"the configuration has {self.size}")  # fmt: skip
+        try:
+            self._network = SparseNetwork(self.blob)
+        except NetworkError as exc:
+            raise ModelError(f"{self.model_path}: {exc}") from None
+        log.info("CNN %s loaded (fp32, sparse engine, sha256 %s...)", self.model_path.name, self.digest[:12])
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        self.check_image(image)
+        return self._network(image)
 
 
-def load_classifier(config: PipelineConfig) -> OnnxClassifier:
-    return OnnxClassifier(config.classifier.model_path, config.classifier.metadata_path, config)
+def load_classifier(config: PipelineConfig) -> CheckedModel:
+    engine = SparseClassifier if config.classifier.engine == "sparse" else OnnxClassifier
+    return engine(config.classifier.model_path, config.classifier.metadata_path, config)

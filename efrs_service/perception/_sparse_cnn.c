@@ -1,0 +1,304 @@
+/* The paper's CNN in fp32, computed only where the image has something (issue 13: CNN <= 0.15 ms).
+
+The input is a binary side view: a few hundred of its 10 000 pixels are set, and each layer's
+output differs from the output for an empty image only near them (median 143 of 2 500 positions
+after the first pooling, 50 of 625 after the second, on the walks). Every layer before the
+softmax is affine between its ReLUs and poolings, so each is computed as the empty image's map,
+precomputed once, plus the contributions of the positions whose input differs from the empty
+image's: about 1.6 M multiply-adds of the dense network's 25 M. The arithmetic is float32 in a
+different order from onnxruntime's, so probabilities agree to ~1e-6, not to the bit.
+
+Layouts, channels last, float32: w1 [9 taps][16]; w2 [9][16][32]; w3 [9][32][64] (tap = 3 dy +
+dx, the ONNX kernel's row and column); fc [625 positions][5][64]. The empty image's maps: e1 [16]
+(after pooling 1: the same everywhere), p2 [2500][32] (conv 2 before its ReLU), e2 [625][32]
+(after pooling 2), p3 [625][64] (conv 3 before its ReLU), logits0 [5].
+
+network(w1, b1, e1, w2, p2, e2, w3, p3, fc, logits0) -> capsule   (the arrays are copied)
+classify(capsule, image, out): image (100, 100) uint8, C-contiguous; out: 5 float32 probabilities.
+*/
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+#define S1 100
+#define S2 50
+#define S3 25
+#define C1 16
+#define C2 32
+#define C3 64
+#define K 5
+#define CAPSULE "efrs_service.perception._sparse_cnn.Network"
+
+enum { W1, B1, E1, W2, P2, E2, W3, P3, FC, LOGITS0, N_ARRAYS };
+static const Py_ssize_t SIZES[N_ARRAYS] = {9 * C1, C1, C1, 9 * C1 * C2, S2 * S2 * C2, S3 * S3 * C2,
+                                           9 * C2 * C3, S3 * S3 * C3, S3 * S3 * C3 * K, K};
+static const char *NAMES[N_ARRAYS] = {"w1", "b1", "e1", "w2", "p2", "e2", "w3", "p3", "fc", "logits0"};
+
+typedef struct {
+    float *a[N_ARRAYS];
+    /* Scratch, reused call after call: pre-activations where touched, and a stamp per position
+       saying in which call it was first touched (so nothing is cleared between calls). */
+    float y1[S1 * S1][C1], y2[S2 * S2][C2], y3[S3 * S3][C3];
+    unsigned stamp1[S1 * S1], stamp2[S2 * S2], stamp3[S3 * S3], pool1[S2 * S2], pool2[S3 * S3];
+    int touched1[S1 * S1], touched2[S2 * S2], touched3[S3 * S3], blocks1[S2 * S2], blocks2[S3 * S3];
+    float delta1[S2 * S2][C1], delta2[S3 * S3][C2];
+    int active1[S2 * S2], active2[S3 * S3];
+    unsigned call;
+} Network;
+
+static void free_network(PyObject *capsule) {
+    Network *net = PyCapsule_GetPointer(capsule, CAPSULE);
+    if (!net) return;
+    for (int i = 0; i < N_ARRAYS; i++) PyMem_Free(net->a[i]);
+    PyMem_Free(net);
+}
+
+#if defined(__x86_64__) && defined(__GNUC__) && defined(__linux__)
+#define VECTOR_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define VECTOR_CLONES
+#endif
+
+/* y[o] += sum over c of delta[c] w[c][o], for o < c_out (8, 16, 32 or 64): every layer's inner
+   loop. All of y's eight-channel blocks stay in registers across the input channels, so the
+   multiply-adds of one channel are independent of each other's (one accumulator would chain
+   them at an add's latency each). Inlined with a constant c_out, so the blocks are unrolled. */
+typedef float v8f __attribute__((vector_size(32)));
+typedef int v8i __attribute__((vector_size(32)));
+
+static inline void add_tap(float *restrict y, const float *restrict w, const float *restrict delta,
+                           const int *restrict channels, int n_channels, int c_out) {
+    v8f acc[8];
+    int blocks = c_out / 8;
+    for (int k = 0; k < blocks; k++) memcpy(&acc[k], y + 8 * k, sizeof acc[k]);
+    for (int j = 0; j < n_channels; j++) {
+        int c = channels[j];
+        const float *row = w + (Py_ssize_t)c * c_out;
+        for (int k = 0; k < blocks; k++) {
+            v8f weights;
+            memcpy(&weights, row + 8 * k, sizeof weights);
+            acc[k] += delta[c] * weights;
+        }
+    }
+    for (int k = 0; k < blocks; k++) memcpy(y + 8 * k, &acc[k], sizeof acc[k]);
+}
+
+/* Adds input position (row, col)'s `delta` (c_in values) through a 3x3 "same" convolution to
+   every output position it reaches, initialising a position from the empty image's map `base`
+   (position p's at base + p * base_stride) when first touched. */
+static inline void scatter(int row, int col, int size, const float *delta, int c_in, int c_out, const float *weights,
+                           const float *base, int base_stride, float *y, unsigned *stamp, int *touched, int *n_touched,
+                           unsigned call) {
+    /* Only the channels that changed: after a ReLU, many are zero in both images. */
+    int channels[C2], n_channels = 0;
+    for (int c = 0; c < c_in; c++)
+        if (delta[c] != 0.0f) channels[n_channels++] = c;
+    for (int dy = 0; dy < 3; dy++) {
+        int out_row = row - (dy - 1);
+        if (out_row < 0 || out_row >= size) continue;
+        for (int dx = 0; dx < 3; dx++) {
+            int out_col = col - (dx - 1);
+            if (out_col < 0 || out_col >= size) continue;
+            int p = out_row * size + out_col;
+            float *target = y + (Py_ssize_t)p * c_out;
+            if (stamp[p] != call) {
+                stamp[p] = call;
+                memcpy(target, base + (Py_ssize_t)p * base_stride, sizeof(float) * (size_t)c_out);
+                touched[(*n_touched)++] = p;
+            }
+            add_tap(target, weights + (Py_ssize_t)(3 * dy + dx) * c_in * c_out, delta, channels, n_channels, c_out);
+        }
+    }
+}
+
+/* 2x2 max pooling of ReLU(y) over the blocks holding a touched position, against the empty
+   image's pooled map `empty` (block b's at empty + b * empty_stride); an untouched position holds
+   the empty image's pre-activation `base` (with `base_stride`, as for `scatter`). Writes the
+   blocks whose value differs as (index, delta). `size` is even. */
+static int pool_deltas(int size, int c, const float *y, const unsigned *stamp, unsigned call, const float *base,
+                       int base_stride, const int *touched, int n_touched, unsigned *pooled, int *blocks,
+                       const float *empty, int empty_stride, float *delta, int *active) {
+    int n_blocks = 0, n_active = 0, half = size / 2;
+    for (int t = 0; t < n_touched; t++) {
+        int p = touched[t], b = (p / size / 2) * half + (p % size) / 2;
+        if (pooled[b] == call) continue;
+        pooled[b] = call;
+        blocks[n_blocks++] = b;
+    }
+    for (int k = 0; k < n_blocks; k++) {
+        int b = blocks[k], top = (b / half) * 2, left = (b % half) * 2;
+        float value[C2];
+        for (int ch = 0; ch < c; ch++) value[ch] = 0.0f; /* ReLU's floor */
+        for (int q = 0; q < 4; q++) {
+            int p = (top + q / 2) * size + left + q % 2;
+            const float *v = stamp[p] == call ? y + (Py_ssize_t)p * c : base + (Py_ssize_t)p * base_stride;
+            for (int ch = 0; ch < c; ch++) value[ch] = v[ch] > value[ch] ? v[ch] : value[ch];
+        }
+        const float *e = empty + (Py_ssize_t)b * empty_stride;
+        float *d = delta + (Py_ssize_t)n_active * c;
+        int differs = 0;
+        for (int ch = 0; ch < c; ch++) d[ch] = value[ch] - e[ch], differs |= d[ch] != 0.0f;
+        if (differs) active[n_active++] = b;
+    }
+    return n_active;
+}
+
+VECTOR_CLONES
+static void run(Network *net, const unsigned char *image, float *out) {
+    unsigned call = ++net->call;
+    if (call == 0) { /* the stamps wrapped round: start them afresh */
+        memset(net->stamp1, 0, sizeof net->stamp1), memset(net->stamp2, 0, sizeof net->stamp2);
+        memset(net->stamp3, 0, sizeof net->stamp3), memset(net->pool1, 0, sizeof net->pool1);
+        memset(net->pool2, 0, sizeof net->pool2);
+        call = net->call = 1;
+    }
+    float *const *a = net->a;
+    int n1 = 0, n2 = 0, n3 = 0;
+    /* Conv 1: its empty map is its bias; every set pixel adds its value through the 3x3 kernel. */
+    for (int p = 0; p < S1 * S1; p++) {
+        if (!image[p]) continue;
+        float value = (float)image[p];
+        scatter(p / S1, p % S1, S1, &value, 1, C1, a[W1], a[B1], 0, &net->y1[0][0], net->stamp1, net->touched1, &n1,
+                call);
+    }
+    int m1 = pool_deltas(S1, C1, &net->y1[0][0], net->stamp1, call, a[B1], 0, net->touched1, n1, net->pool1,
+                         net->blocks1, a[E1], 0, &net->delta1[0][0], net->active1);
+    for (int k = 0; k < m1; k++) {
+        int b = net->active1[k];
+        scatter(b / S2, b % S2, S2, net->delta1[k], C1, C2, a[W2], a[P2], C2, &net->y2[0][0], net->stamp2,
+                net->touched2, &n2, call);
+    }
+    int m2 = pool_deltas(S2, C2, &net->y2[0][0], net->stamp2, call, a[P2], C2, net->touched2, n2, net->pool2,
+                         net->blocks2, a[E2], C2, &net->delta2[0][0], net->active2);
+    for (int k = 0; k < m2; k++) {
+        int b = net->active2[k];
+        scatter(b / S3, b % S3, S3, net->delta2[k], C2, C3, a[W3], a[P3], C3, &net->y3[0][0], net->stamp3,
+                net->touched3, &n3, call);
+    }
+    /* The fully connected layer: the empty image's logits plus each touched position's change,
+       eight channels at a time into one accumulator per class. */
+    v8f acc[K] = {{0}};
+    for (int t = 0; t < n3; t++) {
+        int p = net->touched3[t];
+        const float *y = net->y3[p], *base = a[P3] + (Py_ssize_t)p * C3, *w = a[FC] + (Py_ssize_t)p * K * C3;
+        for (int o = 0; o < C3; o += 8) {
+            v8f now, empty, zero = {0};
+            memcpy(&now, y + o, sizeof now), memcpy(&empty, base + o, sizeof empty);
+            now = (v8f)((v8i)now & (now > zero)); /* ReLU, by the comparison's mask */
+            empty = (v8f)((v8i)empty & (empty > zero));
+            v8f d = now - empty;
+            for (int k = 0; k < K; k++) {
+                v8f weights;
+                memcpy(&weights, w + k * C3 + o, sizeof weights);
+                acc[k] += d * weights;
+            }
+        }
+    }
+    double logits[K];
+    for (int k = 0; k < K; k++) {
+        float sum = a[LOGITS0][k];
+        for (int lane = 0; lane < 8; lane++) sum += acc[k][lane];
+        logits[k] = sum;
+    }
+    double top = -INFINITY, total = 0.0;
+    for (int k = 0; k < K; k++) top = logits[k] > top ? logits[k] : top;
+    for (int k = 0; k < K; k++) logits[k] = exp(logits[k] - top), total += logits[k];
+    for (int k = 0; k < K; k++) out[k] = (float)(logits[k] / total);
+}
+
+static int float_buffer(PyObject *object, Py_buffer *view, Py_ssize_t count, int writable, const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (!PyObject_CheckBuffer(object) || PyObject_GetBuffer(object, view, flags) < 0) {
+        PyErr_Clear();
+        PyErr_Format(PyExc_TypeError, "_sparse_cnn: %s must be a C-contiguous%s float32 array", name,
+                     writable ? " writable" : "");
+        return -1;
+    }
+    const char *format = view->format ? view->format : "B";
+    if (*format == '<' || *format == '=' || *format == '@') format++;
+    if (strcmp(format, "f") != 0 || view->len != count * (Py_ssize_t)sizeof(float)) {
+        PyErr_Format(PyExc_ValueError, "_sparse_cnn: %s must hold %zd float32 values, got %zd bytes of format '%s'",
+                     name, count, view->len, view->format ? view->format : "B");
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *network(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != N_ARRAYS) {
+        PyErr_Format(PyExc_TypeError, "network takes %d arrays (w1, b1, e1, w2, p2, e2, w3, p3, fc, logits0), got %zd",
+                     N_ARRAYS, nargs);
+        return NULL;
+    }
+    Network *net = PyMem_Calloc(1, sizeof(Network));
+    if (!net) return PyErr_NoMemory();
+    for (int i = 0; i < N_ARRAYS; i++) {
+        Py_buffer view;
+        if (float_buffer(args[i], &view, SIZES[i], 0, NAMES[i]) < 0) goto fail;
+        net->a[i] = PyMem_Malloc((size_t)view.len);
+        if (net->a[i]) memcpy(net->a[i], view.buf, (size_t)view.len);
+        PyBuffer_Release(&view);
+        if (!net->a[i]) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+    }
+    PyObject *capsule = PyCapsule_New(net, CAPSULE, free_network);
+    if (capsule) return capsule;
+fail:
+    for (int i = 0; i < N_ARRAYS; i++) PyMem_Free(net->a[i]);
+    PyMem_Free(net);
+    return NULL;
+}
+
+static PyObject *classify(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 3) {
+        PyErr_Format(PyExc_TypeError, "classify takes 3 arguments (network, image, out), got %zd", nargs);
+        return NULL;
+    }
+    if (!PyCapsule_IsValid(args[0], CAPSULE)) {
+        PyErr_Format(PyExc_TypeError, "classify: network must be what network() returned, got %.100s",
+                     Py_TYPE(args[0])->tp_name);
+        return NULL;
+    }
+    Network *net = PyCapsule_GetPointer(args[0], CAPSULE);
+    Py_buffer image, out;
+    if (!PyObject_CheckBuffer(args[1]) || PyObject_GetBuffer(args[1], &image, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Clear();
+        PyErr_SetString(PyExc_TypeError, "classify: image must be a C-contiguous (100, 100) uint8 array");
+        return NULL;
+    }
+    const char *format = image.format ? image.format : "B";
+    if (strcmp(format, "B") != 0 || image.ndim != 2 || image.shape[0] != S1 || image.shape[1] != S1) {
+        PyErr_Format(PyExc_ValueError, "classify: image must be a (100, 100) uint8 array, got %d-D format '%s'",
+                     image.ndim, format);
+        PyBuffer_Release(&image);
+        return NULL;
+    }
+    if (float_buffer(args[2], &out, K, 1, "out") < 0) {
+        PyBuffer_Release(&image);
+        return NULL;
+    }
+    run(net, image.buf, out.buf);
+    PyBuffer_Release(&image);
+    PyBuffer_Release(&out);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"network", (PyCFunction)(void (*)(void))network, METH_FASTCALL,
+     "network(w1, b1, e1, w2, p2, e2, w3, p3, fc, logits0) -> capsule"},
+    {"classify", (PyCFunction)(void (*)(void))classify, METH_FASTCALL, "classify(network, image, out) -> None"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module_def = {
+    PyModuleDef_HEAD_INIT, "_sparse_cnn", "The paper's CNN where the image has something (see sparse_cnn.py).", -1,
+    methods,
+};
+
+PyMODINIT_FUNC PyInit__sparse_cnn(void) { return PyModule_Create(&module_def); }
