@@ -64,24 +64,28 @@ static void free_network(PyObject *capsule) {
    loop. All of y's eight-channel blocks stay in registers across the input channels, so the
    multiply-adds of one channel are independent of each other's (one accumulator would chain
    them at an add's latency each). Inlined with a constant c_out, so the blocks are unrolled. */
-typedef float v8f __attribute__((vector_size(32)));
-typedef int v8i __attribute__((vector_size(32)));
+#define LANES 4 /* the 16-byte vectors every SIMD unit has (SSE2, NEON): wider ones would be split piecewise */
+typedef float vf __attribute__((vector_size(4 * LANES)));
+typedef int vi __attribute__((vector_size(4 * LANES)));
 
 static inline void add_tap(float *restrict y, const float *restrict w, const float *restrict delta,
                            const int *restrict channels, int n_channels, int c_out) {
-    v8f acc[8];
-    int blocks = c_out / 8;
-    for (int k = 0; k < blocks; k++) memcpy(&acc[k], y + 8 * k, sizeof acc[k]);
-    for (int j = 0; j < n_channels; j++) {
-        int c = channels[j];
-        const float *row = w + (Py_ssize_t)c * c_out;
-        for (int k = 0; k < blocks; k++) {
-            v8f weights;
-            memcpy(&weights, row + 8 * k, sizeof weights);
-            acc[k] += delta[c] * weights;
+    /* 8 LANES outputs at a time: eight accumulators, half of SSE's or NEON's registers */
+    for (int o = 0; o < c_out; o += 8 * LANES) {
+        vf acc[8];
+        int blocks = c_out - o < 8 * LANES ? (c_out - o) / LANES : 8;
+        for (int k = 0; k < blocks; k++) memcpy(&acc[k], y + o + LANES * k, sizeof acc[k]);
+        for (int j = 0; j < n_channels; j++) {
+            int c = channels[j];
+            const float *row = w + (Py_ssize_t)c * c_out + o;
+            for (int k = 0; k < blocks; k++) {
+                vf weights;
+                memcpy(&weights, row + LANES * k, sizeof weights);
+                acc[k] += delta[c] * weights;
+            }
         }
+        for (int k = 0; k < blocks; k++) memcpy(y + o + LANES * k, &acc[k], sizeof acc[k]);
     }
-    for (int k = 0; k < blocks; k++) memcpy(y + 8 * k, &acc[k], sizeof acc[k]);
 }
 
 /* Adds input position (row, col)'s `delta` (c_in values) through a 3x3 "same" convolution to
@@ -178,18 +182,18 @@ static void run(Network *net, const unsigned char *image, float *out) {
     }
     /* The fully connected layer: the empty image's logits plus each touched position's change,
        eight channels at a time into one accumulator per class. */
-    v8f acc[K] = {{0}};
+    vf acc[K] = {{0}};
     for (int t = 0; t < n3; t++) {
         int p = net->touched3[t];
         const float *y = net->y3[p], *base = a[P3] + (Py_ssize_t)p * C3, *w = a[FC] + (Py_ssize_t)p * K * C3;
-        for (int o = 0; o < C3; o += 8) {
-            v8f now, empty, zero = {0};
+        for (int o = 0; o < C3; o += LANES) {
+            vf now, empty, zero = {0};
             memcpy(&now, y + o, sizeof now), memcpy(&empty, base + o, sizeof empty);
-            now = (v8f)((v8i)now & (now > zero)); /* ReLU, by the comparison's mask */
-            empty = (v8f)((v8i)empty & (empty > zero));
-            v8f d = now - empty;
+            now = (vf)((vi)now & (now > zero)); /* ReLU, by the comparison's mask */
+            empty = (vf)((vi)empty & (empty > zero));
+            vf d = now - empty;
             for (int k = 0; k < K; k++) {
-                v8f weights;
+                vf weights;
                 memcpy(&weights, w + k * C3 + o, sizeof weights);
                 acc[k] += d * weights;
             }
@@ -198,7 +202,7 @@ static void run(Network *net, const unsigned char *image, float *out) {
     double logits[K];
     for (int k = 0; k < K; k++) {
         float sum = a[LOGITS0][k];
-        for (int lane = 0; lane < 8; lane++) sum += acc[k][lane];
+        for (int lane = 0; lane < LANES; lane++) sum += acc[k][lane];
         logits[k] = sum;
     }
     double top = -INFINITY, total = 0.0;
