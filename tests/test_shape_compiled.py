@@ -4,6 +4,8 @@ profiles, including the thinning of dense windows; bad input refused by name."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -12,6 +14,7 @@ from hypothesis import strategies as st
 from efrs_service.benchmarks import reference_shape
 from efrs_service.benchmarks.pipeline import simulated_frames
 from efrs_service.config import load_config
+from efrs_service.perception._shape import near_line
 from efrs_service.perception._shape import window_shape as compiled_shape
 from efrs_service.perception.alignment import ground_rotation, ground_slab
 from efrs_service.perception.projection import crop_window
@@ -100,3 +103,37 @@ def test_equal_on_random_profiles(segments, noise_m, seed) -> None:
 def test_bad_input_is_refused_by_name(args, error, message) -> None:
     with pytest.raises(error, match=message):
         compiled_shape(*args)
+
+
+def _numpy_near_line(window_xz: np.ndarray, near_m: float) -> tuple[int, float, float, float, float]:
+    """mount_refine's line through the window's near part as it was computed in numpy."""
+    x = window_xz[:, 0].astype(np.float64)
+    near = x < float(x.min()) + near_m
+    x, z = x[near], window_xz[near, 1].astype(np.float64)
+    count, extent = int(near.sum()), float(np.ptp(x))
+    x -= x.mean()
+    z -= z.mean()
+    sxx = float(x @ x)
+    slope = float(x @ z) / sxx if sxx > 0 else 0.0
+    residual = z - slope * x
+    return count, extent, sxx, slope, math.sqrt(float(residual @ residual) / residual.size)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 3000), st.floats(-0.2, 0.2), st.floats(0.0, 0.03), st.floats(0.1, 1.2), st.integers(0, 2**31 - 1))
+def test_near_line_is_the_numpy_fit(n, slope, noise_m, near_m, seed) -> None:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0.3, 1.3, n)
+    points = np.stack([x, -0.5 + slope * x + rng.normal(0, noise_m, n)], axis=1).astype(np.float32)
+    got, want = near_line(points[:, 0], points[:, 1], near_m), _numpy_near_line(points, near_m)
+    assert got[0] == want[0]
+    np.testing.assert_allclose(got[1:], want[1:], rtol=1e-9, atol=1e-12)
+
+
+def test_near_line_refuses_bad_input_by_name() -> None:
+    with pytest.raises(ValueError, match="near_line: point 1 is not finite"):
+        near_line(np.array([0.5, np.nan]), np.zeros(2), 0.5)
+    with pytest.raises(ValueError, match="x and z need the same number"):
+        near_line(np.zeros(2), np.zeros(3), 0.5)
+    with pytest.raises(TypeError, match="near_line: x must be a 1-D float32 or float64 array"):
+        near_line(np.zeros(2, np.int32), np.zeros(2), 0.5)

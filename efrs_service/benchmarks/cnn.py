@@ -22,6 +22,8 @@ log = logging.getLogger(__name__)
 # 13's for the CNN, which the sparse engine takes on in fp32).
 MEDIAN_MAX_MS = {"fp32": 0.5, "int8": 0.15, "fp32 sparse": 0.15}
 ENGINES = (("fp32", "onnxruntime"), ("int8", "onnxruntime"), ("fp32", "sparse"))
+# Issue 13: the whole pipeline with its CNN, per frame.
+WHOLE_MEDIAN_MAX_MS, WHOLE_P99_MAX_MS = 0.6, 1.2
 # A camera at 45 fps: what the live loop sees between frames.
 CAMERA_PERIOD_S = 1 / 45
 
@@ -86,33 +88,41 @@ def _what(label: str) -> str:
     return "sparse engine (C)" if label.endswith("sparse") else "onnxruntime inference"
 
 
+def _whole(pipeline: Pipeline, pairs: Sequence, repeat: int, name: str) -> BenchResult:
+    pipeline.reset()
+    whole = []
+    for _ in range(repeat):
+        for frame, imu, _ in pairs:
+            whole.extend(time_calls(lambda f=frame, i=imu: pipeline.process(f, i), 1, warmup=0))
+    return summarize_ms(name, np.asarray(whole), median_max=WHOLE_MEDIAN_MAX_MS, p99_max=WHOLE_P99_MAX_MS)
+
+
 def run(quick: bool) -> list[BenchResult]:
     config = load_config().pipeline  # the shipped model and filter, as the service runs them
     pairs = simulated_frames(quick)
     classifiers = _classifiers(config)
-    pipeline = Pipeline(config, classifier=classifiers[engine_label(config)])
+    configured = engine_label(config)
+    pipeline = Pipeline(config, classifier=classifiers[configured])
     views = (side_view(frame, imu, config) for frame, imu, _ in pairs)
     images = [view.image for view in views if isinstance(view, SideView)]
     repeat = 2 if quick else 10
 
-    # Interleaved image by image, so a busy spell on this shared machine hits both models alike.
-    samples: dict[str, list[float]] = {precision: [] for precision in classifiers}
+    # Interleaved image by image, so a busy spell on this shared machine hits every engine alike.
+    samples: dict[str, list[float]] = {label: [] for label in classifiers}
     order = list(classifiers.items())
     for _ in range(repeat):
         for image in images:
-            for precision, classifier in order:
-                samples[precision].extend(time_calls(lambda c=classifier, im=image: c(im), 1, warmup=0))
-            order.reverse()  # neither model always runs just after the other's cache traffic
-    pipeline.reset()
-    whole = []
-    for _ in range(max(1, repeat // 3)):
-        for frame, imu, _ in pairs:
-            whole.extend(time_calls(lambda f=frame, i=imu: pipeline.process(f, i), 1, warmup=0))
+            for label, classifier in order:
+                samples[label].extend(time_calls(lambda c=classifier, im=image: c(im), 1, warmup=0))
+            order.reverse()  # no engine always runs just after another's cache traffic
     results = [
         summarize_ms(f"cnn {label}: {_what(label)}, 1 image", np.asarray(values), median_max=MEDIAN_MAX_MS[label])
         for label, values in samples.items()
     ]  # fmt: skip
-    results.append(summarize_ms("pipeline: whole, with CNN", np.asarray(whole), median_max=1.5, p99_max=4.0))
+    for r, label in zip(results, samples, strict=True):
+        r.extra["model"] = classifiers[label].model_path.name
+    whole_repeat = max(1, repeat // 3)
+    results.append(_whole(pipeline, pairs, whole_repeat, "pipeline: whole, with CNN"))
     pipeline.reset()
     paced_pairs = pairs[: 60 if quick else 300]
     paced = paced_ms(lambda p: pipeline.process(p[0], p[1]), paced_pairs, CAMERA_PERIOD_S)
@@ -121,12 +131,20 @@ def run(quick: bool) -> list[BenchResult]:
     cold.extra["paced_over_back_to_back"] = round(cold.median / results[-1].median, 2)
     results.append(cold)
     results.append(_versus_paper(config, pipeline, pairs, repeat=1 if quick else 3))
+    for r in results[-3:]:
+        r.extra["precision"] = configured
+        r.extra["filter"] = getattr(pipeline.filter, "name", config.filter.kind)
+    # The sparse engine's pipeline beside the configured one, when that is another.
+    sparse_label = engine_label(config.with_precision("fp32", "sparse"))
+    if sparse_label != configured and sparse_label in classifiers:
+        sparse = Pipeline(config.with_precision("fp32", "sparse"), classifier=classifiers[sparse_label])
+        extra = [_whole(sparse, pairs, whole_repeat, f"pipeline: whole, with CNN ({sparse_label})")]
+        versus = _versus_paper(config, sparse, pairs, repeat=1 if quick else 3)
+        versus.name = f"pipeline: whole, with CNN ({sparse_label}), against the paper's as written (interleaved)"
+        for r in (*extra, versus):
+            r.extra["precision"] = sparse_label
+        results += [*extra, versus]
     for r in results:
         r.extra["frames"] = len(pairs)
         r.extra["intra_op_threads"] = config.classifier.intra_op_threads
-    for r, precision in zip(results, samples, strict=False):
-        r.extra["model"] = classifiers[precision].model_path.name
-    for r in results[-2:]:
-        r.extra["precision"] = engine_label(config)
-        r.extra["filter"] = getattr(pipeline.filter, "name", config.filter.kind)
     return results

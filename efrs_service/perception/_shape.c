@@ -257,10 +257,76 @@ done:
     return result;
 }
 
+/* mount_refine's line through the window's near part: the points with x < min(x) + near_m, their
+   count and x extent, and the least-squares line z = a + slope x through them with its residual's
+   rms, in double from the rows' own values, as the numpy form did (sums in another order: equal
+   to ~1e-12, not to the bit). One pass for the minimum, one for the means and extent, one for
+   the line, one for the residual: no temporaries. */
+static PyObject *near_line(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 3) {
+        PyErr_Format(PyExc_TypeError, "near_line takes 3 arguments (x, z, near_m), got %zd", nargs);
+        return NULL;
+    }
+    double near_m = PyFloat_AsDouble(args[2]);
+    if (PyErr_Occurred()) return NULL;
+    Py_buffer xv, zv;
+    Row xs, zs;
+    if (get_row(args[0], &xv, &xs, "near_line", "x") < 0) return NULL;
+    if (get_row(args[1], &zv, &zs, "near_line", "z") < 0) {
+        PyBuffer_Release(&xv);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t n = xv.shape[0];
+    if (zv.shape[0] != n || n == 0) {
+        PyErr_Format(PyExc_ValueError, "near_line: x and z need the same number (>= 1) of values, got %zd and %zd", n,
+                     zv.shape[0]);
+        goto done;
+    }
+    double x_min = INFINITY;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double x = row_at(&xs, i);
+        if (!isfinite(x) || !isfinite(row_at(&zs, i))) {
+            PyErr_Format(PyExc_ValueError, "near_line: point %zd is not finite", i);
+            goto done;
+        }
+        x_min = fmin(x_min, x);
+    }
+    double limit = x_min + near_m, sum_x = 0.0, sum_z = 0.0, x_max = -INFINITY;
+    Py_ssize_t count = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double x = row_at(&xs, i);
+        if (!(x < limit)) continue;
+        sum_x += x, sum_z += row_at(&zs, i), x_max = fmax(x_max, x), count++;
+    }
+    double mean_x = sum_x / (double)count, mean_z = sum_z / (double)count, sxx = 0.0, sxz = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double x = row_at(&xs, i);
+        if (!(x < limit)) continue;
+        double dx = x - mean_x;
+        sxx += dx * dx, sxz += dx * (row_at(&zs, i) - mean_z);
+    }
+    double slope = sxx > 0.0 ? sxz / sxx : 0.0, sum_sq = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double x = row_at(&xs, i);
+        if (!(x < limit)) continue;
+        double residual = (row_at(&zs, i) - mean_z) - slope * (x - mean_x);
+        sum_sq += residual * residual;
+    }
+    result = Py_BuildValue("(ndddd)", count, x_max - x_min, sxx, slope, sqrt(sum_sq / (double)count));
+done:
+    PyBuffer_Release(&xv);
+    PyBuffer_Release(&zv);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"window_shape", (PyCFunction)(void (*)(void))window_shape, METH_FASTCALL,
      "window_shape(x, z, beyond_x, beyond_z, beyond_after, beyond_to) -> (extent_m, tallest_face_m, floor_depth_m, "
      "fall_after_rise_m, single_step_m, levels)"},
+    {"near_line", (PyCFunction)(void (*)(void))near_line, METH_FASTCALL,
+     "near_line(x, z, near_m) -> (count, extent_m, sxx, slope, rms_m)"},
     {NULL, NULL, 0, NULL},
 };
 

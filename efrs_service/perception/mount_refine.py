@@ -18,6 +18,7 @@ import math
 import numpy as np
 
 from efrs_service.config import MountRefineConfig
+from efrs_service.perception._shape import near_line
 
 
 def pitch_rotation(correction_deg: float) -> np.ndarray:
@@ -48,20 +49,13 @@ class PitchRefiner:
             return False
         # The near part only: the terrain coming enters the window's far end, and a ramp's first
         # centimetres there would pass for a levelling error just before every ramp.
-        x = window_xz[:, 0].astype(np.float64)
-        near = x < float(x.min()) + cfg.min_window_m
-        if np.count_nonzero(near) < 50:
+        count, extent_m, sxx, slope, rms_m = near_line(window_xz[:, 0], window_xz[:, 1], cfg.min_window_m)
+        if count < 50:
             return False
-        x, z = x[near], window_xz[near, 1].astype(np.float64)
-        x -= x.mean()
-        z -= z.mean()
-        sxx = float(x @ x)
-        if float(np.ptp(x)) < 0.9 * cfg.min_window_m or sxx <= 0.0:
+        if extent_m < 0.9 * cfg.min_window_m or sxx <= 0.0:
             return False
-        slope = float(x @ z) / sxx
         # A floor is one line: a slope break, a step or an obstacle in the window is not a levelling error.
-        residual = z - slope * x
-        if math.sqrt(float(residual @ residual) / residual.size) > cfg.max_residual_m:
+        if rms_m > cfg.max_residual_m:
             return False
         seen_deg = math.degrees(math.atan(slope))
         if abs(seen_deg) > cfg.max_deg:
