@@ -55,9 +55,10 @@ class BuildPyWithBundle(build_py):
 
 # Per-frame kernels in C, where numpy's passes and call overheads exceed the frame's budget (issues
 # 13 and 14); plain C99 and the CPython API, so only a C compiler is needed to build them.
+HEADERS = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "efrs_service" / "perception").glob("*.h"))
 KERNELS = [
     Extension(f"efrs_service.perception.{name}", sources=[f"efrs_service/perception/{name}.c"],
-              depends=["efrs_service/perception/_profile.h"], extra_compile_args=["-O3", "-std=c99", "-Wall", "-Werror"])
+              depends=HEADERS, extra_compile_args=["-O3", "-std=c99", "-Wall", "-Werror"])
     for name in ("_edges", "_shape", "_sparse_cnn", "_stages")
 ]
 
