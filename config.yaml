@@ -142,6 +142,9 @@ pipeline:
     # int8: 1.7x faster (0.31 vs 0.53 ms), the same accuracy on the evaluation walks and 100 % on the
     # paper database.
     precision: int8
+    # engine: sparse               # with precision: fp32: the fp32 network computed only where the image has
+    #                              # something (models/README.md, "The sparse engine"): ~4x faster than int8
+    #                              # here, fp32's accuracy (0.27 points below int8 on the randomised walks)
     # model: models/my_cnn.onnx    # instead of the shipped model of `precision`; metadata beside it (.json)
     intra_op_threads: 1
 
