@@ -22,7 +22,6 @@ from efrs_service.config import load_config
 from efrs_service.offline.inputs import open_input
 from efrs_service.perception.alignment import (
     OrientationError,
-    flying_pixels,
     ground_rotation,
     ground_slab,
     interleave,
@@ -207,7 +206,7 @@ def test_the_compiled_flying_pixel_test_is_flying_pixels(frames) -> None:
         flat = depth.reshape(-1)
         expected = (flat != 0) & np.isfinite(flat)
         assert measured == int(expected.sum())
-        expected &= ~flying_pixels(flat, index, w, GEOMETRY.flying_pixel_jump)
+        expected &= ~reference.flying_pixels(flat, index, w, GEOMETRY.flying_pixel_jump)
         kept = np.rint(columns[0] * 100).astype(np.intp) - 1
         np.testing.assert_array_equal(kept, index[expected])
         np.testing.assert_array_equal(columns[1], flat[expected])

@@ -228,7 +228,7 @@ def test_raw_and_bad_probabilities() -> None:
 
 
 def test_flying_pixels_between_two_surfaces_are_found() -> None:
-    from efrs_service.perception.alignment import flying_pixels
+    from efrs_service.benchmarks.reference import flying_pixels
 
     depth = np.array([[1.0, 1.0, 1.0, 1.5, 2.0, 2.0, 2.0]])
     flags = flying_pixels(depth.ravel(), np.arange(7), 7, 0.05)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -15,6 +15,9 @@ from efrs_service.benchmarks.timing import BenchResult, summarize_ms, time_calls
 from efrs_service.config import PROJECT_ROOT, SHIPPED_MODELS, PipelineConfig, load_config
 from efrs_service.perception.classifier import CheckedModel, load_classifier
 from efrs_service.perception.pipeline import Pipeline, SideView, side_view
+
+if TYPE_CHECKING:
+    from efrs_service.benchmarks.paper_pipeline import PaperPipeline
 
 log = logging.getLogger(__name__)
 
@@ -66,19 +69,24 @@ def _classifiers(config: PipelineConfig) -> dict[str, CheckedModel]:
     return dict(sorted(out.items()))
 
 
-def _versus_paper(config: PipelineConfig, pipeline: Pipeline, pairs: Sequence, repeat: int) -> BenchResult:
-    """The production pipeline (its configured CNN, every check and the countdown) against the
-    paper's as written (`paper_pipeline`, fp32), call by call on the same frames."""
+def _paper_pipeline(config: PipelineConfig, pairs: Sequence) -> PaperPipeline:
+    """The paper's pipeline as written (`paper_pipeline`, fp32), warmed on the first frames."""
     from efrs_service.benchmarks.paper_pipeline import PaperPipeline
-    from efrs_service.benchmarks.pipeline import interleaved_ms, versus_reference
 
     paper = PaperPipeline(config)
     for frame, imu, _ in pairs[:10]:
         paper.process(frame, imu)
+    return paper
+
+
+def _versus_paper(paper: PaperPipeline, pipeline: Pipeline, pairs: Sequence, repeat: int, name: str) -> BenchResult:
+    """A production pipeline (its CNN, every check and the countdown) against the paper's as
+    written, call by call on the same frames."""
+    from efrs_service.benchmarks.pipeline import interleaved_ms, versus_reference
+
     pipeline.reset()
     result = versus_reference(
-        "pipeline: whole, with CNN, against the paper's as written (interleaved)",
-        interleaved_ms(pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: paper.process(p[0], p[1]), repeat),
+        name, interleaved_ms(pairs, lambda p: pipeline.process(p[0], p[1]), lambda p: paper.process(p[0], p[1]), repeat),
     )  # fmt: skip
     result.target, result.passed = "speed-up >= 4x", bool(result.extra["speedup"] >= 4.0)
     return result
@@ -130,7 +138,10 @@ def run(quick: bool) -> list[BenchResult]:
     cold.extra["back_to_back_median_ms"] = round(results[-1].median, 4)
     cold.extra["paced_over_back_to_back"] = round(cold.median / results[-1].median, 2)
     results.append(cold)
-    results.append(_versus_paper(config, pipeline, pairs, repeat=1 if quick else 3))
+    paper = _paper_pipeline(config, pairs)
+    paper_repeat = 1 if quick else 3
+    results.append(_versus_paper(paper, pipeline, pairs, paper_repeat,
+                                 "pipeline: whole, with CNN, against the paper's as written (interleaved)"))  # fmt: skip
     for r in results[-3:]:
         r.extra["precision"] = configured
         r.extra["filter"] = getattr(pipeline.filter, "name", config.filter.kind)
@@ -139,8 +150,8 @@ def run(quick: bool) -> list[BenchResult]:
     if sparse_label != configured and sparse_label in classifiers:
         sparse = Pipeline(config.with_precision("fp32", "sparse"), classifier=classifiers[sparse_label])
         extra = [_whole(sparse, pairs, whole_repeat, f"pipeline: whole, with CNN ({sparse_label})")]
-        versus = _versus_paper(config, sparse, pairs, repeat=1 if quick else 3)
-        versus.name = f"pipeline: whole, with CNN ({sparse_label}), against the paper's as written (interleaved)"
+        versus = _versus_paper(paper, sparse, pairs, paper_repeat,
+                               f"pipeline: whole, with CNN ({sparse_label}), against the paper's as written (interleaved)")
         for r in (*extra, versus):
             r.extra["precision"] = sparse_label
         results += [*extra, versus]

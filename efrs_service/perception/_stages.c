@@ -74,7 +74,7 @@ static int take(PyObject *object, Held *held, int writable, const char *format, 
 
 /* A mixed-depth pixel at a depth edge differs from both neighbours along one image axis by more
    than `jump` of its depth; a neighbour of depth 0 (invalid) is no evidence, and a NaN fails
-   every comparison, as in alignment.flying_pixels. */
+   every comparison, as in benchmarks/reference.py's flying_pixels. */
 static int is_flying(const float *points, Py_ssize_t h, Py_ssize_t w, Py_ssize_t row, Py_ssize_t col, float jump) {
     /* Bitwise, not short-circuit, tests: real surfaces make these outcomes irregular, and a
        mispredicted branch costs more than the few comparisons. Edge pixels read themselves

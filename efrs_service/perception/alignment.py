@@ -102,31 +102,6 @@ def to_ground(points_cam: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     return (points_cam @ rotation.T.astype(np.float32)).astype(np.float32, copy=False)
 
 
-def flying_pixels(depth: np.ndarray, index: np.ndarray, width: int, jump: float) -> np.ndarray:
-    """Which of the pixels `index` (into the flattened H x W image) are mixed depth at an edge.
-
-    A ToF pixel that straddles a depth edge reports a depth between the two surfaces, so it
-    differs from both neighbours along one image axis; a pixel on a real surface differs from
-    at most one (at an edge) or from neither. `jump` is the difference that counts, as a
-    fraction of the pixel's depth; invalid neighbours (depth 0) count as no evidence.
-    """
-    n = depth.size
-    centre = depth[index]
-    limit = jump * np.abs(centre)
-    column = index % width
-
-    def differs(neighbour_index: np.ndarray) -> np.ndarray:
-        # Invalid pixels carry xyz = 0 (the DepthFrame contract): depth 0 is no evidence.
-        neighbour = depth[neighbour_index]
-        return (np.abs(neighbour - centre) > limit) & (neighbour != 0)
-
-    horizontal = differs(np.maximum(index - 1, 0)) & differs(np.minimum(index + 1, n - 1))
-    horizontal &= (column > 0) & (column < width - 1)
-    vertical = differs(np.maximum(index - width, 0)) & differs(np.minimum(index + width, n - 1))
-    vertical &= (index >= width) & (index < n - width)
-    return horizontal | vertical
-
-
 class SlabScratch:
     """The full-frame array stage 1 needs (its pass's output, room for every pixel), kept by a
     caller that processes frame after frame so that none is allocated per frame. Grown when a
@@ -195,7 +170,8 @@ def ground_slab(
     """Stages 1 and 2 fused: (M, 2) ground (x, z) of the slab, and how many pixels measured anything.
 
     A pixel is in the slab when it is confident, its ground |y| < half_width, it is no mixed-depth
-    pixel (see `flying_pixels`; only when `flying_pixel_jump` > 0) and 0 < |p| <= max_range.
+    pixel (see `benchmarks.reference.flying_pixels`; only when `flying_pixel_jump` > 0) and
+    0 < |p| <= max_range.
     NaN coordinates fail every comparison and drop out on their own.
     """
     columns, measured = slab_columns(frame_points, confidence, rotation, half_width_m, max_range_m, flying_pixel_jump)
