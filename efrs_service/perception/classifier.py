@@ -100,18 +100,18 @@ def disabled_optimizers(metadata: dict[str, Any], path: Path) -> list[str]:
 
 class CheckedModel(abc.ABC):
     """A model file's bytes and metadata, checked against each other and the configuration; an
-    engine that runs it is a subclass."""
+    engine that runs it is a subclass, which loads the checked bytes in `_load`."""
 
     def __init__(self, model_path: Path | str, metadata_path: Path | str | None, config: PipelineConfig) -> None:
         self.model_path = Path(model_path)
         self.metadata_path = Path(metadata_path) if metadata_path is not None else self.model_path.with_suffix(".json")
         try:
-            self.blob = self.model_path.read_bytes()
+            blob = self.model_path.read_bytes()
         except OSError as exc:
             raise ModelError(f"{self.model_path}: cannot read model ({exc.strerror})") from None
         self.metadata = _read_metadata(self.metadata_path)
         check_metadata(self.metadata, self.metadata_path, config)
-        self.digest = hashlib.sha256(self.blob).hexdigest()
+        self.digest = hashlib.sha256(blob).hexdigest()
         if self.digest != self.metadata["sha256"]:
             raise ModelError(
                 f"{self.model_path}: file hash {self.digest[:12]}... does not match {self.metadata_path.name}'s "
@@ -119,6 +119,11 @@ class CheckedModel(abc.ABC):
             )
         self.precision = metadata_precision(self.metadata, self.metadata_path)
         self.size = config.geometry.image_size
+        self._load(blob, config)
+
+    @abc.abstractmethod
+    def _load(self, blob: bytes, config: PipelineConfig) -> None:
+        """Make the engine from the model's checked bytes."""
 
     @abc.abstractmethod
     def __call__(self, image: np.ndarray) -> np.ndarray:
@@ -139,9 +144,7 @@ class CheckedModel(abc.ABC):
 class OnnxClassifier(CheckedModel):
     """The trained CNN in one onnxruntime session, created once. Not thread-safe (one buffer)."""
 
-    def __init__(self, model_path: Path | str, metadata_path: Path | str | None, config: PipelineConfig) -> None:
-        super().__init__(model_path, metadata_path, config)
-        blob, digest = self.blob, self.digest
+    def _load(self, blob: bytes, config: PipelineConfig) -> None:
         options = ort.SessionOptions()
         options.intra_op_num_threads = config.classifier.intra_op_threads
         options.inter_op_num_threads = 1
@@ -172,7 +175,7 @@ class OnnxClassifier(CheckedModel):
         self._buffer = np.zeros((1, 1, size, size), dtype=np.float32)
         self._plane = self._buffer[0, 0]
         log.info("CNN %s loaded (%s, sha256 %s..., %d intra-op thread(s))", self.model_path.name, self.precision,
-                 digest[:12], config.classifier.intra_op_threads)  # fmt: skip
+                 self.digest[:12], config.classifier.intra_op_threads)  # fmt: skip
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         self.check_image(image)
@@ -184,15 +187,14 @@ class OnnxClassifier(CheckedModel):
 class SparseClassifier(CheckedModel):
     """The fp32 model's network computed where the image has something (perception/sparse_cnn.py)."""
 
-    def __init__(self, model_path: Path | str, metadata_path: Path | str | None, config: PipelineConfig) -> None:
-        super().__init__(model_path, metadata_path, config)
+    def _load(self, blob: bytes, config: PipelineConfig) -> None:
         from efrs_service.perception.sparse_cnn import IMAGE_SIZE, NetworkError, SparseNetwork
 
         if self.size != IMAGE_SIZE:
             raise ModelError(f"{self.model_path}: the sparse engine computes {IMAGE_SIZE} x {IMAGE_SIZE} images, "
                              f"the configuration has {self.size}")  # fmt: skip
         try:
-            self._network = SparseNetwork(self.blob)
+            self._network = SparseNetwork(blob)
         except NetworkError as exc:
             raise ModelError(f"{self.model_path}: {exc}") from None
         log.info("CNN %s loaded (fp32, sparse engine, sha256 %s...)", self.model_path.name, self.digest[:12])
