@@ -59,7 +59,7 @@ HEADERS = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "efrs_service" 
 KERNELS = [
     Extension(f"efrs_service.perception.{name}", sources=[f"efrs_service/perception/{name}.c"],
               depends=HEADERS, extra_compile_args=["-O3", "-std=c99", "-Wall", "-Werror"])
-    for name in ("_edges", "_shape", "_sparse_cnn", "_stages")
+    for name in ("_edges", "_shape", "_sparse_cnn", "_stages", "_stairs")
 ]
 
 setup(cmdclass={"build_py": BuildPyWithBundle}, ext_modules=KERNELS)

@@ -17,6 +17,7 @@ from efrs_service.benchmarks.reference_edges import find_edges_in_rows as numpy_
 from efrs_service.config import load_config
 from efrs_service.perception.alignment import ground_rotation, slab_columns
 from efrs_service.perception.change_point import MAX_POINTS, EdgeKind, find_edges, find_edges_in_rows
+from tests.memory_support import bytes_grown
 from tests.test_countdown import FLOOR_Z, down_flight, ramp, surface, up_flight
 
 
@@ -114,13 +115,8 @@ def test_points_of_the_wrong_shape_are_refused() -> None:
 
 
 def test_repeated_calls_leak_no_memory() -> None:
-    """The C side allocates with PyMem (which tracemalloc sees) and must free all of it, and release
-    every buffer and reference it takes, on success, on None and on every error. Python's tuple
-    free list keeps up to 2000 freed tuples a size, which tracemalloc counts as live: the warm-up
-    fills it, so a leak shows as growth over the calls that follow."""
-    import gc
-    import tracemalloc
-
+    """The C side must free all it allocates, and release every buffer and reference it takes, on
+    success, on None and on every error (tests/memory_support.py)."""
     points = up_flight(np.random.default_rng(1), 1.0)
     x, z = np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1])
     bad_z = z.copy()
@@ -137,17 +133,5 @@ def test_repeated_calls_leak_no_memory() -> None:
             else:
                 raise AssertionError("a NaN height was accepted")
 
-    tracemalloc.start()
-    try:
-        calls(3000)
-        gc.collect()
-        before = tracemalloc.take_snapshot()
-        calls(1000)
-        gc.collect()
-        after = tracemalloc.take_snapshot()
-    finally:
-        tracemalloc.stop()
-    own = [tracemalloc.Filter(False, tracemalloc.__file__)]  # the snapshots' own bookkeeping
-    diff = after.filter_traces(own).compare_to(before.filter_traces(own), "lineno")
-    grown = sum(s.size_diff for s in diff)
-    assert grown < 10_000, f"{grown} bytes more after 3000 more calls: {[str(s) for s in diff[:3]]}"
+    grown, biggest = bytes_grown(calls, 3000, 1000)
+    assert grown < 10_000, f"{grown} bytes more after 1000 more calls: {biggest}"

@@ -86,6 +86,18 @@ def assert_stairs_close(new, old) -> None:
         assert (a.z_median, a.x_max, a.x_min) == pytest.approx((b.z_median, b.x_max, b.x_min), abs=FEATURE_ATOL)
 
 
+def assert_stairs_equal(new, old, context) -> None:
+    """Equal lines and decisions; width and height to 1e-12 m, the rounding of sums added in another order."""
+    assert (new is None) == (old is None), context
+    if new is None:
+        return
+    assert new.lines == old.lines, context
+    assert (new.width_m is None) == (old.width_m is None), context
+    if new.width_m is not None:
+        assert abs(new.width_m - old.width_m) <= 1e-12, context
+    assert abs(new.height_m - old.height_m) <= 1e-12, context
+
+
 def test_stages_match_the_reference_on_every_frame(frames) -> None:
     image_diffs = []
     stairs_found = 0
@@ -112,8 +124,8 @@ def test_stages_match_the_reference_on_every_frame(frames) -> None:
             assert new_slope == pytest.approx(old_slope, abs=FEATURE_ATOL), k
         d, min_points = CONFIG.stairs.inlier_distance_m, CONFIG.stairs.min_line_points
         new_stairs, old_stairs = estimate_stairs(points, d, min_points), reference.estimate_stairs(points, d, min_points)
-        # Exactly the same numbers: the stage adds the same floats in the same order.
-        assert new_stairs == old_stairs, k
+        # The same lines to the bit; the plane fit's sums run in another order (compiled).
+        assert_stairs_equal(new_stairs, old_stairs, k)
         # And on the new window, within the tolerance.
         assert_stairs_close(estimate_stairs(new.window.points, d, min_points), old_stairs)
         stairs_found += old_stairs is not None
@@ -304,7 +316,7 @@ def test_stairs_match_the_reference_on_synthetic_flights(dtype) -> None:
         z = np.floor(x / tread) * riser + rng.normal(0, rng.uniform(0.001, 0.01), n)
         points = np.vstack((np.column_stack((x, z)), rng.uniform(-0.5, 1.0, (n // 20, 2)))).astype(dtype)
         d = float(rng.choice([0.01, 0.02, 0.03]))
-        assert estimate_stairs(points, d, 10) == reference.estimate_stairs(points, d, 10), trial
+        assert_stairs_equal(estimate_stairs(points, d, 10), reference.estimate_stairs(points, d, 10), trial)
         for rows_per_band in (2, 3, 6, 8):
             new = tread_lines(points, d, 3, rows_per_band=rows_per_band)
             old = reference._tread_lines(reference._Grid(points, d, 0.01, rows_per_band), 3)

@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from efrs_service.benchmarks import reference, reference_edges, reference_shape
+from efrs_service.benchmarks import reference, reference_edges, reference_shape, reference_stairs
 from efrs_service.benchmarks.timing import BenchResult, summarize_ms
 from efrs_service.config import PipelineConfig, load_config
 from efrs_service.perception.alignment import ground_rotation, ground_slab, slab_columns
@@ -143,6 +143,10 @@ def run(quick: bool) -> list[BenchResult]:
             stair_windows, lambda w: estimate_stairs(w.points, d, min_points),
             lambda w: reference.estimate_stairs(w.points, d, min_points), repeat,
         ), median_max=0.1),
+        versus_reference("pipeline: stairs (C vs numpy)", interleaved_ms(
+            stair_windows, lambda w: estimate_stairs(w.points, d, min_points),
+            lambda w: reference_stairs.estimate_stairs(w.points, d, min_points), repeat,
+        )),
         # The unknown answer's window shape as every frame runs it (the window, and the slab's points
         # past its far end), compiled against its numpy form.
         versus_reference("pipeline: unknown checks (window shape, C vs numpy)", interleaved_ms(

@@ -13,14 +13,7 @@ import time
 import numpy as np
 
 from drivers.types import DepthFrame, ImuSample
-from efrs_service.config import PipelineConfig
-from efrs_service.perception.alignment import OrientationError
-from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
-from efrs_service.perception.estimate import Estimate, InvalidReason
-from efrs_service.perception.mount_refine import pitch_rotation
-from efrs_service.perception.pipeline import Pipeline, SideView, check_frame
-from efrs_service.perception.projection import Window
-from efrs_service.perception.stairs import (
+from efrs_service.benchmarks.reference_stairs import (
     StairEstimate,
     TreadLine,
     face_estimate,
@@ -29,6 +22,13 @@ from efrs_service.perception.stairs import (
     stair_dimensions,
     tread_end_in_view,
 )
+from efrs_service.config import PipelineConfig
+from efrs_service.perception.alignment import OrientationError
+from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
+from efrs_service.perception.estimate import Estimate, InvalidReason
+from efrs_service.perception.mount_refine import pitch_rotation
+from efrs_service.perception.pipeline import Pipeline, SideView, check_frame
+from efrs_service.perception.projection import Window
 
 
 def quaternion_to_matrix(q: tuple[float, float, float, float] | np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ typedef struct {
     int is_float;
 } Row;
 
-static double row_at(const Row *row, Py_ssize_t i) {
+static inline double row_at(const Row *row, Py_ssize_t i) {
     const char *item = row->data + i * row->stride;
     return row->is_float ? (double)*(const float *)item : *(const double *)item;
 }
@@ -41,7 +41,7 @@ static int get_row(PyObject *object, Py_buffer *view, Row *row, const char *func
 
 /* reference_shape.running_median5's min/max network, the ends repeated: the median of each value
    and its two neighbours either side. */
-static void running_median5(const double *values, Py_ssize_t n, double *out) {
+static inline void running_median5(const double *values, Py_ssize_t n, double *out) {
     if (n < 5) {
         memcpy(out, values, (size_t)n * sizeof(double));
         return;
