@@ -18,6 +18,7 @@ def test_pipeline_bench_reports_each_stage_against_the_reference() -> None:
         "pipeline: window + image (stage 3)",
         "pipeline: slope (stage 5)",
         "pipeline: stairs (stage 6)",
+        "pipeline: stairs (C vs numpy)",
         "pipeline: unknown checks (window shape, C vs numpy)",
         "pipeline: next change (edges + tracker)",
         "pipeline: next change's edge search (C vs numpy)",
@@ -32,6 +33,7 @@ def test_pipeline_bench_reports_each_stage_against_the_reference() -> None:
         assert math.isclose(r.extra["speedup"], r.extra["reference_median_ms"] / r.median, rel_tol=0.01, abs_tol=0.01)
     targets = {r.name: r.target for r in results}
     assert targets["pipeline: align + slab (stages 1-2)"] == "median <= 0.15 ms"
+    assert targets["pipeline: stairs (stage 6)"] == "median <= 0.1 ms"
     assert targets["pipeline: whole, without CNN"] == "median <= 0.35 ms, p99 <= 3 ms"
     assert targets["pipeline: next change (edges + tracker)"] == "median <= 0.1 ms"
 
