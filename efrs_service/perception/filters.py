@@ -7,6 +7,7 @@ in the past, so the causal form returns the same values that many frames late.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from typing import Protocol
@@ -39,9 +40,14 @@ class DecisionFilter(Protocol):
 
 def _check(probabilities: np.ndarray) -> np.ndarray:
     p = np.asarray(probabilities, dtype=np.float64)
-    if p.shape != (NUM_CLASSES,) or not np.all(np.isfinite(p)):
+    if p.shape != (NUM_CLASSES,) or not np.isfinite(p).all():
         raise ValueError(f"expected {NUM_CLASSES} finite class probabilities, got {p.tolist()}")
     return p
+
+
+def _unit(value: float) -> float:
+    """value clipped to [0, 1], as a float (np.clip's result for a finite one)."""
+    return float(min(1.0, max(0.0, value)))
 
 
 def _median_label(labels: Sequence[int]) -> int:
@@ -199,21 +205,21 @@ class HmmForwardFilter:
     def evidence_weight(self, window_far_m: float | None, camera_pitch_deg: float | None = None) -> float:
         """How much of a frame's evidence counts (see the class): 1 unless the weighting's input
         says the camera looks at the feet; 1 where that input is unknown."""
+        # Plain floats: numpy's scalar calls cost more than the HMM's own arithmetic (once a frame).
         if self.weighting == "pitch":
-            if camera_pitch_deg is None or not np.isfinite(camera_pitch_deg):
+            if camera_pitch_deg is None or not math.isfinite(camera_pitch_deg):
                 return 1.0
-            return float(np.clip((self.blind_pitch_deg - camera_pitch_deg) / (self.blind_pitch_deg - self.full_pitch_deg),
-                                 0.0, 1.0))  # fmt: skip
-        if self.weighting == "none" or window_far_m is None or not np.isfinite(window_far_m):
+            return _unit((self.blind_pitch_deg - camera_pitch_deg) / (self.blind_pitch_deg - self.full_pitch_deg))
+        if self.weighting == "none" or window_far_m is None or not math.isfinite(window_far_m):
             return 1.0
         if self.full_reach_m == self.blind_reach_m:
             return 1.0 if window_far_m >= self.full_reach_m else 0.0
-        return float(np.clip((window_far_m - self.blind_reach_m) / (self.full_reach_m - self.blind_reach_m), 0.0, 1.0))
+        return _unit((window_far_m - self.blind_reach_m) / (self.full_reach_m - self.blind_reach_m))
 
     def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
                camera_pitch_deg: float | None = None) -> int:  # fmt: skip
         p = _check(probabilities)
-        likelihood = np.clip(p, 0.0, None) + self.min_likelihood
+        likelihood = np.maximum(p, 0.0) + self.min_likelihood
         weight = self.evidence_weight(window_far_m, camera_pitch_deg)
         if weight < 1.0:
             # Tempered evidence: a weight of 0 leaves the prior as it is.
