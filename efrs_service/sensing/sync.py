@@ -175,6 +175,10 @@ def _lerp3(
     return (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2]))
 
 
+def _device_time(sample: ImuSample) -> int:
+    return sample.device_time_ns
+
+
 def interpolate_at(samples: list[ImuSample], device_time_ns: int, max_age_ns: int) -> ImuSample | None:
     """The orientation at `device_time_ns` (IMU clock) from `samples` sorted by device time.
 
@@ -184,8 +188,7 @@ def interpolate_at(samples: list[ImuSample], device_time_ns: int, max_age_ns: in
     """
     if not samples:
         return None
-    times = [s.device_time_ns for s in samples]
-    i = bisect.bisect_right(times, device_time_ns)
+    i = bisect.bisect_right(samples, device_time_ns, key=_device_time)  # no list of every time per frame
     if i == 0:
         return None
     a = samples[i - 1]
