@@ -139,12 +139,12 @@ pipeline:
   classifier:
     # fp32: the network as trained (models/efrs_cnn.onnx); int8: its static int8 quantization
     # (models/efrs_cnn_int8.onnx, made by `efrs quantize`); figures for both in models/README.md.
-    # int8: 1.7x faster (0.31 vs 0.53 ms), the same accuracy on the evaluation walks and 100 % on the
-    # paper database.
     precision: int8
-    # engine: sparse               # with precision: fp32: the fp32 network computed only where the image has
-    #                              # something (models/README.md, "The sparse engine"): ~4x faster than int8
-    #                              # here, fp32's accuracy (0.27 points below int8 on the randomised walks)
+    # sparse: the network computed where the binary image has something (perception/sparse_cnn.py):
+    # ~0.1 ms against onnxruntime's 0.42 (int8) / 0.64 (fp32) here. With int8 it computes the model as
+    # onnxruntime does on x86-64 with AVX2, the arithmetic of the evaluation's figures, on every CPU
+    # (onnxruntime's own int8 output differs on other CPUs); onnxruntime: the model as a whole graph.
+    engine: sparse
     # model: models/my_cnn.onnx    # instead of the shipped model of `precision`; metadata beside it (.json)
     intra_op_threads: 1
 

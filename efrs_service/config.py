@@ -284,8 +284,9 @@ class ClassifierConfig(_Strict):
     metadata: Path | None = Field(None, description="the model's JSON metadata (default: the model path with .json)")
     intra_op_threads: int = Field(1, ge=1, le=64, description="onnxruntime threads for one inference")
     engine: Literal["onnxruntime", "sparse"] = Field(
-        "onnxruntime", description="onnxruntime: the model as a whole graph; sparse: the fp32 network computed only "
-        "where the binary image has something (perception/sparse_cnn.py), same probabilities to float32 rounding"
+        "onnxruntime", description="onnxruntime: the model as a whole graph; sparse: the network computed only where "
+        "the binary image has something (perception/sparse_cnn.py), onnxruntime's probabilities to float32 rounding "
+        "(int8: as onnxruntime computes it on x86-64 with AVX2, on every CPU)"
     )
 
     @model_validator(mode="before")
@@ -298,13 +299,6 @@ class ClassifierConfig(_Strict):
             if isinstance(precision, str) and precision in SHIPPED_MODELS:
                 return {**data, "model": str(SHIPPED_MODELS[precision])}
         return data
-
-    @model_validator(mode="after")
-    def _sparse_runs_fp32(self) -> ClassifierConfig:
-        if self.engine == "sparse" and self.precision != "fp32":
-            raise ValueError(f"engine: sparse computes the fp32 network; precision is {self.precision!r} "
-                             "(set precision: fp32, or engine: onnxruntime for the int8 model)")  # fmt: skip
-        return self
 
     @property
     def model_path(self) -> Path:

@@ -10,7 +10,7 @@ import onnx
 import pytest
 from onnx import helper, numpy_helper
 
-from efrs_service.config import ConfigError, PipelineConfig, parse_config
+from efrs_service.config import PipelineConfig, parse_config
 from efrs_service.perception import _sparse_cnn
 from efrs_service.perception.classifier import OnnxClassifier, SparseClassifier, load_classifier
 from efrs_service.perception.sparse_cnn import NetworkError, SparseNetwork
@@ -72,11 +72,12 @@ def test_equals_onnxruntime_on_made_up_images(sparse, onnx_fp32) -> None:
     np.testing.assert_array_equal(sparse(images[2]), sparse(images[2]))
 
 
-def test_the_config_selects_the_engine_and_refuses_it_for_int8() -> None:
+def test_the_config_selects_the_engine_for_either_precision() -> None:
     assert _config().classifier.engine == "onnxruntime"
-    with pytest.raises(ConfigError, match="engine: sparse computes the fp32 network; precision is 'int8'"):
-        _config(precision="int8", engine="sparse")
+    assert _config(precision="int8", engine="sparse").classifier.engine == "sparse"
     assert _config(precision="int8").with_precision("fp32", "sparse").classifier.engine == "sparse"
+    assert SparseNetwork(FP32.read_bytes()).precision == "fp32"
+    assert SparseNetwork(INT8.read_bytes()).precision == "int8"
 
 
 def test_an_image_of_another_size_is_refused(sparse) -> None:
@@ -84,8 +85,8 @@ def test_an_image_of_another_size_is_refused(sparse) -> None:
         sparse(np.zeros((99, 100), np.uint8))
 
 
-def _model_bytes(change) -> bytes:
-    model = onnx.load(FP32)
+def _model_bytes(change, path=FP32) -> bytes:
+    model = onnx.load(path)
     change(model.graph)
     return model.SerializeToString()
 
@@ -103,7 +104,7 @@ def _first_conv_weight(graph) -> str:
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        (lambda g: g.node.remove(g.node[-1]), r"layers are \[.*\], the sparse engine computes"),
+        (lambda g: g.node.remove(g.node[-1]), r"layers are \[.*\], the sparse engine computes .* \(fp32\) or"),
         (lambda g: _replace_initialiser(g, _first_conv_weight(g), np.zeros((8, 1, 3, 3), np.float32)),
          r"weights have shapes \[\(8, 1, 3, 3\)"),
         (lambda g: g.node[0].attribute.extend([helper.make_attribute("group", 2)]) or None,
@@ -115,9 +116,7 @@ def test_a_network_it_cannot_compute_is_refused(change, message) -> None:
         SparseNetwork(_model_bytes(change))
 
 
-def test_the_int8_model_and_garbage_are_refused() -> None:
-    with pytest.raises(NetworkError, match="layers are"):
-        SparseNetwork(INT8.read_bytes())
+def test_garbage_is_refused() -> None:
     with pytest.raises(NetworkError, match="not an ONNX model"):
         SparseNetwork(b"not a model")
 

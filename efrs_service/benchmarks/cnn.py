@@ -1,5 +1,5 @@
 """The CNN alone, each engine interleaved image by image (onnxruntime fp32 and int8 with one intra-op
-thread, the sparse fp32 engine), and the whole pipeline with the configured one."""
+thread, the sparse engine on either model), and the whole pipeline with the configured one."""
 
 from __future__ import annotations
 
@@ -23,8 +23,8 @@ log = logging.getLogger(__name__)
 
 # Per image, one intra-op thread: fp32 the first model card's target, int8 the quantization's (issue
 # 13's for the CNN, which the sparse engine takes on in fp32).
-MEDIAN_MAX_MS = {"fp32": 0.5, "int8": 0.15, "fp32 sparse": 0.15}
-ENGINES = (("fp32", "onnxruntime"), ("int8", "onnxruntime"), ("fp32", "sparse"))
+MEDIAN_MAX_MS = {"fp32": 0.5, "int8": 0.15, "fp32 sparse": 0.15, "int8 sparse": 0.15}
+ENGINES = (("fp32", "onnxruntime"), ("int8", "onnxruntime"), ("fp32", "sparse"), ("int8", "sparse"))
 # Issue 13: the whole pipeline with its CNN, per frame.
 WHOLE_MEDIAN_MAX_MS, WHOLE_P99_MAX_MS = 0.6, 1.2
 # A camera at 45 fps: what the live loop sees between frames.

@@ -13,8 +13,26 @@ dx, the ONNX kernel's row and column); fc [625 positions][5][64]. The empty imag
 (after pooling 1: the same everywhere), p2 [2500][32] (conv 2 before its ReLU), e2 [625][32]
 (after pooling 2), p3 [625][64] (conv 3 before its ReLU), logits0 [5].
 
-network(w1, b1, e1, w2, p2, e2, w3, p3, fc, logits0) -> capsule   (the arrays are copied)
+network(w1, b1, e1, w2, p2, e2, w3, p3, fc, logits0[, quantized]) -> capsule   (the arrays are copied)
 classify(capsule, image, out): image (100, 100) uint8, C-contiguous; out: 5 float32 probabilities.
+
+With `quantized` (float64: s1, m2[32], m3[64], fc_scale[5], fc_bias[5], acc0[5]) it computes the
+int8 model (efrs_cnn_int8.onnx) as onnxruntime computes it on x86-64 with AVX2: conv 1 in float32;
+its pooled output quantized to uint8 (round(v / s1), zero point 0); convs 2 and 3 as integer sums
+of uint8 activations times int8 weights plus the int32 bias, requantized to uint8 as
+round(float(acc) * m[c]); the fully connected layer's integer sum scaled by fc_scale plus
+fc_bias. Then the arrays hold integers: w2, w3, fc the int8 weights (fc's in the int8 model's
+channels-last order), p2, p3 the empty image's integer sums, e1, e2 its uint8 activations;
+logits0 is unused (acc0 holds the empty image's fully connected sums). Every sum stays below 2^24,
+so float32 adds them exactly in any order (sparse_cnn.py checks the bound from the weights); the
+fully connected sum is carried in double every 32 positions for the same reason.
+
+onnxruntime's u8s8 kernels on AVX2 (vpmaddubsw) add the products of each pair of adjacent input
+channels in int16 with saturation before widening; measured: with that rule, numpy reproduces its
+every requantized value on the recordings, without it ~1 in 10^5 differs, by up to 12. So the
+engine adds, where a pair's products can pass 32767, the saturated pair minus the plain one
+(`saturate_pairs`): the figures in models/evaluation are those of that arithmetic, and the
+engine gives them on every CPU, where onnxruntime's own int8 output depends on the CPU's kernels.
 */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -29,6 +47,9 @@ classify(capsule, image, out): image (100, 100) uint8, C-contiguous; out: 5 floa
 #define C3 64
 #define K 5
 #define CAPSULE "efrs_service.perception._sparse_cnn.Network"
+#define N_QUANTIZED (1 + C2 + C3 + 3 * K)
+#define INT16_MAX_ 32767
+#define FC_FLUSH 32 /* positions summed in float32 before the double: 32 x 8 x 255 x 127 < 2^24 */
 
 enum { W1, B1, E1, W2, P2, E2, W3, P3, FC, LOGITS0, N_ARRAYS };
 static const Py_ssize_t SIZES[N_ARRAYS] = {9 * C1, C1, C1, 9 * C1 * C2, S2 * S2 * C2, S3 * S3 * C2,
@@ -45,7 +66,18 @@ typedef struct {
     float delta1[S2 * S2][C1], delta2[S3 * S3][C2];
     int active1[S2 * S2], active2[S3 * S3];
     unsigned call;
+    int quantized;
+    float s1, m2[C2], m3[C3];
+    float pair_max2[C1], pair_max3[C2]; /* each input channel's largest |weight| over taps and outputs */
+    double fc_scale[K], fc_bias[K], acc0[K];
 } Network;
+
+/* uint8 requantization as onnxruntime's: round half to even, saturated to 0..255 (the zero point is
+   0, so the low end is the ReLU). */
+static inline float to_uint8(float v) {
+    float q = rintf(v);
+    return q < 0.0f ? 0.0f : q > 255.0f ? 255.0f : q;
+}
 
 static void free_network(PyObject *capsule) {
     Network *net = PyCapsule_GetPointer(capsule, CAPSULE);
@@ -60,7 +92,8 @@ static void free_network(PyObject *capsule) {
    blocks whose value differs as (index, delta). `size` is even. */
 static int pool_deltas(int size, int c, const float *y, const unsigned *stamp, unsigned call, const float *base,
                        int base_stride, const int *touched, int n_touched, unsigned *pooled, int *blocks,
-                       const float *empty, int empty_stride, float *delta, int *active) {
+                       const float *empty, int empty_stride, float *delta, int *active, float divisor,
+                       const float *multipliers) {
     int n_blocks = 0, n_active = 0, half = size / 2;
     for (int t = 0; t < n_touched; t++) {
         int p = touched[t], b = (p / size / 2) * half + (p % size) / 2;
@@ -77,6 +110,13 @@ static int pool_deltas(int size, int c, const float *y, const unsigned *stamp, u
             const float *v = stamp[p] == call ? y + (Py_ssize_t)p * c : base + (Py_ssize_t)p * base_stride;
             for (int ch = 0; ch < c; ch++) value[ch] = v[ch] > value[ch] ? v[ch] : value[ch];
         }
+        /* int8: uint8 activations, quantized after the pooling (conv 1: the pooled float, as
+           QuantizeLinear divides) or requantized (an integer sum times its channel's multiplier;
+           rounding is monotonic, so the maximum of the quantized values is this). */
+        if (divisor != 0.0f)
+            for (int ch = 0; ch < c; ch++) value[ch] = to_uint8(value[ch] / divisor);
+        else if (multipliers)
+            for (int ch = 0; ch < c; ch++) value[ch] = to_uint8(value[ch] * multipliers[ch]);
         const float *e = empty + (Py_ssize_t)b * empty_stride;
         float *d = delta + (Py_ssize_t)n_active * c;
         int differs = 0;
@@ -86,6 +126,39 @@ static int pool_deltas(int size, int c, const float *y, const unsigned *stamp, u
     return n_active;
 }
 
+/* The int16 saturation of onnxruntime's u8s8 pair sums (see the top): input position (row, col)
+   changed from the activations `old` to `now` (c_in each); for every output position it reaches
+   and every input channel pair whose products can pass int16, add to y (already initialised by
+   scatter) sat(w_a a + w_b b) - (w_a a + w_b b) for the new values minus the same for the old. A
+   pair's bound uses its channels' largest weights, so most pairs are passed over at once. */
+static void saturate_pairs(int row, int col, int size, const float *now, const float *old, int c_in, int c_out,
+                           const float *weights, const float *pair_max, float *y) {
+    for (int c = 0; c < c_in; c += 2) {
+        float reach_now = pair_max[c] * now[c] + pair_max[c + 1] * now[c + 1];
+        float reach_old = pair_max[c] * old[c] + pair_max[c + 1] * old[c + 1];
+        if (reach_now <= INT16_MAX_ && reach_old <= INT16_MAX_) continue;
+        for (int dy = 0; dy < 3; dy++) {
+            int out_row = row - (dy - 1);
+            if (out_row < 0 || out_row >= size) continue;
+            for (int dx = 0; dx < 3; dx++) {
+                int out_col = col - (dx - 1);
+                if (out_col < 0 || out_col >= size) continue;
+                const float *wa = weights + ((Py_ssize_t)(3 * dy + dx) * c_in + c) * c_out, *wb = wa + c_out;
+                float *target = y + (Py_ssize_t)(out_row * size + out_col) * c_out;
+                for (int o = 0; o < c_out; o++) {
+                    float correction = 0.0f;
+                    for (int version = 0; version < 2; version++) {
+                        const float *x = version ? old : now;
+                        float sum = wa[o] * x[c] + wb[o] * x[c + 1]; /* integers, exact */
+                        float saturated = sum > INT16_MAX_ ? INT16_MAX_ : sum < -INT16_MAX_ - 1 ? -INT16_MAX_ - 1 : sum;
+                        correction += version ? sum - saturated : saturated - sum;
+                    }
+                    target[o] += correction;
+                }
+            }
+        }
+    }
+}
 
 #define LANES 4
 #define TARGET
@@ -123,11 +196,54 @@ static int float_buffer(PyObject *object, Py_buffer *view, Py_ssize_t count, int
     return 0;
 }
 
+static int quantized_parameters(Network *net, PyObject *object) {
+    Py_buffer view;
+    if (!PyObject_CheckBuffer(object) || PyObject_GetBuffer(object, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyErr_Clear();
+        PyErr_SetString(PyExc_TypeError, "_sparse_cnn: quantized must be a C-contiguous float64 array");
+        return -1;
+    }
+    const char *format = view.format ? view.format : "B";
+    if (*format == '<' || *format == '=' || *format == '@') format++;
+    if (strcmp(format, "d") != 0 || view.len != N_QUANTIZED * (Py_ssize_t)sizeof(double)) {
+        PyErr_Format(PyExc_ValueError, "_sparse_cnn: quantized must hold %d float64 values, got %zd bytes of format '%s'",
+                     N_QUANTIZED, view.len, view.format ? view.format : "B");
+        PyBuffer_Release(&view);
+        return -1;
+    }
+    const double *q = view.buf;
+    net->quantized = 1, net->s1 = (float)q[0];
+    for (int c = 0; c < C2; c++) net->m2[c] = (float)q[1 + c];
+    for (int c = 0; c < C3; c++) net->m3[c] = (float)q[1 + C2 + c];
+    for (int k = 0; k < K; k++) {
+        net->fc_scale[k] = q[1 + C2 + C3 + k], net->fc_bias[k] = q[1 + C2 + C3 + K + k];
+        net->acc0[k] = q[1 + C2 + C3 + 2 * K + k];
+    }
+    PyBuffer_Release(&view);
+    for (int c = 0; c < C1; c++) { /* the largest |w| of each input channel over taps and outputs */
+        float most = 0.0f;
+        for (int t = 0; t < 9; t++)
+            for (int o = 0; o < C2; o++) most = fmaxf(most, fabsf(net->a[W2][(t * C1 + c) * C2 + o]));
+        net->pair_max2[c] = most;
+    }
+    for (int c = 0; c < C2; c++) {
+        float most = 0.0f;
+        for (int t = 0; t < 9; t++)
+            for (int o = 0; o < C3; o++) most = fmaxf(most, fabsf(net->a[W3][(t * C2 + c) * C3 + o]));
+        net->pair_max3[c] = most;
+    }
+    if (!(net->s1 > 0.0f)) {
+        PyErr_SetString(PyExc_ValueError, "_sparse_cnn: the int8 model's first activation scale must be positive");
+        return -1;
+    }
+    return 0;
+}
+
 static PyObject *network(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     (void)self;
-    if (nargs != N_ARRAYS) {
-        PyErr_Format(PyExc_TypeError, "network takes %d arrays (w1, b1, e1, w2, p2, e2, w3, p3, fc, logits0), got %zd",
-                     N_ARRAYS, nargs);
+    if (nargs != N_ARRAYS && nargs != N_ARRAYS + 1) {
+        PyErr_Format(PyExc_TypeError, "network takes %d arrays (w1, b1, e1, w2, p2, e2, w3, p3, fc, logits0) and, for "
+                     "the int8 model, a float64 array of its scales; got %zd", N_ARRAYS, nargs);
         return NULL;
     }
     Network *net = PyMem_Calloc(1, sizeof(Network));
@@ -143,6 +259,7 @@ static PyObject *network(PyObject *self, PyObject *const *args, Py_ssize_t nargs
             goto fail;
         }
     }
+    if (nargs == N_ARRAYS + 1 && quantized_parameters(net, args[N_ARRAYS]) < 0) goto fail;
     PyObject *capsule = PyCapsule_New(net, CAPSULE, free_network);
     if (capsule) return capsule;
 fail:

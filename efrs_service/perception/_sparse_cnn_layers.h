@@ -80,31 +80,49 @@ TARGET static void NAME(run)(Network *net, const unsigned char *image, float *ou
         NAME(scatter)(p / S1, p % S1, S1, &value, 1, C1, a[W1], a[B1], 0, &net->y1[0][0], net->stamp1, net->touched1, &n1,
                 call);
     }
+    int q = net->quantized;
     int m1 = pool_deltas(S1, C1, &net->y1[0][0], net->stamp1, call, a[B1], 0, net->touched1, n1, net->pool1,
-                         net->blocks1, a[E1], 0, &net->delta1[0][0], net->active1);
+                         net->blocks1, a[E1], 0, &net->delta1[0][0], net->active1, q ? net->s1 : 0.0f, NULL);
     for (int k = 0; k < m1; k++) {
         int b = net->active1[k];
         NAME(scatter)(b / S2, b % S2, S2, net->delta1[k], C1, C2, a[W2], a[P2], C2, &net->y2[0][0], net->stamp2,
                 net->touched2, &n2, call);
+        if (q) {
+            float now[C1];
+            for (int c = 0; c < C1; c++) now[c] = a[E1][c] + net->delta1[k][c];
+            saturate_pairs(b / S2, b % S2, S2, now, a[E1], C1, C2, a[W2], net->pair_max2, &net->y2[0][0]);
+        }
     }
     int m2 = pool_deltas(S2, C2, &net->y2[0][0], net->stamp2, call, a[P2], C2, net->touched2, n2, net->pool2,
-                         net->blocks2, a[E2], C2, &net->delta2[0][0], net->active2);
+                         net->blocks2, a[E2], C2, &net->delta2[0][0], net->active2, 0.0f, q ? net->m2 : NULL);
     for (int k = 0; k < m2; k++) {
         int b = net->active2[k];
         NAME(scatter)(b / S3, b % S3, S3, net->delta2[k], C2, C3, a[W3], a[P3], C3, &net->y3[0][0], net->stamp3,
                 net->touched3, &n3, call);
+        if (q) {
+            const float *old = a[E2] + (Py_ssize_t)b * C2;
+            float now[C2];
+            for (int c = 0; c < C2; c++) now[c] = old[c] + net->delta2[k][c];
+            saturate_pairs(b / S3, b % S3, S3, now, old, C2, C3, a[W3], net->pair_max3, &net->y3[0][0]);
+        }
     }
     /* The fully connected layer: the empty image's logits plus each touched position's change,
        eight channels at a time into one accumulator per class. */
     VF acc[K] = {{0}};
+    double carried[K] = {0}; /* int8: the exact integer sums, FC_FLUSH positions at a time */
     for (int t = 0; t < n3; t++) {
         int p = net->touched3[t];
         const float *y = net->y3[p], *base = a[P3] + (Py_ssize_t)p * C3, *w = a[FC] + (Py_ssize_t)p * K * C3;
         for (int o = 0; o < C3; o += LANES) {
             VF now, empty, zero = {0};
             memcpy(&now, y + o, sizeof now), memcpy(&empty, base + o, sizeof empty);
-            now = (VF)((VI)now & (now > zero)); /* ReLU, by the comparison's mask */
-            empty = (VF)((VI)empty & (empty > zero));
+            if (q) {
+                for (int lane = 0; lane < LANES; lane++)
+                    now[lane] = to_uint8(now[lane] * net->m3[o + lane]), empty[lane] = to_uint8(empty[lane] * net->m3[o + lane]);
+            } else {
+                now = (VF)((VI)now & (now > zero)); /* ReLU, by the comparison's mask */
+                empty = (VF)((VI)empty & (empty > zero));
+            }
             VF d = now - empty;
             for (int k = 0; k < K; k++) {
                 VF weights;
@@ -112,9 +130,19 @@ TARGET static void NAME(run)(Network *net, const unsigned char *image, float *ou
                 acc[k] += d * weights;
             }
         }
+        if (q && (t % FC_FLUSH == FC_FLUSH - 1 || t == n3 - 1)) {
+            for (int k = 0; k < K; k++) {
+                for (int lane = 0; lane < LANES; lane++) carried[k] += acc[k][lane];
+                acc[k] = (VF){0};
+            }
+        }
     }
     double logits[K];
     for (int k = 0; k < K; k++) {
+        if (q) {
+            logits[k] = (net->acc0[k] + carried[k]) * net->fc_scale[k] + net->fc_bias[k];
+            continue;
+        }
         float sum = a[LOGITS0][k];
         for (int lane = 0; lane < LANES; lane++) sum += acc[k][lane];
         logits[k] = sum;

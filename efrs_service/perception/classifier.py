@@ -185,7 +185,8 @@ class OnnxClassifier(CheckedModel):
 
 
 class SparseClassifier(CheckedModel):
-    """The fp32 model's network computed where the image has something (perception/sparse_cnn.py)."""
+    """The model's network computed where the image has something (perception/sparse_cnn.py): the
+    fp32 model, or the int8 one in the integer arithmetic its figures were measured with."""
 
     def _load(self, blob: bytes, config: PipelineConfig) -> None:
         from efrs_service.perception.sparse_cnn import IMAGE_SIZE, NetworkError, SparseNetwork
@@ -197,7 +198,11 @@ class SparseClassifier(CheckedModel):
             self._network = SparseNetwork(blob)
         except NetworkError as exc:
             raise ModelError(f"{self.model_path}: {exc}") from None
-        log.info("CNN %s loaded (fp32, sparse engine, sha256 %s...)", self.model_path.name, self.digest[:12])
+        precision = config.classifier.precision
+        if self._network.precision != precision:
+            raise ModelError(f"{self.model_path}: its graph is the {self._network.precision} network, but "
+                             f"pipeline.classifier.precision is {precision!r}")  # fmt: skip
+        log.info("CNN %s loaded (%s, sparse engine, sha256 %s...)", self.model_path.name, precision, self.digest[:12])
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         self.check_image(image)
