@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import pkgutil
 import sys
 from collections.abc import Sequence
@@ -41,7 +42,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# The perception runs small matrices on one thread; OpenBLAS's worker threads bring nothing to
+# them, and after each call they spin waiting for more work: measured, a core's third while the
+# pipeline runs, on a 2-core machine (or a prosthesis's board) that the service shares. Set before
+# the subcommands import numpy; an explicit setting in the environment wins.
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    for var in BLAS_THREADS:
+        os.environ.setdefault(var, "1")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    one_blas_thread()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

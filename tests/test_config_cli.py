@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -105,3 +106,31 @@ def test_help_says_what_the_tool_does(capsys) -> None:
     assert "prosthesis" in description and "depth camera" in description and "IMU" in description
     assert "lives in" not in description and "efrs_service/" not in description
     assert description.rstrip().endswith("offline.")
+
+
+def test_efrs_runs_numpy_with_one_blas_thread() -> None:
+    """OpenBLAS's workers spin after every call (measured: `efrs serve` at 38 % of a core with two
+    of them, 15 % with one), so `efrs` sets one thread before any subcommand imports numpy. The
+    check: a BLAS-heavy loop in a process that went through `efrs`'s entry point uses at most
+    one core, where two threads would take about two."""
+    script = (
+        "import os, sys, time\n"
+        "from efrs_service import cli\n"
+        "assert 'numpy' not in sys.modules, 'numpy came in before the entry point'\n"
+        "try:\n"
+        "    cli.main(['--version'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "import numpy as np\n"
+        "print(' '.join(os.environ[v] for v in cli.BLAS_THREADS))\n"
+        "a = np.random.default_rng(0).random((400, 400))\n"
+        "wall, cpu = time.perf_counter(), time.process_time()\n"
+        "for _ in range(40):\n"
+        "    a = a @ a / 400.0\n"
+        "print(round((time.process_time() - cpu) / (time.perf_counter() - wall), 2))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120, check=True)
+    threads, cores = out.stdout.splitlines()[-2:]
+    assert threads == "1 1 1", out.stdout
+    assert float(cores) <= 1.3, f"{cores} cores busy for a one-thread loop"
