@@ -137,3 +137,35 @@ def test_near_line_refuses_bad_input_by_name() -> None:
         near_line(np.zeros(2), np.zeros(3), 0.5)
     with pytest.raises(TypeError, match="near_line: x must be a 1-D float32 or float64 array"):
         near_line(np.zeros(2, np.int32), np.zeros(2), 0.5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(2, 20_000), slope=st.floats(-0.3, 0.3), noise_m=st.floats(0.0, 0.05), seed=st.integers(0, 2**31),
+       float64=st.booleans())  # fmt: skip
+def test_the_slope_is_the_numpy_fit(n, slope, noise_m, seed, float64) -> None:
+    from efrs_service.benchmarks import reference
+    from efrs_service.perception.slope import slope_deg
+
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0.2, 1.2, n)
+    points = np.column_stack((x, slope * x + rng.normal(0.0, noise_m + 1e-9, n))).astype(np.float64 if float64 else np.float32)
+    expected = reference.slope_deg(points)
+    assert expected is not None
+    assert slope_deg(points) == pytest.approx(expected, abs=1e-9)
+    assert slope_deg(np.asfortranarray(points)) == pytest.approx(expected, abs=1e-9)  # any stride
+
+
+def test_the_slope_of_too_little_or_no_extent_is_none_and_bad_input_is_refused() -> None:
+    from efrs_service.perception._shape import line_slope
+    from efrs_service.perception.slope import slope_deg
+
+    assert slope_deg(np.zeros((1, 2), np.float32)) is None
+    assert slope_deg(np.zeros((0, 2), np.float32)) is None
+    assert slope_deg(np.array([[0.5, 0.0], [0.5, 0.3], [0.5, -0.1]], np.float32)) is None  # a vertical line
+    assert slope_deg(np.array([[0.0, 0.0], [1.0, 1.0]])) == pytest.approx(45.0)
+    with pytest.raises(ValueError, match="line_slope: the points are not all finite"):
+        slope_deg(np.array([[0.0, 0.0], [1.0, np.nan], [2.0, 1.0]], np.float32))
+    with pytest.raises(ValueError, match="x and z need the same number of values, got 3 and 2"):
+        line_slope(np.zeros(3, np.float32), np.zeros(2, np.float32))
+    with pytest.raises(TypeError, match="line_slope: x must be a 1-D float32 or float64 array"):
+        line_slope([0.0, 1.0], np.zeros(2, np.float32))

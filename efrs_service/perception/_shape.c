@@ -321,7 +321,81 @@ done:
     return result;
 }
 
+/* Stage 5's slope (slope.slope_deg): the least-squares line of z on x through every point, in
+   degrees, or None when x does not vary (sxx < 1e-9) or there are fewer than 2 points. In double
+   from the rows' own values, as the numpy form; the sums run in order, where numpy's are pairwise
+   and BLAS's: equal to ~1e-12 degrees. Two passes, no copy of the window. */
+static PyObject *line_slope(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 2) {
+        PyErr_Format(PyExc_TypeError, "line_slope takes 2 arguments (x, z), got %zd", nargs);
+        return NULL;
+    }
+    Py_buffer xv, zv;
+    Row xs, zs;
+    if (get_row(args[0], &xv, &xs, "line_slope", "x") < 0) return NULL;
+    if (get_row(args[1], &zv, &zs, "line_slope", "z") < 0) {
+        PyBuffer_Release(&xv);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t n = xv.shape[0];
+    if (zv.shape[0] != n) {
+        PyErr_Format(PyExc_ValueError, "line_slope: x and z need the same number of values, got %zd and %zd", n,
+                     zv.shape[0]);
+        goto done;
+    }
+    if (n < 2) {
+        result = Py_NewRef(Py_None);
+        goto done;
+    }
+    double sum_x = 0.0, sum_z = 0.0, sxx = 0.0, sxz = 0.0, mean_x, mean_z;
+    if (xs.is_float && zs.is_float) {
+        /* The pipeline's windows: float32 rows, four sums of each in flight (one would wait on
+           each add's latency in turn). */
+        const char *xb = xs.data, *zb = zs.data;
+        double ax[4] = {0}, az[4] = {0}, axx[4] = {0}, axz[4] = {0};
+#define X_AT(i) ((double)*(const float *)(xb + (i) * xs.stride))
+#define Z_AT(i) ((double)*(const float *)(zb + (i) * zs.stride))
+        Py_ssize_t i = 0;
+        for (; i + 4 <= n; i += 4)
+            for (int k = 0; k < 4; k++) ax[k] += X_AT(i + k), az[k] += Z_AT(i + k);
+        for (; i < n; i++) ax[0] += X_AT(i), az[0] += Z_AT(i);
+        mean_x = ((ax[0] + ax[1]) + (ax[2] + ax[3])) / (double)n, mean_z = ((az[0] + az[1]) + (az[2] + az[3])) / (double)n;
+        for (i = 0; i + 4 <= n; i += 4)
+            for (int k = 0; k < 4; k++) {
+                double dx = X_AT(i + k) - mean_x;
+                axx[k] += dx * dx, axz[k] += dx * (Z_AT(i + k) - mean_z);
+            }
+        for (; i < n; i++) {
+            double dx = X_AT(i) - mean_x;
+            axx[0] += dx * dx, axz[0] += dx * (Z_AT(i) - mean_z);
+        }
+#undef X_AT
+#undef Z_AT
+        sxx = (axx[0] + axx[1]) + (axx[2] + axx[3]), sxz = (axz[0] + axz[1]) + (axz[2] + axz[3]);
+    } else {
+        for (Py_ssize_t i = 0; i < n; i++) sum_x += row_at(&xs, i), sum_z += row_at(&zs, i);
+        mean_x = sum_x / (double)n, mean_z = sum_z / (double)n;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double dx = row_at(&xs, i) - mean_x;
+            sxx += dx * dx, sxz += dx * (row_at(&zs, i) - mean_z);
+        }
+    }
+    if (!isfinite(sxx) || !isfinite(sxz)) {
+        PyErr_SetString(PyExc_ValueError, "line_slope: the points are not all finite");
+        goto done;
+    }
+    result = sxx < 1e-9 ? Py_NewRef(Py_None) : PyFloat_FromDouble(atan(sxz / sxx) * (180.0 / Py_MATH_PI));
+done:
+    PyBuffer_Release(&xv);
+    PyBuffer_Release(&zv);
+    return result;
+}
+
 static PyMethodDef methods[] = {
+    {"line_slope", (PyCFunction)(void (*)(void))line_slope, METH_FASTCALL,
+     "line_slope(x, z) -> degrees of the least-squares line z(x), or None"},
     {"window_shape", (PyCFunction)(void (*)(void))window_shape, METH_FASTCALL,
      "window_shape(x, z, beyond_x, beyond_z, beyond_after, beyond_to) -> (extent_m, tallest_face_m, floor_depth_m, "
      "fall_after_rise_m, single_step_m, levels)"},
