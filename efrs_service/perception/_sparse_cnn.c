@@ -70,13 +70,16 @@ typedef struct {
     float s1, m2[C2], m3[C3];
     float pair_max2[C1], pair_max3[C2]; /* each input channel's largest |weight| over taps and outputs */
     double fc_scale[K], fc_bias[K], acc0[K];
+    float q3e[S3 * S3][C3]; /* the empty image's uint8 activations after conv 3 */
 } Network;
 
 /* uint8 requantization as onnxruntime's: round half to even, saturated to 0..255 (the zero point is
    0, so the low end is the ReLU). */
 static inline float to_uint8(float v) {
-    float q = rintf(v);
-    return q < 0.0f ? 0.0f : q > 255.0f ? 255.0f : q;
+    /* Clamped first (the same for integer bounds), then rounded by adding and taking away 2^23,
+       where float32's spacing is 1: rintf is a library call on x86-64's baseline. */
+    float clamped = v < 0.0f ? 0.0f : v > 255.0f ? 255.0f : v;
+    return (clamped + 8388608.0f) - 8388608.0f;
 }
 
 static void free_network(PyObject *capsule) {
@@ -232,6 +235,8 @@ static int quantized_parameters(Network *net, PyObject *object) {
             for (int o = 0; o < C3; o++) most = fmaxf(most, fabsf(net->a[W3][(t * C2 + c) * C3 + o]));
         net->pair_max3[c] = most;
     }
+    for (int p = 0; p < S3 * S3; p++)
+        for (int c = 0; c < C3; c++) net->q3e[p][c] = to_uint8(net->a[P3][p * C3 + c] * net->m3[c]);
     if (!(net->s1 > 0.0f)) {
         PyErr_SetString(PyExc_ValueError, "_sparse_cnn: the int8 model's first activation scale must be positive");
         return -1;

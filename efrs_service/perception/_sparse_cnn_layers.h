@@ -116,9 +116,14 @@ TARGET static void NAME(run)(Network *net, const unsigned char *image, float *ou
         for (int o = 0; o < C3; o += LANES) {
             VF now, empty, zero = {0};
             memcpy(&now, y + o, sizeof now), memcpy(&empty, base + o, sizeof empty);
-            if (q) {
-                for (int lane = 0; lane < LANES; lane++)
-                    now[lane] = to_uint8(now[lane] * net->m3[o + lane]), empty[lane] = to_uint8(empty[lane] * net->m3[o + lane]);
+            if (q) { /* to_uint8 in vectors: clamped to 0..255 first, then rounded half to even by 2^23 */
+                VF m, top = zero + 255.0f, magic = zero + 8388608.0f;
+                memcpy(&m, net->m3 + o, sizeof m), memcpy(&empty, net->q3e[p] + o, sizeof empty);
+                now *= m;
+                now = (VF)((VI)now & ~(now < zero));
+                VI high = now > top;
+                now = (VF)(((VI)now & ~high) | ((VI)top & high));
+                now = (now + magic) - magic;
             } else {
                 now = (VF)((VI)now & (now > zero)); /* ReLU, by the comparison's mask */
                 empty = (VF)((VI)empty & (empty > zero));
