@@ -54,15 +54,28 @@ def one_blas_thread() -> None:
         os.environ.setdefault(var, "1")
 
 
+def _interrupted(exc: BaseException) -> bool:
+    """Whether Ctrl-C is behind this error: an extension module interrupted while it loads raises
+    ImportError("initialization failed") from the KeyboardInterrupt."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, KeyboardInterrupt):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     one_blas_thread()
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    # Ctrl-C is an ordinary way to stop, at any moment: also while the subcommands' modules load
+    # (the first second of `efrs serve`), which used to end in a traceback from deep in an import.
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        logging.basicConfig(
+            level=logging.DEBUG if args.verbose else logging.INFO,
+            format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        )
         return int(args.func(args) or 0)
     except ConfigError as exc:
         print(f"efrs: configuration error: {exc}", file=sys.stderr)
@@ -72,6 +85,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except ImportError as exc:
+        if _interrupted(exc):
+            return 130
+        raise
 
 
 if __name__ == "__main__":

@@ -134,3 +134,56 @@ def test_efrs_runs_numpy_with_one_blas_thread() -> None:
     threads, cores = out.stdout.splitlines()[-2:]
     assert threads == "1 1 1", out.stdout
     assert float(cores) <= 1.3, f"{cores} cores busy for a one-thread loop"
+
+
+def _raise(exc: BaseException):
+    def build_parser():
+        raise exc
+
+    return build_parser
+
+
+def test_ctrl_c_while_the_subcommands_load_exits_130_without_a_traceback(monkeypatch) -> None:
+    from efrs_service import cli
+
+    def exit_code() -> int:
+        try:
+            return cli.main(["demo"])
+        except (KeyboardInterrupt, ImportError) as exc:  # escaping would stop the test session
+            pytest.fail(f"Ctrl-C while the subcommands load escaped efrs's main: {exc!r}")
+
+    monkeypatch.setattr(cli, "build_parser", _raise(KeyboardInterrupt()))
+    assert exit_code() == 130
+    # An extension module interrupted while it loads raises ImportError from the KeyboardInterrupt.
+    interrupted = ImportError("initialization failed")
+    interrupted.__cause__ = KeyboardInterrupt()
+    monkeypatch.setattr(cli, "build_parser", _raise(interrupted))
+    assert exit_code() == 130
+    # Any other import error is a real one, and says so.
+    monkeypatch.setattr(cli, "build_parser", _raise(ImportError("No module named 'uvicorn'")))
+    with pytest.raises(ImportError, match="uvicorn"):
+        cli.main(["demo"])
+
+
+def test_efrs_serve_stopped_by_ctrl_c_at_any_moment_of_start_up_says_no_traceback(tmp_path) -> None:
+    """SIGINT from the first imports to the running server: exit 130 (or the interpreter's own
+    SIGINT death before Python handles signals), never a traceback."""
+    import signal
+    import time
+
+    for delay_s in (0.3, 0.7, 1.5):
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "efrs_service", "serve", "--host", "127.0.0.1", "--port", "0"], cwd=tmp_path,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # a shell's background job ignores it
+        )  # fmt: skip
+        try:
+            time.sleep(delay_s)
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        assert "Traceback" not in out, (delay_s, out[-2000:])
+        assert proc.returncode in (130, -signal.SIGINT), (delay_s, proc.returncode, out[-2000:])
