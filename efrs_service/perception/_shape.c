@@ -58,12 +58,25 @@ static int in_range(const Row *row, Py_ssize_t i, double after, double to) {
    (x, z) pairs into `out` (room for MAX_BEYOND_POINTS). Returns their count, or -1 with an error. */
 static Py_ssize_t select_beyond(const Row *x, const Row *z, Py_ssize_t m, double after, double to, float *out) {
     Py_ssize_t chosen = 0;
-    for (Py_ssize_t i = 0; i < m; i++) {
-        if (!isfinite(row_at(x, i)) || !isfinite(row_at(z, i))) {
-            PyErr_Format(PyExc_ValueError, "window_shape: beyond point %zd is not finite", i);
-            return -1;
+    int finite = 1;
+    if (x->is_float && z->is_float) { /* the pipeline's slab rows: one plain pass, no branch a point */
+        const float low = (float)after, high = (float)to;
+        for (Py_ssize_t i = 0; i < m; i++) {
+            float xi = *(const float *)(x->data + i * x->stride), zi = *(const float *)(z->data + i * z->stride);
+            finite &= isfinite(xi) && isfinite(zi);
+            chosen += xi > low && xi <= high;
         }
-        chosen += in_range(x, i, after, to);
+    } else {
+        for (Py_ssize_t i = 0; i < m; i++) {
+            finite &= isfinite(row_at(x, i)) && isfinite(row_at(z, i));
+            chosen += in_range(x, i, after, to);
+        }
+    }
+    if (!finite) {
+        Py_ssize_t i = 0;
+        while (isfinite(row_at(x, i)) && isfinite(row_at(z, i))) i++;
+        PyErr_Format(PyExc_ValueError, "window_shape: beyond point %zd is not finite", i);
+        return -1;
     }
     Py_ssize_t step = chosen > MAX_BEYOND_POINTS ? (chosen + MAX_BEYOND_POINTS - 1) / MAX_BEYOND_POINTS : 1;
     Py_ssize_t kept = 0, seen = 0;
@@ -141,7 +154,9 @@ static PyObject *shape(const Points *window, const float *beyond, Py_ssize_t n_b
             PyErr_Format(PyExc_ValueError, "window_shape: window point %zd is not finite", at);
             return NULL;
         }
-        x0 = fminf(x0, x), z0 = fminf(z0, z), x_far = fmaxf(x_far, x), x_far_raw = fmax(x_far_raw, raw);
+        /* comparisons, not fminf / fmaxf (library calls on x86-64's baseline): the same for finite points */
+        x0 = x < x0 ? x : x0, z0 = z < z0 ? z : z0, x_far = x > x_far ? x : x_far;
+        x_far_raw = raw > x_far_raw ? raw : x_far_raw;
     }
     z_low = z0;
     for (Py_ssize_t i = 0; i < n_beyond; i++) {
@@ -149,7 +164,7 @@ static PyObject *shape(const Points *window, const float *beyond, Py_ssize_t n_b
             PyErr_SetString(PyExc_ValueError, "window_shape: a beyond point is nearer than the window's nearest point");
             return NULL;
         }
-        z_low = fminf(z_low, beyond[2 * i + 1]);
+        z_low = beyond[2 * i + 1] < z_low ? beyond[2 * i + 1] : z_low;
     }
     Py_ssize_t window_cols = (Py_ssize_t)(((double)x_far - (double)x0) * (1.0 / COLUMN_M)) + 1;
     Py_ssize_t n_cols = 0, n_rows = 0;
@@ -291,14 +306,14 @@ static PyObject *near_line(PyObject *self, PyObject *const *args, Py_ssize_t nar
             PyErr_Format(PyExc_ValueError, "near_line: point %zd is not finite", i);
             goto done;
         }
-        x_min = fmin(x_min, x);
+        x_min = x < x_min ? x : x_min;
     }
     double limit = x_min + near_m, sum_x = 0.0, sum_z = 0.0, x_max = -INFINITY;
     Py_ssize_t count = 0;
     for (Py_ssize_t i = 0; i < n; i++) {
         double x = row_at(&xs, i);
         if (!(x < limit)) continue;
-        sum_x += x, sum_z += row_at(&zs, i), x_max = fmax(x_max, x), count++;
+        sum_x += x, sum_z += row_at(&zs, i), x_max = x > x_max ? x : x_max, count++;
     }
     double mean_x = sum_x / (double)count, mean_z = sum_z / (double)count, sxx = 0.0, sxz = 0.0;
     for (Py_ssize_t i = 0; i < n; i++) {
