@@ -129,7 +129,9 @@ def test_efrs_runs_numpy_with_one_blas_thread() -> None:
         "    a = a @ a / 400.0\n"
         "print(round((time.process_time() - cpu) / (time.perf_counter() - wall), 2))\n"
     )
-    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    from efrs_service.cli import BLAS_THREADS
+
+    env = {k: v for k, v in os.environ.items() if k not in BLAS_THREADS}
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120, check=True)
     threads, cores = out.stdout.splitlines()[-2:]
     assert threads == "1 1 1", out.stdout

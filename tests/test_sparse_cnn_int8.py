@@ -12,19 +12,14 @@ import numpy as np
 import onnx
 import pytest
 
-from efrs_service.config import PipelineConfig, parse_config
 from efrs_service.perception import sparse_cnn
 from efrs_service.perception.classifier import ModelError, OnnxClassifier, SparseClassifier, load_classifier
 from efrs_service.perception.sparse_cnn import Int8Parts, NetworkError, SparseNetwork, dense_int8
 from tests.test_cnn_int8 import INT8, paper_images, recording_images  # noqa: F401  (fixtures)
-from tests.test_sparse_cnn import _model_bytes, _replace_initialiser
+from tests.test_sparse_cnn import _config, _model_bytes, _replace_initialiser
 
 # The same integers; float32 rounding in the first layer's sums and the softmax only.
 MAX_ABS_DP = 1e-5
-
-
-def _config(**classifier) -> PipelineConfig:
-    return parse_config({"pipeline": {"classifier": classifier}}).pipeline
 
 
 def _cpu_flags() -> set[str]:

@@ -36,6 +36,7 @@ from efrs_service.benchmarks.clients import (
     ws_client,
 )
 from efrs_service.benchmarks.timing import BenchResult
+from efrs_service.cli import BLAS_THREADS
 from efrs_service.config import load_config
 from efrs_service.errors import UsageError
 
@@ -394,7 +395,7 @@ def served_walk(directory: Path, walk_s: float) -> Iterator[Served]:
         frames = render_walk(directory / "walk.mcap", walk_s)
         render_s = time.monotonic() - t0
         config = write_config(directory, directory / "walk.mcap")
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        env = {**os.environ, **dict.fromkeys(BLAS_THREADS, "1")}  # one core, whatever this shell has set
         stdout_path, stderr_path = directory / "serve.out", directory / "serve.err"
         with stdout_path.open("wb") as out, stderr_path.open("wb") as err:
             proc = subprocess.Popen(server_command(config), stdin=subprocess.DEVNULL, stdout=out, stderr=err,

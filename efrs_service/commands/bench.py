@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
 import pkgutil
 from pathlib import Path
 from types import ModuleType
@@ -15,6 +14,7 @@ from typing import Any
 from efrs_service import benchmarks
 from efrs_service.benchmarks.profiling import profiled
 from efrs_service.benchmarks.timing import BenchResult
+from efrs_service.cli import one_blas_thread
 from efrs_service.errors import UsageError
 from efrs_service.sensing.factory import driver_benchmarks
 
@@ -58,9 +58,9 @@ def _short(value: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    # One core, as the targets are stated: keep BLAS/onnxruntime from spreading out.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    # One core, as the targets are stated (`efrs` already set it before numpy came in; this covers
+    # a caller of run() that did not come through the entry point).
+    one_blas_thread()
     results: list[BenchResult] = []
     for module in _modules(args.only):
         if args.profile is not None:

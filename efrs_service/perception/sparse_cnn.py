@@ -217,9 +217,28 @@ class Int8Parts:
                 raise NetworkError(f"{name}'s int8 sums can reach {int(bound.max())}, past float32's exact integers")
         return parts
 
-    def multipliers(self, w_scale: np.ndarray, s_in: np.float32, s_out: np.float32) -> np.ndarray:
-        """Requantization of an integer sum to the next uint8 activation, in float32 as onnxruntime's."""
-        return (s_in * w_scale.astype(np.float32)) / s_out
+    # Requantization of conv 2's and 3's integer sums to the next uint8 activation, in float32 as
+    # onnxruntime's: s_in x s_w / s_out per output channel.
+    @property
+    def m2(self) -> np.ndarray:
+        return (self.s1 * self.w2_scale.astype(np.float32)) / self.s2
+
+    @property
+    def m3(self) -> np.ndarray:
+        return (self.s2 * self.w3_scale.astype(np.float32)) / self.s3
+
+    # The fully connected layer's logits = integer sum x logit_scale + logit_bias, in double.
+    @property
+    def logit_scale(self) -> np.ndarray:
+        return np.float64(self.s3) * self.fc_scale.astype(np.float64)
+
+    @property
+    def logit_bias(self) -> np.ndarray:
+        return self.fc_bias.astype(np.float64) * self.fc_bias_scale.astype(np.float64)
+
+    def fc_sum(self, q3: np.ndarray) -> np.ndarray:
+        """The fully connected layer's integer sum over conv 3's (64, 25, 25) uint8 activations."""
+        return self.fc.astype(np.int64) @ np.moveaxis(q3, 0, -1).reshape(-1).astype(np.int64)
 
 
 def _conv_int(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -251,32 +270,24 @@ def _first_layer(parts: Int8Parts, image: np.ndarray) -> np.ndarray:
 def dense_int8(parts: Int8Parts, image: np.ndarray) -> np.ndarray:
     """The int8 model on one (100, 100) image, densely in numpy: 5 probabilities. The engine's
     oracle, and where its empty image's maps come from."""
-    m2, m3 = parts.multipliers(parts.w2_scale, parts.s1, parts.s2), parts.multipliers(parts.w3_scale, parts.s2, parts.s3)
-    q2 = _pool(_requantize(_conv_int(_first_layer(parts, image), parts.w2, parts.b2), m2))
-    q3 = _requantize(_conv_int(q2, parts.w3, parts.b3), m3)
-    logits = _int8_logits(parts, parts.fc.astype(np.int64) @ np.moveaxis(q3, 0, -1).reshape(-1).astype(np.int64))
+    q2 = _pool(_requantize(_conv_int(_first_layer(parts, image), parts.w2, parts.b2), parts.m2))
+    q3 = _requantize(_conv_int(q2, parts.w3, parts.b3), parts.m3)
+    logits = parts.fc_sum(q3) * parts.logit_scale + parts.logit_bias
     e = np.exp(logits - logits.max())
     return (e / e.sum()).astype(np.float32)
 
 
-def _int8_logits(parts: Int8Parts, acc: np.ndarray) -> np.ndarray:
-    scale = np.float64(parts.s3) * parts.fc_scale.astype(np.float64)
-    return acc * scale + parts.fc_bias.astype(np.float64) * parts.fc_bias_scale.astype(np.float64)
-
-
 def _int8_network(parts: Int8Parts) -> object:
-    m2, m3 = parts.multipliers(parts.w2_scale, parts.s1, parts.s2), parts.multipliers(parts.w3_scale, parts.s2, parts.s3)
+    m2, m3 = parts.m2, parts.m3
     empty = np.zeros((IMAGE_SIZE, IMAGE_SIZE), np.uint8)
     e1 = _first_layer(parts, empty)[:, 0, 0]  # the same everywhere
     p2 = _conv_int(np.broadcast_to(e1[:, None, None], (16, 50, 50)), parts.w2, parts.b2)
     e2 = _pool(_requantize(p2, m2))
     p3 = _conv_int(e2, parts.w3, parts.b3)
-    acc0 = parts.fc.astype(np.int64) @ np.moveaxis(_requantize(p3, m3), 0, -1).reshape(-1).astype(np.int64)
+    acc0 = parts.fc_sum(_requantize(p3, m3))
     fc_positions = parts.fc.reshape(5, 625, 64).transpose(1, 0, 2)  # channels-last features: [position][class][channel]
-    scale = np.float64(parts.s3) * parts.fc_scale.astype(np.float64)
-    bias = parts.fc_bias.astype(np.float64) * parts.fc_bias_scale.astype(np.float64)
-    quantized = np.concatenate(([float(parts.s1)], m2.astype(np.float64), m3.astype(np.float64), scale, bias,
-                                acc0.astype(np.float64)))  # fmt: skip
+    quantized = np.concatenate(([float(parts.s1)], m2.astype(np.float64), m3.astype(np.float64), parts.logit_scale,
+                                parts.logit_bias, acc0.astype(np.float64)))  # fmt: skip
     f32 = np.float32
     return _sparse_cnn.network(
         _taps(parts.w1).reshape(-1), parts.b1.astype(f32), e1.astype(f32), _taps(parts.w2).reshape(-1),
