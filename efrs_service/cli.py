@@ -9,12 +9,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import os
 import pkgutil
 import sys
 from collections.abc import Sequence
 
 from efrs_service import __version__, commands
+from efrs_service.commands import BLAS_THREADS, one_blas_thread  # noqa: F401  (BLAS_THREADS: for the tests)
 from efrs_service.errors import ConfigError, UsageError
 
 log = logging.getLogger("efrs")
@@ -40,18 +40,6 @@ def build_parser() -> argparse.ArgumentParser:
         module = importlib.import_module(f"{commands.__name__}.{info.name}")
         module.register(subparsers)
     return parser
-
-
-# The perception runs small matrices on one thread; OpenBLAS's worker threads bring nothing to
-# them, and after each call they spin waiting for more work: measured, a core's third while the
-# pipeline runs, on a 2-core machine (or a prosthesis's board) that the service shares. Set before
-# the subcommands import numpy; an explicit setting in the environment wins.
-BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-def one_blas_thread() -> None:
-    for var in BLAS_THREADS:
-        os.environ.setdefault(var, "1")
 
 
 def _interrupted(exc: BaseException) -> bool:

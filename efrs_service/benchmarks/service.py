@@ -36,7 +36,7 @@ from efrs_service.benchmarks.clients import (
     ws_client,
 )
 from efrs_service.benchmarks.timing import BenchResult
-from efrs_service.cli import BLAS_THREADS
+from efrs_service.commands import BLAS_THREADS
 from efrs_service.config import load_config
 from efrs_service.errors import UsageError
 

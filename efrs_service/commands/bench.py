@@ -14,7 +14,7 @@ from typing import Any
 from efrs_service import benchmarks
 from efrs_service.benchmarks.profiling import profiled
 from efrs_service.benchmarks.timing import BenchResult
-from efrs_service.cli import one_blas_thread
+from efrs_service.commands import one_blas_thread
 from efrs_service.errors import UsageError
 from efrs_service.sensing.factory import driver_benchmarks
 
