@@ -78,6 +78,15 @@ pipeline:
     # 0.15 m riser; +-0.02 m holds one tread under ToF noise.
     inlier_distance_m: 0.02
     min_line_points: 10
+    flight:
+      # The flight's riser height and tread width (perception/flight.py): the median of its
+      # frames' measurements in the last window_s, published beside each frame's own. Chosen on
+      # validation walks 5000-5011 (window 0.5 / 1 / 2 / 3 / 5 s: height p90 2.1 / 1.2 / 1.2 /
+      # 1.1 / 1.0 %); 3 s keeps a held value from outliving a flight's changes.
+      enabled: true
+      window_s: 3.0
+      max_gap_s: 0.5           # frames further apart than this: another flight
+      max_measurements: 128
   unknown:
     # "unknown" instead of a class where the view is none of them (perception/unknown.py);
     # the filter then holds its mode, published as held_mode. Tuned on scene seeds 31000+.

@@ -149,9 +149,21 @@ class GeometryConfig(_Strict):
         return round(self.window_m / self.pixel_m)
 
 
+class FlightConfig(_Strict):
+    """The flight's height and width from its frames so far (perception/flight.py)."""
+
+    enabled: bool = True
+    window_s: float = Field(3.0, gt=0.0, le=60.0, description="measurements older than this are not used")
+    max_gap_s: float = Field(
+        0.5, gt=0.0, le=10.0, description="frames further apart than this belong to different flights"
+    )
+    max_measurements: int = Field(128, ge=1, le=10_000, description="at most this many kept per feature")
+
+
 class StairsConfig(_Strict):
     inlier_distance_m: float = Field(0.02, gt=0.0, le=0.1, description="eq. 5: d, half-height of a tread band")
     min_line_points: int = Field(10, ge=2, le=100_000, description="fewer inliers than this -> no stair estimate")
+    flight: FlightConfig = FlightConfig()
 
 
 class UnknownConfig(_Strict):

@@ -113,7 +113,7 @@ def test_runtime_streams_every_channel_to_a_subscriber(runtime: ServiceRuntime) 
     tf = decode(channels[schemas.TOPIC_VIEWABLE_TF], received[schemas.TOPIC_VIEWABLE_TF][1])
     assert [(t.parent_frame_id, t.child_frame_id) for t in tf.transforms] == [("ground", "imu"), ("imu", "camera")]
     estimate = json.loads(received[schemas.TOPIC_ESTIMATE][1])
-    assert estimate["schema"] == 2 and isinstance(estimate["frame_host_time_ns"], int)
+    assert estimate["schema"] == 3 and isinstance(estimate["frame_host_time_ns"], int)
     assert runtime.foxglove.errors == 0 and runtime.loop.stats.errors == 0
 
 

@@ -337,6 +337,17 @@ def test_screenshot_of_the_page_on_stairs(page: Page) -> None:
     assert page.errors == []
 
 
+def test_stair_features_show_the_flights_values_beside_the_frames(page: Page) -> None:
+    page.page.wait_for_function(
+        """() => document.getElementById('mode').dataset.mode.endsWith('_stairs')
+                 && document.getElementById('stair-height').textContent.includes('flight')""",
+        timeout=20_000,
+    )
+    text = page.text("#stair-height")
+    assert re.fullmatch(r"(\d+\.\d cm · )?flight \d+\.\d cm", text), text
+    assert page.errors == []
+
+
 def test_the_next_change_shows_as_a_distance_and_a_countdown(page: Page) -> None:
     # The replay walks up to stairs and a ramp: somewhere on it the page must name the change ahead,
     # its distance, and (once the speed has settled) seconds to it, all from the live messages.

@@ -60,7 +60,7 @@ def client(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[TestClie
 def test_estimate_is_a_fresh_valid_schema_2_message(client: TestClient) -> None:
     body = client.get("/api/v1/estimate").json()
     message = EstimateMessage.model_validate(body)
-    assert body["schema"] == 2 and message.valid
+    assert body["schema"] == 3 and message.valid
     # The first frames can be "unknown" (the filter has no belief yet): then a reason and the mode held.
     if message.mode == "unknown":
         assert message.unknown_reason and message.held_mode in body["probabilities"]

@@ -111,7 +111,7 @@ def test_the_page_and_the_api_are_served(server: Server) -> None:
     deadline = time.monotonic() + 3  # a frame may be invalid now and then (a busy machine, a seam)
     while not (body := server.get("/api/v1/estimate").json())["valid"] and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert body["schema"] == 2 and body["valid"], body
+    assert body["schema"] == 3 and body["valid"], body
     assert server.get("/openapi.json").json()["paths"]["/api/v1/estimate"]
     assert server.get("/api/v1/nothing").status_code == 404
 

@@ -164,7 +164,7 @@ def test_pipeline_estimates_match_the_reference(frames) -> None:
         with_stairs += b.stair_height_m is not None
         a, b = a.to_dict(), b.to_dict()
         for key in ("timings_ms", "window_near_m", "window_far_m", "slope_deg", "stair_width_m", "stair_height_m",
-                    "camera_pitch_deg", "transition_distance_m", "transition_distance_sd_m", "time_to_transition_s",
+                    "flight_height_m", "flight_width_m", "flight_age_s", "camera_pitch_deg", "transition_distance_m", "transition_distance_sd_m", "time_to_transition_s",
                     "time_to_transition_sd_s", "walking_speed_mps"):  # fmt: skip
             x, y = a.pop(key), b.pop(key)
             if key == "timings_ms":

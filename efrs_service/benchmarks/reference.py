@@ -383,6 +383,8 @@ class ReferencePipeline(Pipeline):
             if decided is Terrain.LEVEL_GROUND:
                 belief = getattr(self.filter, "belief", None)
                 self.refiner.update(window.points, float(belief[filtered]) if belief is not None else None)
+        # The flight's geometry is production's too (issue 12 part 5, after the freeze).
+        flight = self.flight.update(frame.device_time_ns / 1e9, decided, height, width)
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6
         # The countdown is production's (issue 14 came after the reference was frozen).
@@ -401,6 +403,7 @@ class ReferencePipeline(Pipeline):
             slope_deg=slope,
             stair_width_m=width,
             stair_height_m=height,
+            **flight.estimate_fields(),
             slab_points=int(view.slab.shape[0]),
             window_points=int(window.points.shape[0]),
             window_near_m=window.x_min,

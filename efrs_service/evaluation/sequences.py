@@ -59,6 +59,9 @@ class LabelledSequence:
     # time until the camera passes it, and the farthest slab point in view).
     countdown: np.ndarray | None = None  # (N, 5)
     change_truth: np.ndarray | None = None  # (N, 4)
+    # The flight's riser height and tread width as published (perception/flight.py), NaN where none.
+    est_flight_height: np.ndarray | None = None
+    est_flight_width: np.ndarray | None = None
 
     @property
     def published(self) -> np.ndarray:
@@ -108,7 +111,8 @@ def load_sequences(path: Path) -> list[LabelledSequence]:
             for key in ("fractions", "visible_fractions", "countdown", "change_truth"):
                 if values[key].ndim != 2 or values[key].shape[0] != values["t_s"].shape[0]:
                     values[key] = None
-            for key in ("window_near_m", "window_far_m", "camera_pitch_deg", "unknown"):
+            for key in ("window_near_m", "window_far_m", "camera_pitch_deg", "unknown", "est_flight_height",
+                        "est_flight_width"):
                 if values[key].shape != values["t_s"].shape:
                     values[key] = None
             for key in ("name", "environment", "online_filter"):
@@ -189,6 +193,7 @@ def run_labelled(
              _nan(estimate.time_to_transition_sd_s)),
             (_nan(_get(truth, "change_ahead_m")), _class_or_minus_one(_get(truth, "change_to")),
              _nan(_get(truth, "time_to_change_s")), _nan(_get(truth, "view_end_x_m"))),
+            _nan(estimate.flight_height_m), _nan(estimate.flight_width_m),
         ))  # fmt: skip
     if rows:
         cols = list(zip(*rows, strict=True))
@@ -200,6 +205,7 @@ def run_labelled(
         camera_pitch = np.asarray(cols[15], float)
         unknown = np.asarray(cols[16], bool)
         countdown, change_truth = np.asarray(cols[17], float), np.asarray(cols[18], float)
+        flight_height, flight_width = np.asarray(cols[19], float), np.asarray(cols[20], float)
     else:
         arrays = [np.zeros(0), np.zeros((0, NUM_CLASSES), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64),
                   np.zeros(0, bool)] + [np.zeros(0) for _ in range(6)]
@@ -208,11 +214,13 @@ def run_labelled(
         visible = np.zeros((0, NUM_CLASSES))
         unknown = np.zeros(0, bool)
         countdown, change_truth = np.zeros((0, 5)), np.zeros((0, 4))
+        flight_height, flight_width = np.zeros(0), np.zeros(0)
     return LabelledSequence(name, environment, fps, *arrays, transitions=_transitions(transitions), frames=k,
                             online_filter=getattr(pipeline.filter, "name", ""), fractions=fractions,
                             visible_fractions=visible, window_near_m=window_near_m,
                             window_far_m=window_far_m, camera_pitch_deg=camera_pitch, unknown=unknown,
-                            countdown=countdown, change_truth=change_truth)  # fmt: skip
+                            countdown=countdown, change_truth=change_truth, est_flight_height=flight_height,
+                            est_flight_width=flight_width)  # fmt: skip
 
 
 def from_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline) -> LabelledSequence:

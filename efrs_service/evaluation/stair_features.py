@@ -2,7 +2,10 @@
 riser height in >= 95 % of pure stair frames, tread width in >= 80 %, errors no worse).
 
 Width is refused where a tread's end is out of view and height where two treads are not in
-view: the shares below count those refusals, the errors only what was given."""
+view: the shares below count those refusals, the errors only what was given. Two sets: what each
+frame measured itself (`height`, `width`), and the flight's values (`flight_height`,
+`flight_width`: the median of the flight's recent measurements, perception/flight.py), which is
+what a controller steps by; the targets are counted on the latter where the sequences carry it."""
 
 from __future__ import annotations
 
@@ -38,18 +41,31 @@ def stair_features(sequences: list[LabelledSequence]) -> dict[str, Any] | None:
                      [s.true_height[m] for s, m in zip(sequences, masks, strict=True)])  # fmt: skip
     width = _errors([s.est_width[m] for s, m in zip(sequences, masks, strict=True)],
                     [s.true_width[m] for s, m in zip(sequences, masks, strict=True)])  # fmt: skip
-    return {"frames": frames, "height": height, "width": width}
+    out = {"frames": frames, "height": height, "width": width}
+    if all(getattr(s, "est_flight_height", None) is not None for s in sequences):
+        out["flight_height"] = _errors([s.est_flight_height[m] for s, m in zip(sequences, masks, strict=True)],
+                                       [s.true_height[m] for s, m in zip(sequences, masks, strict=True)])  # fmt: skip
+        out["flight_width"] = _errors([s.est_flight_width[m] for s, m in zip(sequences, masks, strict=True)],
+                                      [s.true_width[m] for s, m in zip(sequences, masks, strict=True)])  # fmt: skip
+    return out
+
+
+def _given(values: dict[str, Any], frames: int | None = None) -> str:
+    of = f" of {frames}" if frames is not None else ""
+    return (f"{100 * (values['given'] or 0):.1f} %{of} (error median {100 * (values['error_median'] or 0):.1f} %, "
+            f"p90 {100 * (values['error_p90'] or 0):.1f} %)")  # fmt: skip
 
 
 def targets(name: str, features: dict[str, Any]) -> list[dict[str, Any]]:
-    h, w = features["height"], features["width"]
-    return [
-        {"target": f"stair frames ({name}): riser height given in >= {TARGET_HEIGHT_GIVEN:.0%}",
-         "value": f"{100 * (h['given'] or 0):.1f} % of {features['frames']} (error median "
-                  f"{100 * (h['error_median'] or 0):.1f} %, p90 {100 * (h['error_p90'] or 0):.1f} %)",
-         "passed": (h["given"] or 0) >= TARGET_HEIGHT_GIVEN},
-        {"target": f"stair frames ({name}): tread width given in >= {TARGET_WIDTH_GIVEN:.0%}",
-         "value": f"{100 * (w['given'] or 0):.1f} % (error median {100 * (w['error_median'] or 0):.1f} %, "
-                  f"p90 {100 * (w['error_p90'] or 0):.1f} %)",
-         "passed": (w["given"] or 0) >= TARGET_WIDTH_GIVEN},
-    ]  # fmt: skip
+    """The coverage targets on the flight's values where present (the frame's own beside them)."""
+    rows = []
+    for feature, label, target in (("height", "riser height", TARGET_HEIGHT_GIVEN),
+                                   ("width", "tread width", TARGET_WIDTH_GIVEN)):  # fmt: skip
+        frame, flight = features[feature], features.get(f"flight_{feature}")
+        scored = flight if flight is not None else frame
+        frames = features["frames"] if feature == "height" else None
+        value = (f"flight: {_given(flight, frames)}; the frame's own: {_given(frame)}" if flight is not None
+                 else _given(frame, frames))  # fmt: skip
+        rows.append({"target": f"stair frames ({name}): {label} given in >= {target:.0%}", "value": value,
+                     "passed": (scored["given"] or 0) >= target})  # fmt: skip
+    return rows

@@ -27,6 +27,11 @@ class Estimate:
     slope_deg: float | None = None
     stair_width_m: float | None = None
     stair_height_m: float | None = None
+    # The flight's riser height and tread width: the median of its frames' measurements in the
+    # last few seconds (perception/flight.py), and how old the newest of them is.
+    flight_height_m: float | None = None
+    flight_width_m: float | None = None
+    flight_age_s: float | None = None
     slab_points: int = 0
     window_points: int = 0
     # How far ahead of the camera (horizontally) the window's points start and end: a window

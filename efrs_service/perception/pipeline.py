@@ -23,6 +23,7 @@ from efrs_service.perception.classifier import Classifier, load_classifier
 from efrs_service.perception.countdown import Countdown, CountdownTracker
 from efrs_service.perception.estimate import Estimate, InvalidReason
 from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
+from efrs_service.perception.flight import StairFlight
 from efrs_service.perception.mount_refine import PitchRefiner, pitch_rotation
 from efrs_service.perception.projection import Window, window_image
 from efrs_service.perception.slope import slope_deg
@@ -141,6 +142,7 @@ class Pipeline:
         self.unknown = UnknownGate(config.unknown)
         self.refiner = PitchRefiner(config.mount.refine)
         self.countdown = CountdownTracker(config.countdown)
+        self.flight = StairFlight(config.stairs.flight)
         self._scratch = SlabScratch()  # stage 1's full-frame buffers, reused frame after frame
         self._sequence = 0
         # Stages 1-3 of the last frame processed (None if it gave no image), for a live view.
@@ -148,11 +150,12 @@ class Pipeline:
 
     def reset(self) -> None:
         """Forget the past (a new walk, or a gap in the stream): the filter's belief, any held unknown,
-        the pitch refined on level ground and the change being counted down to."""
+        the pitch refined on level ground, the change being counted down to and the flight's geometry."""
         self.filter.reset()
         self.unknown.reset()
         self.refiner.reset()
         self.countdown.reset()
+        self.flight.reset()
 
     def process(self, frame: DepthFrame, imu: ImuSample | None) -> Estimate:
         sequence = self._sequence
@@ -212,6 +215,7 @@ class Pipeline:
             slope = slope_deg(window.points)
             if decided is Terrain.LEVEL_GROUND:
                 self.refiner.update(window.points, float(belief[filtered]) if belief is not None else None)
+        flight = self.flight.update(frame.device_time_ns / 1e9, None if unknown is not None else decided, height, width)
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6
         countdown = self._count_down(frame.device_time_ns, view, None if unknown is not None else decided)
@@ -230,6 +234,7 @@ class Pipeline:
             slope_deg=slope,
             stair_width_m=width,
             stair_height_m=height,
+            **flight.estimate_fields(),
             slab_points=int(view.slab.shape[0]),
             window_points=int(window.points.shape[0]),
             window_near_m=window.x_min,

@@ -18,7 +18,7 @@ from drivers.types import SensorState, SensorStatus
 from efrs_service.perception.classes import CLASS_NAMES
 from efrs_service.perception.estimate import Estimate, InvalidReason
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 class Reason(StrEnum):
@@ -58,7 +58,7 @@ class EstimateMessage(BaseModel):
 
     model_config = ConfigDict(frozen=True, populate_by_name=True)
 
-    schema_: Literal[2] = Field(SCHEMA_VERSION, alias="schema", description="message schema version")
+    schema_: Literal[3] = Field(SCHEMA_VERSION, alias="schema", description="message schema version")
     seq: int = Field(ge=0, description="publish counter: +1 per message, never reused while the service runs")
     capture_device_ns: int | None = Field(description="the frame's exposure time, camera clock (null: no frame)")
     capture_host_ns: int | None = Field(description="the frame's receipt, host monotonic clock (null: no frame)")
@@ -83,6 +83,14 @@ class EstimateMessage(BaseModel):
     slope_deg: float | None = Field(None, description="ramp slope, + up (road classes)")
     stair_width_m: float | None = Field(None, description="stair tread width (stair classes)")
     stair_height_m: float | None = Field(None, description="stair riser height (stair classes)")
+    flight_height_m: float | None = Field(
+        None, description="the flight's riser height: the median of the heights this flight's frames measured in "
+        "the last pipeline.stairs.flight.window_s (stair classes; null before the first, and after the flight)"
+    )
+    flight_width_m: float | None = Field(None, description="the flight's tread width, the same way")
+    flight_age_s: float | None = Field(
+        None, ge=0.0, description="how old the newest measurement behind the flight's values is, at the frame's capture"
+    )
     transition_distance_m: float | None = Field(
         None, ge=0.0, description="horizontal distance from the camera to where the terrain underfoot changes to "
         "`transition_to` (a flight's first or last riser, a ramp's slope break), at the frame's capture; null: no "
@@ -124,7 +132,9 @@ def from_estimate(
             mode=estimate.mode, unknown_reason=estimate.unknown_reason, held_mode=estimate.filtered_class,
             raw_mode=estimate.raw_class, confidence=confidence,
             probabilities=probabilities, slope_deg=estimate.slope_deg, stair_width_m=estimate.stair_width_m,
-            stair_height_m=estimate.stair_height_m, transition_distance_m=estimate.transition_distance_m,
+            stair_height_m=estimate.stair_height_m, flight_height_m=estimate.flight_height_m,
+            flight_width_m=estimate.flight_width_m, flight_age_s=estimate.flight_age_s,
+            transition_distance_m=estimate.transition_distance_m,
             transition_distance_sd_m=estimate.transition_distance_sd_m, transition_to=estimate.transition_to,
             time_to_transition_s=estimate.time_to_transition_s, time_to_transition_sd_s=estimate.time_to_transition_sd_s,
             walking_speed_mps=estimate.walking_speed_mps, sensors=sensors,
@@ -155,7 +165,8 @@ def as_sent(message: EstimateMessage, now_ns: int, max_age_ms: float) -> Estimat
             "age_ms": age_ms, "valid": False, "reason": Reason.STALE, "mode": None, "unknown_reason": None,
             "held_mode": None, "raw_mode": None,
             "confidence": None, "probabilities": None, "slope_deg": None, "stair_width_m": None,
-            "stair_height_m": None, "transition_distance_m": None, "transition_distance_sd_m": None,
+            "stair_height_m": None, "flight_height_m": None, "flight_width_m": None, "flight_age_s": None,
+            "transition_distance_m": None, "transition_distance_sd_m": None,
             "transition_to": None, "time_to_transition_s": None, "time_to_transition_sd_s": None,
             "walking_speed_mps": None,
         })  # fmt: skip

@@ -115,6 +115,13 @@
   const fmtMs = (ms) => (ms == null ? "—" : ms < 1000 ? `${Math.round(ms)} ms` : `${(ms / 1000).toFixed(1)} s`);
   const fmtPct = (p) => (p == null ? "—" : `${Math.round(p * 100)} %`);
   const fmtLength = (m) => (m == null ? "—" : m < 1 ? `${(m * 100).toFixed(1)} cm` : `${m.toFixed(2)} m`);
+  // A stair feature: this frame's own measurement, and the flight's (the median of its recent
+  // frames), which is there also where this frame could not measure it.
+  const fmtStair = (frame, flight) => {
+    if (frame == null && flight == null) return "—";
+    if (frame == null) return `flight ${fmtLength(flight)}`;
+    return flight == null ? fmtLength(frame) : `${fmtLength(frame)} · flight ${fmtLength(flight)}`;
+  };
   const fmtSlope = (d) => (d == null ? "—" : `${d > 0 ? "+" : d < 0 ? "−" : ""}${Math.abs(d).toFixed(1)}°`);
   const fmtHz = (hz) => (hz == null ? "—" : `${Number(hz).toFixed(1)} Hz`);
   const label = (mode) => LABELS[mode] || (mode ? String(mode) : "—");
@@ -251,8 +258,8 @@
       el.mode.dataset.mode = msg.mode;
       setText(el.confidence, fmtPct(msg.confidence));
       setText(el.slope, fmtSlope(msg.slope_deg));
-      setText(el.stairWidth, fmtLength(msg.stair_width_m));
-      setText(el.stairHeight, fmtLength(msg.stair_height_m));
+      setText(el.stairWidth, fmtStair(msg.stair_width_m, msg.flight_width_m));
+      setText(el.stairHeight, fmtStair(msg.stair_height_m, msg.flight_height_m));
       setText(el.rawMode, label(msg.raw_mode));
       renderNextChange(msg);
     }
