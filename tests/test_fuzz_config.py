@@ -41,7 +41,7 @@ CROSS_FIELD = [
 UNBOUNDED = {"source.path", "source.camera_id", "source.camera_use_case", "source.camera_exposure",
              "pipeline.classifier.model", "pipeline.classifier.metadata", "service.recordings_dir",
              "service.cors_origins", "source.loop", "pipeline.mount.calibration", "pipeline.unknown.enabled",
-             "pipeline.mount.refine.enabled", "pipeline.countdown.enabled",
+             "pipeline.mount.refine.enabled", "pipeline.countdown.enabled", "pipeline.stairs.flight.enabled",
              "source.imu", "source.assume_level", "service.viewable.enabled"}  # fmt: skip
 
 

@@ -40,7 +40,8 @@ T0_US = 1_767_225_700_000_000  # 2026-01-01, in Royale's us since 1970
 # What the estimates' timing depends on: the .rrf's timestamps are the frames' receipts, the recording's
 # device times their exposures, so only these may differ between the two.
 TIMED = {"frame_device_time_ns", "frame_host_time_ns", "timings_ms", "transition_distance_m",
-         "transition_distance_sd_m", "time_to_transition_s", "time_to_transition_sd_s", "walking_speed_mps"}  # fmt: skip
+         "transition_distance_sd_m", "time_to_transition_s", "time_to_transition_sd_s", "walking_speed_mps",
+         "flight_age_s"}  # fmt: skip
 
 
 # --- files -----------------------------------------------------------------------------------------
