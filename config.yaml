@@ -137,6 +137,12 @@ pipeline:
     hmm_blind_pitch_deg: 55.0
     hmm_blind_reach_m: 0.8
     hmm_full_reach_m: 1.2
+    # The countdown (below) tracks where the terrain changes before the CNN says what comes:
+    # while it tracks a change to another class within hmm_change_within_m, that class's prior is
+    # at least hmm_change_prior, so the CNN's first evidence of it switches (0: off). Chosen on
+    # validation walks 5000-5011 and randomised walks 11000-11031.
+    hmm_change_prior: 0.2
+    hmm_change_within_m: 1.6
   sync:
     method: slerp            # slerp: orientation at the frame's time (default) | latest: the paper's
     imu_max_age_ms: 50.0

@@ -241,6 +241,20 @@ class FilterConfig(_Strict):
                                       description="hmm: camera pitch below the horizon up to which a frame counts fully")  # fmt: skip
     hmm_blind_pitch_deg: float = Field(55.0, ge=0.0, le=90.0,
                                        description="hmm: camera pitch from which a frame carries no evidence")  # fmt: skip
+    hmm_change_prior: float = Field(
+        0.2, ge=0.0, lt=0.5, description="hmm: while the countdown tracks a change to another class within "
+        "hmm_change_within_m, that class's prior is at least this (0: the countdown is not used; below 0.5, so "
+        "that the CNN's evidence must still make the switch)"
+    )
+    hmm_change_within_m: float = Field(1.6, ge=0.0, le=5.0, description="hmm: how near that change must be (m)")
+    hmm_burst_start: float = Field(
+        0.0, ge=0.0, lt=0.5, description="hmm: per-frame chance that the CNN starts a burst of errors, in which its "
+        "scores say nothing of the class (0: no bursts; perception/filters.py)"
+    )
+    hmm_burst_continue: float = Field(0.5, ge=0.0, lt=1.0, description="hmm: chance that a burst goes on a frame more")
+    hmm_burst_likelihood: float = Field(
+        0.8, gt=0.0, le=1.0, description="hmm: every class's likelihood inside a burst"
+    )
 
     @field_validator("median_window_indoor", "median_window_outdoor")
     @classmethod

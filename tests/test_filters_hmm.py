@@ -203,3 +203,97 @@ def test_the_shipped_config_weights_by_pitch() -> None:
 
     hmm = build_hmm(load_config().pipeline.filter)
     assert hmm.weighting == "pitch" and (hmm.full_pitch_deg, hmm.blind_pitch_deg) == (40.0, 55.0)
+
+
+def _weak_change(frames_before: int = 40, frames_after: int = 30, p_new: float = 0.6) -> np.ndarray:
+    """Level ground held surely, then a CNN that says up stairs, but not surely."""
+    before = onehot([0] * frames_before, 0.96)
+    after = np.full((frames_after, 5), (1.0 - p_new) / 4)
+    after[:, 1] = p_new
+    after[:, 0] = (1.0 - p_new) / 4 + 0.05
+    after /= after.sum(axis=1, keepdims=True)
+    return np.vstack([before, after])
+
+
+def _countdown(n: int, to_class: int, distance_m: float, from_frame: int = 0) -> np.ndarray:
+    cd = np.full((n, 5), np.nan)
+    cd[:, 2] = -1
+    cd[from_frame:, 0], cd[from_frame:, 2] = distance_m, to_class
+    return cd
+
+
+def test_a_change_tracked_ahead_lets_weak_evidence_switch_sooner() -> None:
+    probs = _weak_change()
+    hinted = HmmForwardFilter(0.02, 0.005, change_prior=0.2, change_within_m=1.6)
+    plain_out = run_filter(HmmForwardFilter(0.02, 0.005), probs)
+    hinted_out = run_filter(hinted, probs, countdown=_countdown(len(probs), 1, 1.2, from_frame=30))
+    first = lambda out: int(np.flatnonzero(out == 1)[0])  # noqa: E731
+    # p = 0.6 against 0.15: the hint's prior of 0.2 needs two such frames, a belief of 0.99 four.
+    assert first(hinted_out) == 41
+    assert first(plain_out) == 43
+    assert "ahead_0.2_1.6" in hinted.name
+
+
+def test_the_hint_alone_never_switches_and_a_far_change_is_no_hint() -> None:
+    hinted = HmmForwardFilter(0.02, 0.005, change_prior=0.45, change_within_m=1.6)
+    sure_level = onehot([0] * 60, 0.96)
+    assert np.all(run_filter(hinted, sure_level, countdown=_countdown(60, 1, 0.5)) == 0)
+    probs = _weak_change()
+    far = run_filter(hinted, probs, countdown=_countdown(len(probs), 1, 2.5))
+    assert np.array_equal(far, run_filter(HmmForwardFilter(0.02, 0.005), probs))
+    # A hint for the class it already believes in changes nothing either.
+    same = run_filter(hinted, probs, countdown=_countdown(len(probs), 0, 0.5))
+    assert np.array_equal(same, run_filter(HmmForwardFilter(0.02, 0.005), probs))
+
+
+def test_the_hint_is_the_change_tracked_at_the_frame_before() -> None:
+    from efrs_service.perception.filters import Coming, coming_changes
+
+    cd = _countdown(4, 3, 1.0, from_frame=1)
+    cd[3, 0] = np.nan
+    assert coming_changes(cd, 4) == [None, None, Coming(3, 1.0), Coming(3, 1.0)]
+    assert coming_changes(None, 3) == [None, None, None]
+    assert coming_changes(np.zeros((2, 5)), 3) == [None, None, None]  # not this sequence's
+
+
+@pytest.mark.parametrize(("prior", "within"), [(0.5, 1.0), (-0.1, 1.0), (0.2, -1.0)])
+def test_a_hint_that_could_switch_alone_is_refused(prior: float, within: float) -> None:
+    with pytest.raises(ValueError, match="change_prior"):
+        HmmForwardFilter(change_prior=prior, change_within_m=within)
+
+
+BURST = {"burst_start": 0.0005, "burst_continue": 0.5, "burst_likelihood": 0.8}
+
+
+def test_after_a_burst_of_confident_errors_the_old_class_is_back_at_once() -> None:
+    probs = np.vstack([onehot([0] * 50, 0.95), onehot([2] * 3, 0.98), onehot([0] * 10, 0.95)])
+    bursty = run_filter(HmmForwardFilter(0.012, 0.002, **BURST), probs)
+    plain = run_filter(HmmForwardFilter(0.012, 0.002), probs)
+    assert bursty[53] == 0 and np.all(bursty[53:] == 0)  # the first frame after the run
+    assert plain[53] == 2 and np.all(plain[54:] == 0)  # a chain of classes needs one more
+
+
+def test_with_bursts_a_real_change_is_still_followed_within_a_frame_or_two() -> None:
+    hmm = HmmForwardFilter(0.012, 0.002, **BURST)
+    out = run_filter(hmm, np.vstack([onehot([0] * 50, 0.95), onehot([2] * 20, 0.98)]))
+    assert out[51] == 2 and np.all(out[51:] == 2)
+    assert hmm.delay_frames == 1.0
+    assert hmm.belief.shape == (NUM_CLASSES,) and hmm.belief.sum() == pytest.approx(1.0)
+    assert "burst_0.0005_0.5_0.8" in hmm.name
+
+
+def test_the_hint_raises_a_class_over_both_its_modes() -> None:
+    hinted = HmmForwardFilter(0.012, 0.002, **BURST, change_prior=0.2, change_within_m=1.6)
+    probs = _weak_change()
+    out = run_filter(hinted, probs, countdown=_countdown(len(probs), 1, 1.0, from_frame=30))
+    plain = run_filter(HmmForwardFilter(0.012, 0.002, **BURST), probs)
+    first = lambda o: int(np.flatnonzero(o == 1)[0])  # noqa: E731
+    assert first(out) < first(plain)
+    assert np.all(run_filter(hinted, onehot([0] * 60, 0.96), countdown=_countdown(60, 1, 0.5)) == 0)
+
+
+@pytest.mark.parametrize("bad", [{"burst_start": 0.5}, {"burst_start": 0.01, "burst_continue": 1.0},
+                                 {"burst_start": 0.01, "burst_likelihood": 0.0}])  # fmt: skip
+def test_bad_burst_parameters_are_refused(bad: dict) -> None:
+    with pytest.raises(ValueError, match="burst"):
+        HmmForwardFilter(**bad)

@@ -163,3 +163,41 @@ def test_window_reach_follows_where_the_camera_looks() -> None:
     assert down.window_far_m < ahead.window_far_m - 0.5
     back = Estimate.from_dict(ahead.to_dict())
     assert (back.window_near_m, back.window_far_m) == (ahead.window_near_m, ahead.window_far_m)
+
+
+class _RecordingFilter:
+    """A raw filter that keeps what the pipeline told it of the change ahead."""
+
+    name = "recording"
+    delay_frames = 0.0
+
+    def __init__(self) -> None:
+        self.hints: list = []
+        self.current = None
+
+    def update(self, probabilities, window_far_m=None, camera_pitch_deg=None, coming=None) -> int:
+        self.hints.append(coming)
+        self.current = int(np.argmax(probabilities))
+        return self.current
+
+    def reset(self) -> None:
+        self.current = None
+
+
+def test_the_filter_is_told_the_change_the_countdown_tracked_at_the_frame_before(monkeypatch) -> None:
+    from efrs_service.perception.countdown import Countdown
+    from efrs_service.perception.filters import Coming
+
+    recorder = _RecordingFilter()
+    pipeline = Pipeline(parse_config({}).pipeline, decision_filter=recorder)
+    tracked = iter([Countdown(1.25, 0.02, Terrain.UP_STAIRS), Countdown(), Countdown(0.9, 0.02, Terrain.UP_RAMP),
+                    Countdown(0.8, 0.02, Terrain.UP_RAMP)])  # fmt: skip
+    monkeypatch.setattr(pipeline, "_count_down", lambda *args: next(tracked))
+    frame, imu = scene("level")
+    for _ in range(3):
+        pipeline.process(frame, imu)
+    pipeline.process(frame, None)  # no view: what was tracked before it is no hint after it
+    pipeline.process(frame, imu)
+    assert recorder.hints == [None, Coming(int(Terrain.UP_STAIRS), 1.25), None, None]
+    pipeline.reset()
+    assert pipeline._coming is None

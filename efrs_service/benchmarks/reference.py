@@ -27,7 +27,7 @@ from efrs_service.perception.alignment import OrientationError
 from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.estimate import Estimate, InvalidReason
 from efrs_service.perception.mount_refine import pitch_rotation
-from efrs_service.perception.pipeline import Pipeline, SideView, check_frame
+from efrs_service.perception.pipeline import Pipeline, SideView, check_frame, coming_change
 from efrs_service.perception.projection import Window
 
 
@@ -367,7 +367,7 @@ class ReferencePipeline(Pipeline):
         t3 = clock()
         timings["classify"] = (t3 - t2) / 1e6
         window_far_m = float(window.points[:, 0].max())
-        filtered = self.filter.update(probabilities, window_far_m, view.camera_pitch_deg)
+        filtered = self.filter.update(probabilities, window_far_m, view.camera_pitch_deg, self._coming)
         t4 = clock()
         timings["filter"] = (t4 - t3) / 1e6
 
@@ -389,6 +389,7 @@ class ReferencePipeline(Pipeline):
         timings["features"] = (t5 - t4) / 1e6
         # The countdown is production's (issue 14 came after the reference was frozen).
         countdown = self._count_down(frame.device_time_ns, view, decided)
+        self._coming = coming_change(countdown)
         t6 = clock()
         timings["countdown"] = (t6 - t5) / 1e6
         timings["total"] = (t6 - t0) / 1e6

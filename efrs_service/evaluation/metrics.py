@@ -89,6 +89,16 @@ class FilterSpec:
     online: bool
 
 
+def without_countdown(hmm: HmmForwardFilter) -> HmmForwardFilter | None:
+    """The same HMM not told of the changes the countdown tracks (None if it is not anyway)."""
+    if hmm.change_prior <= 0.0 or hmm.change_within_m <= 0.0:
+        return None
+    return HmmForwardFilter(hmm.switch_probability, hmm.min_likelihood, hmm.blind_reach_m, hmm.full_reach_m,
+                            weighting=hmm.weighting, full_pitch_deg=hmm.full_pitch_deg,
+                            blind_pitch_deg=hmm.blind_pitch_deg, burst_start=hmm.burst_start,
+                            burst_continue=hmm.burst_continue, burst_likelihood=hmm.burst_likelihood)  # fmt: skip
+
+
 def filter_outputs(seq: LabelledSequence, hmm: HmmForwardFilter) -> dict[str, np.ndarray]:
     """Each compared filter's class sequence for one sequence (each from a fresh state)."""
     raw = seq.raw
@@ -96,9 +106,12 @@ def filter_outputs(seq: LabelledSequence, hmm: HmmForwardFilter) -> dict[str, np
     for w in (7, 11):
         out[f"median_causal_{w}"] = run_filter(CausalMedianFilter(w), seq.probabilities)
         out[f"median_centred_{w}"] = centred_median(raw.tolist(), w) if len(raw) else raw
-    out[hmm.name] = run_filter(hmm, seq.probabilities, seq.window_far_m, seq.camera_pitch_deg)
+    out[hmm.name] = run_filter(hmm, seq.probabilities, seq.window_far_m, seq.camera_pitch_deg, seq.countdown)
+    if (plain := without_countdown(hmm)) is not None:
+        out[plain.name] = run_filter(plain, seq.probabilities, seq.window_far_m, seq.camera_pitch_deg)
     out[TRUTH] = seq.label
-    out[LABELS] = run_filter(hmm, _sure_of(anticipating_labels(seq)), seq.window_far_m, seq.camera_pitch_deg)
+    out[LABELS] = run_filter(hmm, _sure_of(anticipating_labels(seq)), seq.window_far_m, seq.camera_pitch_deg,
+                             seq.countdown)  # fmt: skip
     return out
 
 
@@ -136,9 +149,11 @@ def forced_pure_errors(seq: LabelledSequence, lead_s: float) -> int:
 
 
 def filter_specs(hmm: HmmForwardFilter) -> list[FilterSpec]:
+    plain = without_countdown(hmm)
     return [FilterSpec("raw", 0.0, True), FilterSpec("median_causal_7", 3.0, True),
             FilterSpec("median_causal_11", 5.0, True), FilterSpec("median_centred_7", 0.0, False),
             FilterSpec("median_centred_11", 0.0, False), FilterSpec(hmm.name, hmm.delay_frames, True),
+            *([FilterSpec(plain.name, plain.delay_frames, True)] if plain is not None else []),
             FilterSpec(TRUTH, 0.0, False), FilterSpec(LABELS, 0.0, False)]  # fmt: skip
 
 

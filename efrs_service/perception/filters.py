@@ -10,17 +10,25 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
 from efrs_service.perception.classes import NUM_CLASSES
 
 
+class Coming(NamedTuple):
+    """A terrain change tracked ahead: the class beyond it and how far ahead it is (m)."""
+
+    to_class: int
+    distance_m: float
+
+
 class DecisionFilter(Protocol):
     """Online filter: `update` takes the classifier's probabilities for one frame, how far ahead
-    of the camera that frame's window reaches (metres) and the camera's pitch below the horizon
-    by the IMU (degrees); None where unknown."""
+    of the camera that frame's window reaches (metres), the camera's pitch below the horizon by
+    the IMU (degrees), and the terrain change the countdown tracked ahead at the frame before (its
+    class and distance, `perception/countdown.py`); None where unknown."""
 
     name: str
 
@@ -28,7 +36,7 @@ class DecisionFilter(Protocol):
     def delay_frames(self) -> float: ...
 
     def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
-               camera_pitch_deg: float | None = None) -> int: ...  # fmt: skip
+               camera_pitch_deg: float | None = None, coming: Coming | None = None) -> int: ...  # fmt: skip
 
     def reset(self) -> None: ...
 
@@ -65,7 +73,7 @@ class RawArgmax:
         self._last: int | None = None
 
     def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
-               camera_pitch_deg: float | None = None) -> int:  # fmt: skip
+               camera_pitch_deg: float | None = None, coming: Coming | None = None) -> int:  # fmt: skip
         self._last = int(np.argmax(_check(probabilities)))
         return self._last
 
@@ -92,7 +100,7 @@ class CausalMedianFilter:
         return (self.window - 1) / 2
 
     def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
-               camera_pitch_deg: float | None = None) -> int:  # fmt: skip
+               camera_pitch_deg: float | None = None, coming: Coming | None = None) -> int:  # fmt: skip
         self._labels.append(int(np.argmax(_check(probabilities))))
         return _median_label(self._labels)
 
@@ -137,6 +145,21 @@ class HmmForwardFilter:
       A proxy tuned to one simulated gait: the first riser of a stair ends the window close to
       the camera too, and this weighting then throws away the evidence of stairs underfoot;
     - "none": every frame counts fully.
+
+    Also beyond the paper: the terrain's geometry says where it changes before the CNN says what
+    comes. With `change_prior` > 0, while the countdown tracks a change to another class within
+    `change_within_m` ahead, the prior of that class is raised to at least `change_prior`: the
+    CNN's first, still weak, evidence of it then switches, where otherwise it must first
+    outweigh a belief of 0.99 in the old class. The class still comes from the CNN; a change the
+    CNN never confirms moves nothing.
+
+    And: a real CNN errs in bursts (issue 12: 42 % of indoor error frames in runs of >= 4), which a
+    chain of classes alone can only explain as the terrain changing and changing back. With
+    `burst_start` > 0 the hidden state is (class, whether the CNN is in an error burst): a burst
+    starts with probability `burst_start` per frame and goes on with `burst_continue`, and inside
+    one the CNN's scores say nothing (likelihood `burst_likelihood` for every class). A confident
+    run for another class is then weighed as a change against a burst, and the old class is
+    still believed when the run ends, so the output comes back at once.
     """
 
     def __init__(
@@ -149,6 +172,11 @@ class HmmForwardFilter:
         weighting: str | None = None,
         full_pitch_deg: float = 45.0,
         blind_pitch_deg: float = 60.0,
+        change_prior: float = 0.0,
+        change_within_m: float = 0.0,
+        burst_start: float = 0.0,
+        burst_continue: float = 0.5,
+        burst_likelihood: float = 0.8,
     ) -> None:
         if not 0.0 < switch_probability < 0.5:
             raise ValueError(f"switch_probability must lie in (0, 0.5), got {switch_probability}")
@@ -158,6 +186,15 @@ class HmmForwardFilter:
             raise ValueError(f"need 0 <= blind_reach_m <= full_reach_m, got {blind_reach_m}, {full_reach_m}")
         if not 0.0 <= full_pitch_deg < blind_pitch_deg <= 90.0:
             raise ValueError(f"need 0 <= full_pitch_deg < blind_pitch_deg <= 90, got {full_pitch_deg}, {blind_pitch_deg}")
+        # From 0.5 on, the hint alone would outweigh the old class: the geometry, not the CNN, would switch.
+        if not 0.0 <= change_prior < 0.5 or change_within_m < 0.0:
+            raise ValueError(f"need 0 <= change_prior < 0.5 and change_within_m >= 0, got {change_prior}, "
+                             f"{change_within_m}")  # fmt: skip
+        self.change_prior, self.change_within_m = change_prior, change_within_m
+        if not (0.0 <= burst_start < 0.5 and 0.0 <= burst_continue < 1.0 and 0.0 < burst_likelihood <= 1.0):
+            raise ValueError(f"need 0 <= burst_start < 0.5, 0 <= burst_continue < 1, 0 < burst_likelihood <= 1, got "
+                             f"{burst_start}, {burst_continue}, {burst_likelihood}")  # fmt: skip
+        self.burst_start, self.burst_continue, self.burst_likelihood = burst_start, burst_continue, burst_likelihood
         # Without an explicit weighting, reach distances given mean the reach weighting (as before).
         weighting = weighting if weighting is not None else ("reach" if full_reach_m > 0 else "none")
         if weighting not in ("none", "reach", "pitch"):
@@ -172,11 +209,24 @@ class HmmForwardFilter:
         self.min_likelihood = min_likelihood
         suffix = {"none": "", "reach": f"_reach_{blind_reach_m:g}_{full_reach_m:g}",
                   "pitch": f"_pitch_{full_pitch_deg:g}_{blind_pitch_deg:g}"}[weighting]  # fmt: skip
+        if change_prior > 0.0 and change_within_m > 0.0:
+            suffix += f"_ahead_{change_prior:g}_{change_within_m:g}"
+        if burst_start > 0.0:
+            suffix += f"_burst_{burst_start:g}_{burst_continue:g}_{burst_likelihood:g}"
         self.name = f"hmm_{switch_probability:g}_{min_likelihood:g}{suffix}"
         off = switch_probability / (NUM_CLASSES - 1)
-        self._transition = np.full((NUM_CLASSES, NUM_CLASSES), off)
-        np.fill_diagonal(self._transition, 1.0 - switch_probability)
-        self._belief: np.ndarray | None = None
+        terrain = np.full((NUM_CLASSES, NUM_CLASSES), off)
+        np.fill_diagonal(terrain, 1.0 - switch_probability)
+        # With bursts, state 2c + m: class c, the CNN reliable (m = 0) or in a burst (m = 1).
+        self._modes = 2 if burst_start > 0.0 else 1
+        if self._modes == 2:
+            mode = np.array([[1.0 - burst_start, burst_start], [1.0 - burst_continue, burst_continue]])
+            self._transition = np.kron(terrain, mode)
+            self._start = np.tile(mode[0], NUM_CLASSES) / NUM_CLASSES
+        else:
+            self._transition = terrain
+            self._start = np.full(NUM_CLASSES, 1.0 / NUM_CLASSES)
+        self._belief: np.ndarray | None = None  # over the hidden states
         self._delay = self._switch_frames(0.99)
 
     def _switch_frames(self, confidence: float) -> float:
@@ -200,7 +250,10 @@ class HmmForwardFilter:
 
     @property
     def belief(self) -> np.ndarray | None:
-        return None if self._belief is None else self._belief.copy()
+        """Per class (summed over the CNN's modes)."""
+        if self._belief is None:
+            return None
+        return self._belief.reshape(NUM_CLASSES, self._modes).sum(axis=1)
 
     def evidence_weight(self, window_far_m: float | None, camera_pitch_deg: float | None = None) -> float:
         """How much of a frame's evidence counts (see the class): 1 unless the weighting's input
@@ -217,24 +270,46 @@ class HmmForwardFilter:
         return _unit((window_far_m - self.blind_reach_m) / (self.full_reach_m - self.blind_reach_m))
 
     def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
-               camera_pitch_deg: float | None = None) -> int:  # fmt: skip
+               camera_pitch_deg: float | None = None, coming: Coming | None = None) -> int:  # fmt: skip
         p = _check(probabilities)
         likelihood = np.maximum(p, 0.0) + self.min_likelihood
+        if self._modes == 2:
+            likelihood = np.repeat(likelihood, 2)
+            likelihood[1::2] = self.burst_likelihood + self.min_likelihood  # in a burst: no word on the class
         weight = self.evidence_weight(window_far_m, camera_pitch_deg)
         if weight < 1.0:
             # Tempered evidence: a weight of 0 leaves the prior as it is.
             likelihood = likelihood**weight
-        prior = np.full(NUM_CLASSES, 1.0 / NUM_CLASSES) if self._belief is None else self._belief @ self._transition
+        if self._belief is None:
+            prior = self._start
+        else:
+            prior = self._belief @ self._transition
+            if coming is not None and self.change_prior > 0.0 and 0.0 <= coming.distance_m <= self.change_within_m:
+                self._hint(prior, coming.to_class)
         posterior = prior * likelihood
         self._belief = posterior / posterior.sum()
-        return int(np.argmax(self._belief))
+        return self._argmax()
+
+    def _hint(self, prior: np.ndarray, to_class: int) -> None:
+        """Raises `to_class`'s share of `prior` (in place) to change_prior, the others scaled to share the rest."""
+        if not 0 <= to_class < NUM_CLASSES or to_class == self._argmax():
+            return
+        states = slice(to_class * self._modes, (to_class + 1) * self._modes)
+        share = float(prior[states].sum())
+        if 0.0 < share < self.change_prior:
+            prior *= (1.0 - self.change_prior) / (1.0 - share)
+            prior[states] *= self.change_prior * (1.0 - share) / ((1.0 - self.change_prior) * share)
+
+    def _argmax(self) -> int:
+        belief = self._belief if self._modes == 1 else self.belief
+        return int(np.argmax(belief))
 
     def reset(self) -> None:
         self._belief = None
 
     @property
     def current(self) -> int | None:
-        return None if self._belief is None else int(np.argmax(self._belief))
+        return None if self._belief is None else self._argmax()
 
 
 def _per_frame(values: np.ndarray | None, n: int) -> list[float | None]:
@@ -243,14 +318,26 @@ def _per_frame(values: np.ndarray | None, n: int) -> list[float | None]:
     return [None if not np.isfinite(v) else float(v) for v in values]
 
 
+def coming_changes(countdown: np.ndarray | None, n: int) -> list[Coming | None]:
+    """Per frame, the change the countdown tracked at the frame before, from an (N, >= 3) array
+    of (distance m, sd, class or -1, ...) per frame as the evaluation stores it."""
+    if countdown is None or countdown.ndim != 2 or len(countdown) != n:
+        return [None] * n
+    out: list[Coming | None] = [None]
+    for distance, to_class in zip(countdown[:-1, 0], countdown[:-1, 2], strict=True):
+        out.append(Coming(int(to_class), float(distance)) if to_class >= 0 and np.isfinite(distance) else None)
+    return out[:n]
+
+
 def run_filter(
     filter_: DecisionFilter, probabilities: np.ndarray, window_far_m: np.ndarray | None = None,
-    camera_pitch_deg: np.ndarray | None = None,
+    camera_pitch_deg: np.ndarray | None = None, countdown: np.ndarray | None = None,
 ) -> np.ndarray:  # fmt: skip
     """The online filter over a whole (N, 5) sequence (and its (N,) window reach and camera
-    pitch), from a fresh state."""
+    pitch, and its (N, >= 3) countdown, see `coming_changes`), from a fresh state."""
     filter_.reset()
     n = len(probabilities)
     reach, pitch = _per_frame(window_far_m, n), _per_frame(camera_pitch_deg, n)
-    return np.array([filter_.update(p, r, a) for p, r, a in zip(probabilities, reach, pitch, strict=True)],
+    coming = coming_changes(countdown, n)
+    return np.array([filter_.update(p, r, a, c) for p, r, a, c in zip(probabilities, reach, pitch, coming, strict=True)],
                     dtype=np.int64)  # fmt: skip

@@ -22,7 +22,7 @@ from efrs_service.perception.classes import CLASS_NAMES, NUM_CLASSES, Terrain
 from efrs_service.perception.classifier import Classifier, load_classifier
 from efrs_service.perception.countdown import Countdown, CountdownTracker
 from efrs_service.perception.estimate import Estimate, InvalidReason
-from efrs_service.perception.filters import CausalMedianFilter, DecisionFilter, HmmForwardFilter, RawArgmax
+from efrs_service.perception.filters import CausalMedianFilter, Coming, DecisionFilter, HmmForwardFilter, RawArgmax
 from efrs_service.perception.flight import StairFlight
 from efrs_service.perception.mount_refine import PitchRefiner, pitch_rotation
 from efrs_service.perception.projection import Window, window_image
@@ -53,7 +53,10 @@ def build_hmm(config: FilterConfig) -> HmmForwardFilter:
     """The HMM filter with the config's parameters (whatever `kind` picks online)."""
     return HmmForwardFilter(config.hmm_switch_probability, config.hmm_min_likelihood, config.hmm_blind_reach_m,
                             config.hmm_full_reach_m, weighting=config.hmm_weighting,
-                            full_pitch_deg=config.hmm_full_pitch_deg, blind_pitch_deg=config.hmm_blind_pitch_deg)  # fmt: skip
+                            full_pitch_deg=config.hmm_full_pitch_deg, blind_pitch_deg=config.hmm_blind_pitch_deg,
+                            change_prior=config.hmm_change_prior, change_within_m=config.hmm_change_within_m,
+                            burst_start=config.hmm_burst_start, burst_continue=config.hmm_burst_continue,
+                            burst_likelihood=config.hmm_burst_likelihood)  # fmt: skip
 
 
 def build_filter(config: FilterConfig) -> DecisionFilter:
@@ -127,6 +130,13 @@ def side_view(
     return SideView(slab, window, image, window_far_m, pitch, columns)
 
 
+def coming_change(countdown: Countdown) -> Coming | None:
+    """The filter's view of a tracked change (the evaluation rebuilds it from the stored fields)."""
+    if countdown.to_class is None or countdown.distance_m is None:
+        return None
+    return Coming(int(countdown.to_class), countdown.distance_m)
+
+
 class Pipeline:
     """Runs stages 1-6 on each frame. Not thread-safe: one processing loop owns it."""
 
@@ -145,6 +155,8 @@ class Pipeline:
         self.flight = StairFlight(config.stairs.flight)
         self._scratch = SlabScratch()  # stage 1's full-frame buffers, reused frame after frame
         self._sequence = 0
+        # The change the countdown tracked at the last frame: the filter's hint for this one.
+        self._coming: Coming | None = None
         # Stages 1-3 of the last frame processed (None if it gave no image), for a live view.
         self.last_view: SideView | None = None
 
@@ -156,6 +168,7 @@ class Pipeline:
         self.refiner.reset()
         self.countdown.reset()
         self.flight.reset()
+        self._coming = None
 
     def process(self, frame: DepthFrame, imu: ImuSample | None) -> Estimate:
         sequence = self._sequence
@@ -168,6 +181,7 @@ class Pipeline:
             reason, slab_points = view
             timings["total"] = (clock() - t0) / 1e6
             self.last_view = None
+            self._coming = None  # a change tracked before a frame without a view is no hint for after it
             return Estimate(
                 sequence, frame.device_time_ns, frame.host_time_ns, False, reason,
                 slab_points=slab_points, timings_ms=timings,
@@ -188,7 +202,7 @@ class Pipeline:
         # A view no class describes is no evidence about the terrain: the filter holds its mode.
         seen = view_reason(shape, checks) if shape is not None else None
         if seen is None:
-            filtered = self.filter.update(probabilities, window_far_m, view.camera_pitch_deg)
+            filtered = self.filter.update(probabilities, window_far_m, view.camera_pitch_deg, self._coming)
         else:
             held = self.filter.current
             filtered = int(Terrain.LEVEL_GROUND) if held is None else held  # a prosthesis starts in level walking
@@ -219,6 +233,7 @@ class Pipeline:
         t5 = clock()
         timings["features"] = (t5 - t4) / 1e6
         countdown = self._count_down(frame.device_time_ns, view, None if unknown is not None else decided)
+        self._coming = coming_change(countdown)
         t6 = clock()
         timings["countdown"] = (t6 - t5) / 1e6
         timings["total"] = (t6 - t0) / 1e6
