@@ -126,8 +126,16 @@ pipeline:
     environment: indoor      # picks the median window below
     median_window_indoor: 7
     median_window_outdoor: 11
-    hmm_switch_probability: 0.02   # prior chance per frame that the class ahead changes
-    hmm_min_likelihood: 0.005      # floor on each class probability: caps one frame's evidence
+    hmm_switch_probability: 0.012  # prior chance per frame that the class ahead changes
+    hmm_min_likelihood: 0.002      # floor on each class probability: caps one frame's evidence
+    # A real CNN errs in bursts: the hidden state is also whether it is in one, which starts with
+    # hmm_burst_start per frame, goes on with hmm_burst_continue, and in which every class has
+    # likelihood hmm_burst_likelihood (0: no bursts). These five chosen on the realistic
+    # classifier's tuning seeds 0-9 over validation walks 5000-5023, kept only where the CNN's own
+    # sequences of those walks and randomised walks 11000-11031 got no worse.
+    hmm_burst_start: 0.0005
+    hmm_burst_continue: 0.5
+    hmm_burst_likelihood: 0.8
     # The gait swings a knee camera down to the feet, where a frame says nothing about the terrain
     # coming. pitch: the camera's pitch below the horizon by the IMU; from full to blind pitch a
     # frame's evidence counts 1 -> 0. reach: the same by how far ahead the window ends (a proxy

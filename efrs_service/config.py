@@ -223,10 +223,10 @@ class FilterConfig(_Strict):
     median_window_indoor: int = Field(7, ge=1, le=51, description="frames, odd")
     median_window_outdoor: int = Field(11, ge=1, le=51, description="frames, odd")
     hmm_switch_probability: float = Field(
-        0.02, gt=0.0, lt=0.5, description="hmm: prior chance per frame that the terrain class ahead changes"
+        0.012, gt=0.0, lt=0.5, description="hmm: prior chance per frame that the terrain class ahead changes"
     )
     hmm_min_likelihood: float = Field(
-        0.005, gt=0.0, le=1.0, description="hmm: floor added to each class probability (caps one frame's evidence)"
+        0.002, gt=0.0, le=1.0, description="hmm: floor added to each class probability (caps one frame's evidence)"
     )
     hmm_blind_reach_m: float = Field(
         0.8, ge=0.0, le=5.0, description="hmm: a window ending this close ahead of the camera carries no evidence"
@@ -248,7 +248,7 @@ class FilterConfig(_Strict):
     )
     hmm_change_within_m: float = Field(1.6, ge=0.0, le=5.0, description="hmm: how near that change must be (m)")
     hmm_burst_start: float = Field(
-        0.0, ge=0.0, lt=0.5, description="hmm: per-frame chance that the CNN starts a burst of errors, in which its "
+        0.0005, ge=0.0, lt=0.5, description="hmm: per-frame chance that the CNN starts a burst of errors, in which its "
         "scores say nothing of the class (0: no bursts; perception/filters.py)"
     )
     hmm_burst_continue: float = Field(0.5, ge=0.0, lt=1.0, description="hmm: chance that a burst goes on a frame more")

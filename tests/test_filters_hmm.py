@@ -89,7 +89,7 @@ def test_bad_parameters_are_rejected(switch, floor) -> None:
 def test_config_builds_the_hmm_by_default_and_checks_ranges() -> None:
     assert FilterConfig().kind == "hmm"
     f = build_filter(FilterConfig())
-    assert isinstance(f, HmmForwardFilter) and f.switch_probability == 0.02
+    assert isinstance(f, HmmForwardFilter) and (f.switch_probability, f.min_likelihood, f.burst_start) == (0.012, 0.002, 0.0005)
     custom = parse_config({"pipeline": {"filter": {"hmm_switch_probability": 0.05, "hmm_min_likelihood": 0.1}}})
     built = build_filter(custom.pipeline.filter)
     assert (built.switch_probability, built.min_likelihood) == (0.05, 0.1)
