@@ -27,9 +27,10 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Generic, Literal, Protocol, TypeVar
+from typing import Any, Literal, Protocol, TypeVar
 
-from drivers.sensor import ImuBatch, SensorClosedError, SensorFinishedError, batch_after
+from drivers.sensor import SensorClosedError, SensorFinishedError
+from drivers.slot import PlaybackSlot
 from drivers.threads import join_bounded
 from drivers.types import DepthFrame, ImuSample, SensorState, SensorStatus
 from efrs_service.recording import RecordingError, RecordingReader
@@ -352,9 +353,8 @@ class ReplayClock:
                 break
 
 
-class _ReplaySource(Generic[T]):
+class _ReplaySource(PlaybackSlot[T]):
     kind = ""
-    noun = ""
     history_default = 1024
 
     def __init__(
@@ -370,18 +370,10 @@ class _ReplaySource(Generic[T]):
             raise ValueError(f"timing {timing!r} differs from the shared clock's {clock.timing!r}")
         if clock.count(self.kind) == 0:
             raise RecordingError(f"{path}: recording has no {self.noun}s to replay")
+        super().__init__(history_size if history_size is not None else self.history_default)
         self.path = path
         self.clock = clock
-        self._cond = threading.Condition()
-        self._latest: T | None = None
-        self._delivered = 0
         self._skipped = 0
-        self._history: collections.deque[T] = collections.deque(
-            maxlen=history_size if history_size is not None else self.history_default)
-        self._times: collections.deque[int] = collections.deque(maxlen=64)
-        self._state = SensorState.CLOSED
-        self._last_error: str | None = None
-        self._finished = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._decode_ns = 2e6  # running estimate of one item's decode time
@@ -425,36 +417,17 @@ class _ReplaySource(Generic[T]):
 
     # -- consumers ---------------------------------------------------------------------
 
-    def read_latest(self, max_age_s: float | None = None) -> T:
-        """The newest item; TimeoutError if there is none or it is older than `max_age_s`
-        (by the replay's clock)."""
-        with self._cond:
-            item, state = self._latest, self._state
-        if item is None:
-            raise TimeoutError(f"{self._source()}: no {self.noun} available (state {state.value})")
-        if max_age_s is not None:
-            age = (self.clock.now_ns() - item.host_time_ns) / 1e9
-            if age > max_age_s:
-                raise TimeoutError(f"{self._source()}: newest {self.noun} is {age:.3f} s old (max_age_s={max_age_s})")
-        return item
+    def _name(self) -> str:
+        return self._source()
 
-    def wait_next(self, timeout_s: float) -> T:
-        """The first item delivered after this call; TimeoutError after `timeout_s`,
-        ReplayFinished once the recording is played out."""
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            seen = self._delivered
-            while self._delivered == seen:
-                if self._state is SensorState.CLOSED:
-                    raise SensorClosedError(f"{self._source()}: replay is closed")
-                if self._finished:
-                    raise ReplayFinished(f"{self._source()}: recording played to its end")
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise TimeoutError(f"{self._source()}: no new {self.noun} within {timeout_s} s")
-                self._cond.wait(min(remaining, _POLL_S))
-            assert self._latest is not None
-            return self._latest
+    def _now_ns(self) -> int:
+        return self.clock.now_ns()  # the replay's clock: ages as they were when recorded
+
+    def _stop_waiting(self) -> None:
+        if self._state is SensorState.CLOSED:
+            raise SensorClosedError(f"{self._source()}: replay is closed")
+        if self._finished:
+            raise ReplayFinished(f"{self._source()}: recording played to its end")
 
     def step(self, timeout_s: float = 5.0) -> T:
         """Stepped mode: deliver this source's next item (and all recorded before it); return it."""
@@ -469,11 +442,6 @@ class _ReplaySource(Generic[T]):
         with self._cond:
             return list(self._history)
 
-    def drain(self, cursor: int = 0) -> ImuBatch:
-        """The items delivered after item number `cursor` (1-based), oldest first."""
-        with self._cond:
-            return batch_after(list(self._history), self._delivered, cursor)  # type: ignore[arg-type]
-
     @property
     def is_connected(self) -> bool:
         return self._thread is not None
@@ -481,10 +449,7 @@ class _ReplaySource(Generic[T]):
     @property
     def status(self) -> SensorStatus:
         with self._cond:
-            times = list(self._times)
-            rate = 0.0
-            if len(times) >= 2 and times[-1] > times[0]:
-                rate = (len(times) - 1) / ((times[-1] - times[0]) / 1e9)
+            rate = self._rate_hz_locked()
             return SensorStatus(
                 source=self._source(),
                 state=self._state,
@@ -547,10 +512,7 @@ class _ReplaySource(Generic[T]):
                     shifted = self._shift(item, self.clock.offset_ns, lap)
                     last = not self.clock.loop and nth == count - 1
                     with self._cond:
-                        self._latest = shifted
-                        self._delivered += 1
-                        self._history.append(shifted)
-                        self._times.append(time.monotonic_ns())
+                        self._deliver_locked(shifted)
                         if last:  # before the clock hears of it, so a finished clock means finished sources
                             self._finished = True
                             self._state = SensorState.STALE

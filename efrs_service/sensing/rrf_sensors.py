@@ -10,17 +10,17 @@ clock (pause, resume, paused, loop, finished).
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import logging
 import threading
 import time
 from pathlib import Path
 from types import ModuleType, TracebackType
-from typing import Generic, TypeVar
+from typing import TypeVar
 
 from drivers.royale.rrf import RrfPlayer, check_rrf_path
-from drivers.sensor import ImuBatch, SensorClosedError, SensorFinishedError, batch_after
+from drivers.sensor import SensorClosedError, SensorFinishedError
+from drivers.slot import PlaybackSlot
 from drivers.threads import join_bounded
 from drivers.types import DepthFrame, ImuSample, SensorState, SensorStatus
 from efrs_service.config import RrfSource
@@ -37,33 +37,21 @@ class RrfFinished(SensorFinishedError):
     """The recording has been played to its end."""
 
 
-class _Feed(Generic[T]):
+class _Feed(PlaybackSlot[T]):
     """The consumer side of one sensor of the pair: newest item, history, waiting, status."""
 
-    noun = ""
-
     def __init__(self, playback: RrfPlayback, source: str, history: int) -> None:
+        super().__init__(history)
         self._playback = playback
         self._source = source
-        self._cond = threading.Condition()
-        self._latest: T | None = None
-        self._delivered = 0
-        self._history: collections.deque[T] = collections.deque(maxlen=history)
-        self._times: collections.deque[int] = collections.deque(maxlen=64)
-        self._state = SensorState.CLOSED
         self._connected = False
-        self._finished = False
-        self._last_error: str | None = None
 
     # -- fed by the playback thread ----------------------------------------------------------
     def _put(self, item: T) -> None:
         with self._cond:
             if not self._connected:
                 return
-            self._latest = item
-            self._delivered += 1
-            self._history.append(item)
-            self._times.append(time.monotonic_ns())
+            self._deliver_locked(item)
             self._state = SensorState.STREAMING
             self._finished = False
             self._cond.notify_all()
@@ -75,6 +63,21 @@ class _Feed(Generic[T]):
                 self._finished = error is None
                 self._last_error = error or self._last_error
             self._cond.notify_all()
+
+    # -- the slot's questions ------------------------------------------------------------------
+    def _name(self) -> str:
+        return self._source
+
+    def _now_ns(self) -> int:
+        return self._playback.now_ns()
+
+    def _stop_waiting(self) -> None:
+        if not self._connected:
+            raise SensorClosedError(f"{self._source}: not connected")
+        if self._finished:
+            raise RrfFinished(f"{self._source}: recording played to its end")
+        if self._state is SensorState.FAILED and self.noun == "frame":
+            raise SensorClosedError(f"{self._source}: playback failed: {self._last_error}")
 
     # -- the sensor contract -------------------------------------------------------------------
     def connect(self) -> _Feed[T]:
@@ -104,45 +107,10 @@ class _Feed(Generic[T]):
     def is_connected(self) -> bool:
         return self._connected
 
-    def read_latest(self, max_age_s: float | None = None) -> T:
-        with self._cond:
-            item, state = self._latest, self._state
-        if item is None:
-            raise TimeoutError(f"{self._source}: no {self.noun} available (state {state.value})")
-        if max_age_s is not None:
-            age = (self._playback.now_ns() - item.host_time_ns) / 1e9
-            if age > max_age_s:
-                raise TimeoutError(f"{self._source}: newest {self.noun} is {age:.3f} s old (max_age_s={max_age_s})")
-        return item
-
-    def wait_next(self, timeout_s: float) -> T:
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            seen = self._delivered
-            while self._delivered == seen:
-                if not self._connected:
-                    raise SensorClosedError(f"{self._source}: not connected")
-                if self._finished:
-                    raise RrfFinished(f"{self._source}: recording played to its end")
-                if self._state is SensorState.FAILED and self.noun == "frame":
-                    raise SensorClosedError(f"{self._source}: playback failed: {self._last_error}")
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise TimeoutError(f"{self._source}: no new {self.noun} within {timeout_s} s")
-                self._cond.wait(min(remaining, _POLL_S))
-            assert self._latest is not None
-            return self._latest
-
-    def drain(self, cursor: int = 0) -> ImuBatch:
-        with self._cond:
-            return batch_after(list(self._history), self._delivered, cursor)  # type: ignore[arg-type]
-
     @property
     def status(self) -> SensorStatus:
         with self._cond:
-            times = list(self._times)
-            rate = (len(times) - 1) / ((times[-1] - times[0]) / 1e9) if len(times) >= 2 and times[-1] > times[0] else 0.0
-            extra = {"fps": round(rate, 2), "finished": self._finished, **self._playback.describe()}
+            extra = {"fps": round(self._rate_hz_locked(), 2), "finished": self._finished, **self._playback.describe()}
             return SensorStatus(self._source, self._state, self._delivered, 0, self._last_error, extra)
 
 
