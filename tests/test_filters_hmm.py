@@ -297,3 +297,16 @@ def test_the_hint_raises_a_class_over_both_its_modes() -> None:
 def test_bad_burst_parameters_are_refused(bad: dict) -> None:
     with pytest.raises(ValueError, match="burst"):
         HmmForwardFilter(**bad)
+
+
+def test_a_replaced_hmm_keeps_every_other_parameter() -> None:
+    hmm = HmmForwardFilter(0.012, 0.002, 0.8, 1.2, weighting="pitch", full_pitch_deg=40, blind_pitch_deg=55,
+                           change_prior=0.2, change_within_m=1.6, **BURST)  # fmt: skip
+    same = hmm.replaced()
+    assert same.name == hmm.name and same is not hmm
+    probs = np.vstack([onehot([0] * 20, 0.95), onehot([2] * 3, 0.98), onehot([1] * 10, 0.9)])
+    pitch = np.linspace(20, 60, len(probs))
+    assert np.array_equal(run_filter(same, probs, None, pitch), run_filter(hmm, probs, None, pitch))
+    assert hmm.replaced(change_prior=0.0).name == "hmm_0.012_0.002_pitch_40_55_burst_0.0005_0.5_0.8"
+    with pytest.raises(TypeError, match="not a parameter"):
+        hmm.replaced(switch=0.1)

@@ -93,11 +93,8 @@ def _designs(hmm: HmmForwardFilter) -> dict[str, Callable[[LabelledSequence], np
     variants: list[DecisionFilter] = [hmm]
     for weighting in ("none", "reach", "pitch"):
         if weighting != hmm.weighting:
-            variants.append(HmmForwardFilter(
-                hmm.switch_probability, hmm.min_likelihood, hmm.blind_reach_m or 0.8, hmm.full_reach_m or 1.2,
-                weighting=weighting, full_pitch_deg=hmm.full_pitch_deg, blind_pitch_deg=hmm.blind_pitch_deg,
-                change_prior=hmm.change_prior, change_within_m=hmm.change_within_m, burst_start=hmm.burst_start,
-                burst_continue=hmm.burst_continue, burst_likelihood=hmm.burst_likelihood))  # fmt: skip
+            variants.append(hmm.replaced(weighting=weighting, blind_reach_m=hmm.blind_reach_m or 0.8,
+                                         full_reach_m=hmm.full_reach_m or 1.2))  # fmt: skip
     if (plain := M.without_countdown(hmm)) is not None:
         variants.append(plain)
     for variant in variants:

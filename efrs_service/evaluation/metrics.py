@@ -93,10 +93,7 @@ def without_countdown(hmm: HmmForwardFilter) -> HmmForwardFilter | None:
     """The same HMM not told of the changes the countdown tracks (None if it is not anyway)."""
     if hmm.change_prior <= 0.0 or hmm.change_within_m <= 0.0:
         return None
-    return HmmForwardFilter(hmm.switch_probability, hmm.min_likelihood, hmm.blind_reach_m, hmm.full_reach_m,
-                            weighting=hmm.weighting, full_pitch_deg=hmm.full_pitch_deg,
-                            blind_pitch_deg=hmm.blind_pitch_deg, burst_start=hmm.burst_start,
-                            burst_continue=hmm.burst_continue, burst_likelihood=hmm.burst_likelihood)  # fmt: skip
+    return hmm.replaced(change_prior=0.0)
 
 
 def filter_outputs(seq: LabelledSequence, hmm: HmmForwardFilter) -> dict[str, np.ndarray]:

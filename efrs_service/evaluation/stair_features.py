@@ -37,16 +37,14 @@ def stair_features(sequences: list[LabelledSequence]) -> dict[str, Any] | None:
     frames = int(sum(int(m.sum()) for m in masks))
     if not frames:
         return None
-    height = _errors([s.est_height[m] for s, m in zip(sequences, masks, strict=True)],
-                     [s.true_height[m] for s, m in zip(sequences, masks, strict=True)])  # fmt: skip
-    width = _errors([s.est_width[m] for s, m in zip(sequences, masks, strict=True)],
-                    [s.true_width[m] for s, m in zip(sequences, masks, strict=True)])  # fmt: skip
-    out = {"frames": frames, "height": height, "width": width}
+    def errors(estimated: str, true: str) -> dict[str, Any]:
+        pairs = list(zip(sequences, masks, strict=True))
+        return _errors([getattr(s, estimated)[m] for s, m in pairs], [getattr(s, true)[m] for s, m in pairs])
+
+    out = {"frames": frames, "height": errors("est_height", "true_height"), "width": errors("est_width", "true_width")}
     if all(getattr(s, "est_flight_height", None) is not None for s in sequences):
-        out["flight_height"] = _errors([s.est_flight_height[m] for s, m in zip(sequences, masks, strict=True)],
-                                       [s.true_height[m] for s, m in zip(sequences, masks, strict=True)])  # fmt: skip
-        out["flight_width"] = _errors([s.est_flight_width[m] for s, m in zip(sequences, masks, strict=True)],
-                                      [s.true_width[m] for s, m in zip(sequences, masks, strict=True)])  # fmt: skip
+        out["flight_height"] = errors("est_flight_height", "true_height")
+        out["flight_width"] = errors("est_flight_width", "true_width")
     return out
 
 

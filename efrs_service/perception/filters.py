@@ -229,6 +229,21 @@ class HmmForwardFilter:
         self._belief: np.ndarray | None = None  # over the hidden states
         self._delay = self._switch_frames(0.99)
 
+    def replaced(self, **changes: float | str) -> HmmForwardFilter:
+        """A fresh filter with these constructor parameters changed and the others as here."""
+        parameters: dict[str, float | str] = {
+            "switch_probability": self.switch_probability, "min_likelihood": self.min_likelihood,
+            "blind_reach_m": self.blind_reach_m, "full_reach_m": self.full_reach_m, "weighting": self.weighting,
+            "full_pitch_deg": self.full_pitch_deg, "blind_pitch_deg": self.blind_pitch_deg,
+            "change_prior": self.change_prior, "change_within_m": self.change_within_m,
+            "burst_start": self.burst_start, "burst_continue": self.burst_continue,
+            "burst_likelihood": self.burst_likelihood,
+        }  # fmt: skip
+        unknown = set(changes) - set(parameters)
+        if unknown:
+            raise TypeError(f"not a parameter of the HMM: {sorted(unknown)}")
+        return HmmForwardFilter(**{**parameters, **changes})  # type: ignore[arg-type]
+
     def _switch_frames(self, confidence: float) -> float:
         """Frames to follow a change the classifier reports with `confidence`, after a long steady run."""
         probe = HmmForwardFilter.__new__(HmmForwardFilter)
