@@ -340,11 +340,13 @@ def test_screenshot_of_the_page_on_stairs(page: Page) -> None:
 def test_stair_features_show_the_flights_values_beside_the_frames(page: Page) -> None:
     page.page.wait_for_function(
         """() => document.getElementById('mode').dataset.mode.endsWith('_stairs')
-                 && document.getElementById('stair-height').textContent.includes('flight')""",
+                 && document.getElementById('flight-height').textContent.startsWith('flight')
+                 && document.getElementById('flight-width').textContent.startsWith('flight')""",
         timeout=20_000,
     )
-    text = page.text("#stair-height")
-    assert re.fullmatch(r"(\d+\.\d cm · )?flight \d+\.\d cm", text), text
+    for frame, flight in (("#stair-height", "#flight-height"), ("#stair-width", "#flight-width")):
+        assert re.fullmatch(r"\d+\.\d cm|—", page.text(frame)), page.text(frame)
+        assert re.fullmatch(r"flight \d+\.\d cm", page.text(flight)), page.text(flight)
     assert page.errors == []
 
 

@@ -58,7 +58,8 @@
     banner: $("banner"), bannerTitle: $("banner-title"), bannerDetail: $("banner-detail"),
     connection: $("connection"), serviceInfo: $("service-info"),
     mode: $("mode"), confidence: $("confidence"), slope: $("slope"),
-    stairWidth: $("stair-width"), stairHeight: $("stair-height"), rawMode: $("raw-mode"), age: $("age"),
+    stairWidth: $("stair-width"), stairHeight: $("stair-height"), flightWidth: $("flight-width"),
+    flightHeight: $("flight-height"), rawMode: $("raw-mode"), age: $("age"),
     nextChange: $("next-change"), countdown: $("countdown"),
     probabilities: $("probabilities"), timeline: $("timeline"), legend: $("legend"),
     sideview: $("sideview"), image: $("image"), imageInfo: $("image-info"), loopInfo: $("loop-info"),
@@ -115,13 +116,9 @@
   const fmtMs = (ms) => (ms == null ? "—" : ms < 1000 ? `${Math.round(ms)} ms` : `${(ms / 1000).toFixed(1)} s`);
   const fmtPct = (p) => (p == null ? "—" : `${Math.round(p * 100)} %`);
   const fmtLength = (m) => (m == null ? "—" : m < 1 ? `${(m * 100).toFixed(1)} cm` : `${m.toFixed(2)} m`);
-  // A stair feature: this frame's own measurement, and the flight's (the median of its recent
-  // frames), which is there also where this frame could not measure it.
-  const fmtStair = (frame, flight) => {
-    if (frame == null && flight == null) return "—";
-    if (frame == null) return `flight ${fmtLength(flight)}`;
-    return flight == null ? fmtLength(frame) : `${fmtLength(frame)} · flight ${fmtLength(flight)}`;
-  };
+  // Under a stair feature, the flight's value (the median of its recent frames), which is there
+  // also where this frame could not measure it.
+  const fmtFlight = (m) => (m == null ? "" : `flight ${fmtLength(m)}`);
   const fmtSlope = (d) => (d == null ? "—" : `${d > 0 ? "+" : d < 0 ? "−" : ""}${Math.abs(d).toFixed(1)}°`);
   const fmtHz = (hz) => (hz == null ? "—" : `${Number(hz).toFixed(1)} Hz`);
   const label = (mode) => LABELS[mode] || (mode ? String(mode) : "—");
@@ -252,14 +249,18 @@
       for (const node of [el.confidence, el.slope, el.stairWidth, el.stairHeight, el.rawMode, el.nextChange, el.countdown]) {
         setText(node, "—");
       }
+      setText(el.flightWidth, "");
+      setText(el.flightHeight, "");
     } else {
       setText(el.mode, msg.mode === "unknown" ? `Unknown: ${reasonText(msg.unknown_reason)} (holding ${label(msg.held_mode)})` : label(msg.mode));
       setClass(el.mode, `mode mode-${CLASSES.includes(msg.mode) ? msg.mode : "none"}`);
       el.mode.dataset.mode = msg.mode;
       setText(el.confidence, fmtPct(msg.confidence));
       setText(el.slope, fmtSlope(msg.slope_deg));
-      setText(el.stairWidth, fmtStair(msg.stair_width_m, msg.flight_width_m));
-      setText(el.stairHeight, fmtStair(msg.stair_height_m, msg.flight_height_m));
+      setText(el.stairWidth, fmtLength(msg.stair_width_m));
+      setText(el.stairHeight, fmtLength(msg.stair_height_m));
+      setText(el.flightWidth, fmtFlight(msg.flight_width_m));
+      setText(el.flightHeight, fmtFlight(msg.flight_height_m));
       setText(el.rawMode, label(msg.raw_mode));
       renderNextChange(msg);
     }
@@ -364,7 +365,8 @@
   function renderBanner(now) {
     const p = problems(now);
     if (p !== null) {
-      lastProblem = p;
+      // Before any estimate has arrived nothing was stale: no "recovered" notice follows it.
+      lastProblem = state.latest !== null ? p : null;
       holdUntil = now + BANNER_HOLD_MS;
       setText(el.bannerTitle, p[0]);
       setText(el.bannerDetail, p[1].join(" · "));
