@@ -151,6 +151,14 @@ pipeline:
     # validation walks 5000-5011 and randomised walks 11000-11031.
     hmm_change_prior: 0.2
     hmm_change_within_m: 1.6
+    # Once switched to the class of a change tracked <= hmm_hold_within_m ahead and <= hmm_hold_within_s
+    # away at the walking speed, the next hmm_hold_frames frames leave the belief as it is: the knee's
+    # swing down shows only the old terrain for a moment, which would switch back (0: never held).
+    # Chosen on validation walks 5000-5023, randomised walks 11000-11031 and the realistic model's
+    # tuning seeds 0-9 (a flat optimum over 0.8-1.2 m, 1.5-2.0 s, 16-32 frames).
+    hmm_hold_within_m: 1.0
+    hmm_hold_within_s: 2.0
+    hmm_hold_frames: 24
   sync:
     method: slerp            # slerp: orientation at the frame's time (default) | latest: the paper's
     imu_max_age_ms: 50.0

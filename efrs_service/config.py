@@ -255,6 +255,13 @@ class FilterConfig(_Strict):
     hmm_burst_likelihood: float = Field(
         0.8, gt=0.0, le=1.0, description="hmm: every class's likelihood inside a burst"
     )
+    hmm_hold_within_m: float = Field(
+        1.0, ge=0.0, le=5.0, description="hmm: once switched to the class of a change the countdown tracks at most "
+        "this far ahead, frames leave the belief as it is (0: never held; perception/filters.py)"
+    )
+    hmm_hold_within_s: float = Field(2.0, ge=0.0, le=10.0,
+                                     description="hmm: ... and at most this soon at the walking speed (s)")  # fmt: skip
+    hmm_hold_frames: int = Field(24, ge=0, le=1000, description="hmm: ... for at most this many frames after the switch")
 
     @field_validator("median_window_indoor", "median_window_outdoor")
     @classmethod

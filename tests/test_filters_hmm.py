@@ -310,3 +310,73 @@ def test_a_replaced_hmm_keeps_every_other_parameter() -> None:
     assert hmm.replaced(change_prior=0.0).name == "hmm_0.012_0.002_pitch_40_55_burst_0.0005_0.5_0.8"
     with pytest.raises(TypeError, match="not a parameter"):
         hmm.replaced(switch=0.1)
+
+
+HOLD = {"hold_within_m": 1.0, "hold_within_s": 2.0, "hold_frames": 24}
+
+
+def _swing(n_up: int = 6, n_down: int = 8) -> np.ndarray:
+    """Level ground, the stairs seen ahead while the knee is up, then its swing down shows only level."""
+    return np.vstack([onehot([0] * 40, 0.97), onehot([1] * n_up, 0.99), onehot([0] * n_down, 0.98),
+                      onehot([1] * 10, 0.99)])  # fmt: skip
+
+
+def _timed(countdown: np.ndarray, time_s: float) -> np.ndarray:
+    countdown = countdown.copy()
+    countdown[countdown[:, 2] >= 0, 3] = time_s
+    return countdown
+
+
+def test_the_class_tracked_ahead_is_held_through_the_knee_swing_down() -> None:
+    probs = _swing()
+    cd = _timed(_countdown(len(probs), 1, 0.8, from_frame=35), 1.0)
+    held = run_filter(HmmForwardFilter(0.012, 0.002, **BURST, **HOLD), probs, countdown=cd)
+    plain = run_filter(HmmForwardFilter(0.012, 0.002, **BURST), probs, countdown=cd)
+    switched = int(np.flatnonzero(held == 1)[0])
+    assert switched == int(np.flatnonzero(plain == 1)[0]) <= 41  # the hold does not switch: the CNN does
+    assert np.all(held[switched:] == 1)
+    assert np.any(plain[46:54] == 0)  # without it, the swing down switches back
+    assert "hold_1_2_24" in HmmForwardFilter(**HOLD).name
+
+
+@pytest.mark.parametrize(("distance_m", "time_s"), [(1.5, 1.0), (0.8, 3.0), (0.8, np.nan)])
+def test_nothing_is_held_for_a_change_too_far_too_late_or_at_an_unknown_speed(distance_m: float, time_s: float) -> None:
+    probs = _swing()
+    cd = _timed(_countdown(len(probs), 1, distance_m, from_frame=35), time_s)
+    held = run_filter(HmmForwardFilter(0.012, 0.002, **BURST, **HOLD), probs, countdown=cd)
+    assert np.array_equal(held, run_filter(HmmForwardFilter(0.012, 0.002, **BURST), probs, countdown=cd))
+
+
+def test_the_hold_ends_after_its_frames_and_only_holds_the_class_tracked() -> None:
+    # The old terrain for good after the switch: the hold gives way once its frames are spent.
+    probs = _swing(n_down=60)
+    cd = _timed(_countdown(len(probs), 1, 0.8, from_frame=35), 1.0)
+    out = run_filter(HmmForwardFilter(0.012, 0.002, **BURST, hold_within_m=1.0, hold_within_s=2.0, hold_frames=10),
+                     probs, countdown=cd)  # fmt: skip
+    switched = int(np.flatnonzero(out == 1)[0])
+    assert np.all(out[switched:switched + 10] == 1) and np.all(out[switched + 12:100] == 0)
+    # A change to another class than the output's holds nothing.
+    other = _timed(_countdown(len(probs), 3, 0.8, from_frame=35), 1.0)
+    hmm = HmmForwardFilter(0.012, 0.002, **BURST, **HOLD)
+    assert np.array_equal(run_filter(hmm, probs, countdown=other),
+                          run_filter(HmmForwardFilter(0.012, 0.002, **BURST), probs, countdown=other))  # fmt: skip
+
+
+def test_the_countdown_time_reaches_the_filter_and_bad_hold_parameters_are_refused() -> None:
+    from efrs_service.perception.filters import Coming, coming_changes
+
+    cd = _timed(_countdown(3, 2, 0.7, from_frame=0), 0.9)
+    assert coming_changes(cd, 3)[1:] == [Coming(2, 0.7, 0.9), Coming(2, 0.7, 0.9)]
+    assert coming_changes(cd[:, :3], 3)[1] == Coming(2, 0.7, None)
+    with pytest.raises(ValueError, match="hold"):
+        HmmForwardFilter(hold_within_m=-1.0)
+    assert HmmForwardFilter(0.012, 0.002, **HOLD).replaced().name.endswith("_hold_1_2_24")
+
+
+def test_the_shipped_config_holds_the_class_tracked_ahead() -> None:
+    from efrs_service.config import load_config
+    from efrs_service.perception.pipeline import build_hmm
+
+    hmm = build_hmm(load_config().pipeline.filter)
+    assert (hmm.hold_within_m, hmm.hold_within_s, hmm.hold_frames) == (1.0, 2.0, 24)
+    assert FilterConfig().hmm_hold_frames == 24

@@ -190,7 +190,7 @@ def test_the_filter_is_told_the_change_the_countdown_tracked_at_the_frame_before
 
     recorder = _RecordingFilter()
     pipeline = Pipeline(parse_config({}).pipeline, decision_filter=recorder)
-    tracked = iter([Countdown(1.25, 0.02, Terrain.UP_STAIRS), Countdown(), Countdown(0.9, 0.02, Terrain.UP_RAMP),
+    tracked = iter([Countdown(1.25, 0.02, Terrain.UP_STAIRS, 1.1), Countdown(), Countdown(0.9, 0.02, Terrain.UP_RAMP),
                     Countdown(0.8, 0.02, Terrain.UP_RAMP)])  # fmt: skip
     monkeypatch.setattr(pipeline, "_count_down", lambda *args: next(tracked))
     frame, imu = scene("level")
@@ -198,6 +198,6 @@ def test_the_filter_is_told_the_change_the_countdown_tracked_at_the_frame_before
         pipeline.process(frame, imu)
     pipeline.process(frame, None)  # no view: what was tracked before it is no hint after it
     pipeline.process(frame, imu)
-    assert recorder.hints == [None, Coming(int(Terrain.UP_STAIRS), 1.25), None, None]
+    assert recorder.hints == [None, Coming(int(Terrain.UP_STAIRS), 1.25, 1.1), None, None]  # with its time
     pipeline.reset()
     assert pipeline._coming is None

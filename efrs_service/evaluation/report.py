@@ -17,6 +17,7 @@ from efrs_service.evaluation import metrics as M
 from efrs_service.evaluation.countdown import countdown_metrics, with_changes
 from efrs_service.evaluation.countdown import targets as countdown_targets
 from efrs_service.evaluation.families import compare_by_family, randomised_jobs, run_jobs
+from efrs_service.evaluation.lead_bounds import lead_bounds
 from efrs_service.evaluation.plots import plot_confusion, plot_countdown, plot_filter_comparison, plot_timeline
 from efrs_service.evaluation.realistic import MIN_CLASS_ACCURACY, compare_on_model
 from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
@@ -196,6 +197,8 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
         "failing_transitions": failing_transitions(details.get(online_name, {}).get("lead_times", [])),
         "lead_by_kind": M.lead_by_kind([lead for seq in sequences for lead in M.lead_times(seq, seq.online)]),
         "pure_frames_forced_by_lead": forced,
+        "lead_bounds": [b.to_dict() for b in lead_bounds(sequences, TARGET_LEAD_S, TARGET_MEDIAN_LEAD_S,
+                                                         TARGET_SIGHT_TO_SWITCH_P95_S)],
     }  # fmt: skip
 
 
@@ -218,14 +221,17 @@ def failing_transitions(leads: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _lead_targets(online: dict[str, Any], failing: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Issue 12's lead-time targets on the online filter's row."""
+def _lead_targets(online: dict[str, Any], failing: list[dict[str, Any]],
+                  bounds: list[dict[str, Any]]) -> list[dict[str, Any]]:  # fmt: skip
+    """Issue 12's lead-time targets on the online filter's row, each with its ceiling (`_lead_bound_lines`)."""
     unscored = online.get("unscored_transitions") or 0
     note = f" ({unscored} without a deadline, not scored)" if unscored else ""
     late = [f for f in failing if f["lead_s"] is not None and f["counts"]]
     eligible = online["eligible"]
     unknown = online.get("sight_unknown") or 0
     unseen = f", {unknown} with first sight unknown" if unknown else ""
+    ceiling = [f"; any output meeting it: pure frames <= {_pct(b['accuracy_ceiling'])}" for b in bounds]
+    ceiling += [""] * (3 - len(ceiling))
     return [
         {"target": "every transition detected before its deadline",
          "value": f"{online['detected']}/{online['transitions']}{note}",
@@ -233,17 +239,32 @@ def _lead_targets(online: dict[str, Any], failing: list[dict[str, Any]]) -> list
         {"target": f"lead >= {TARGET_LEAD_S} s where the new class is in view >= {M.ELIGIBLE_SIGHT_S} s before the "
                    "deadline",
          "value": f"{online['eligible_at_target']}/{eligible} (of {online['transitions']}{unseen}); "
-                  f"{len(late)} late, min lead {_num(online['min_lead_s'], '.3f')} s",
+                  f"{len(late)} late, min lead {_num(online['min_lead_s'], '.3f')} s{ceiling[0]}",
          "passed": online["eligible_at_target"] == eligible},
         {"target": f"median lead >= {TARGET_MEDIAN_LEAD_S} s (detected transitions)",
-         "value": f"{_num(online['median_lead_s'], '.3f')} s",
+         "value": f"{_num(online['median_lead_s'], '.3f')} s{ceiling[1]}",
          "passed": online["median_lead_s"] is not None and online["median_lead_s"] >= TARGET_MEDIAN_LEAD_S},
         {"target": f"first sight to stable switch, p95 <= {TARGET_SIGHT_TO_SWITCH_P95_S} s",
          "value": f"{_num(online['sight_to_switch_p95_s'], '.3f')} s "
-                  f"(median {_num(online['sight_to_switch_median_s'], '.3f')} s)",
+                  f"(median {_num(online['sight_to_switch_median_s'], '.3f')} s){ceiling[2]}",
          "passed": online["sight_to_switch_p95_s"] is not None
          and online["sight_to_switch_p95_s"] <= TARGET_SIGHT_TO_SWITCH_P95_S},
     ]  # fmt: skip
+
+
+def _lead_bound_lines(bounds: list[dict[str, Any]]) -> list[str]:
+    if not bounds:
+        return []
+    L = ["", "Ceiling of each lead target, for any output at all (the truth included): to hold a new class "
+             "that long it must also give it on the pure windows of the old class in that time (the knee "
+             "swung down), and those count as errors against the pure-frame targets. The least such errors, "
+             "over the cheapest transitions the target can be met with (`evaluation/lead_bounds.py`):", "",
+         "| lead target | transitions it needs | least pure frames wrong | pure-frame accuracy at most |",
+         "|---|---|---|---|"]  # fmt: skip
+    for b in bounds:
+        L.append(f"| {b['target']} | {b['transitions_needed']} | {b['least_pure_errors']} of {b['pure_frames']} | "
+                 f"{_pct(b['accuracy_ceiling'])} |")
+    return L
 
 
 def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
@@ -261,7 +282,7 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
         out.append({"target": "walks, pure frames, raw >= 97 %", "value": walks["accuracy_pure_raw"],
                     "passed": (walks["accuracy_pure_raw"] or 0) >= TARGET_WALK_RAW})
         if online is not None:
-            out += _lead_targets(online, walks.get("failing_transitions", []))
+            out += _lead_targets(online, walks.get("failing_transitions", []), walks.get("lead_bounds") or [])
             out.append({"target": "no spurious switch", "value": online["spurious_switches"],
                         "passed": online["spurious_switches"] == 0})
             centred = next(r for r in walks["filters"] if r["filter"] == "median_centred_7")
@@ -538,6 +559,7 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
                       f"transition must get wrong (they show another class): {forced} of {walks['pure_frames']} "
                       f"({_pct(forced / walks['pure_frames'])}). The last row feeds the HMM the training labels "
                       f"as if the CNN were sure of them: what the filter makes of a perfect classifier."]
+        L += _lead_bound_lines(walks.get("lead_bounds") or [])
         L += ["", "![filters](filter_comparison.png)", "", "### Feature errors (layout of the paper's Tables III / IV)", "",
               "Mean percent error over pure frames of the class that the online filter classified right; "
               "the true value (mean over those frames) in brackets.", ""]  # fmt: skip

@@ -18,10 +18,12 @@ from efrs_service.perception.classes import NUM_CLASSES
 
 
 class Coming(NamedTuple):
-    """A terrain change tracked ahead: the class beyond it and how far ahead it is (m)."""
+    """A terrain change tracked ahead: the class beyond it, how far ahead it is (m) and how soon the
+    camera passes it at the walking speed (s; None while the speed is unknown)."""
 
     to_class: int
     distance_m: float
+    time_s: float | None = None
 
 
 class DecisionFilter(Protocol):
@@ -160,6 +162,15 @@ class HmmForwardFilter:
     one the CNN's scores say nothing (likelihood `burst_likelihood` for every class). A confident
     run for another class is then weighed as a change against a burst, and the old class is
     still believed when the run ends, so the output comes back at once.
+
+    And: once switched to the class the countdown tracks ahead, a knee camera's swing down to the
+    feet shows windows of the old terrain only, and the CNN rightly calls them the old class,
+    which switches back until the next swing up (issue 12: 10 of the 22 late transitions held
+    out). With `hold_within_m` > 0, while the output is the class of a change tracked at most
+    `hold_within_m` ahead and at most `hold_within_s` away at the walking speed, for at most
+    `hold_frames` frames after the switch, a frame's evidence leaves the belief as it is. Only the
+    time bound keeps a slow approach to a drop from holding a descent through seconds of level
+    landing (the countdown has no time while the speed is unknown, so nothing is held then).
     """
 
     def __init__(
@@ -177,6 +188,9 @@ class HmmForwardFilter:
         burst_start: float = 0.0,
         burst_continue: float = 0.5,
         burst_likelihood: float = 0.8,
+        hold_within_m: float = 0.0,
+        hold_within_s: float = 0.0,
+        hold_frames: int = 0,
     ) -> None:
         if not 0.0 < switch_probability < 0.5:
             raise ValueError(f"switch_probability must lie in (0, 0.5), got {switch_probability}")
@@ -195,6 +209,10 @@ class HmmForwardFilter:
             raise ValueError(f"need 0 <= burst_start < 0.5, 0 <= burst_continue < 1, 0 < burst_likelihood <= 1, got "
                              f"{burst_start}, {burst_continue}, {burst_likelihood}")  # fmt: skip
         self.burst_start, self.burst_continue, self.burst_likelihood = burst_start, burst_continue, burst_likelihood
+        if hold_within_m < 0.0 or hold_within_s < 0.0 or hold_frames < 0:
+            raise ValueError(f"need hold_within_m, hold_within_s and hold_frames >= 0, got {hold_within_m}, "
+                             f"{hold_within_s}, {hold_frames}")  # fmt: skip
+        self.hold_within_m, self.hold_within_s, self.hold_frames = hold_within_m, hold_within_s, int(hold_frames)
         # Without an explicit weighting, reach distances given mean the reach weighting (as before).
         weighting = weighting if weighting is not None else ("reach" if full_reach_m > 0 else "none")
         if weighting not in ("none", "reach", "pitch"):
@@ -213,6 +231,8 @@ class HmmForwardFilter:
             suffix += f"_ahead_{change_prior:g}_{change_within_m:g}"
         if burst_start > 0.0:
             suffix += f"_burst_{burst_start:g}_{burst_continue:g}_{burst_likelihood:g}"
+        if self._holds():
+            suffix += f"_hold_{hold_within_m:g}_{hold_within_s:g}_{hold_frames}"
         self.name = f"hmm_{switch_probability:g}_{min_likelihood:g}{suffix}"
         off = switch_probability / (NUM_CLASSES - 1)
         terrain = np.full((NUM_CLASSES, NUM_CLASSES), off)
@@ -227,7 +247,12 @@ class HmmForwardFilter:
             self._transition = terrain
             self._start = np.full(NUM_CLASSES, 1.0 / NUM_CLASSES)
         self._belief: np.ndarray | None = None  # over the hidden states
+        self._output: int | None = None
+        self._output_frames = 0  # frames the output has been what it is
         self._delay = self._switch_frames(0.99)
+
+    def _holds(self) -> bool:
+        return self.hold_within_m > 0.0 and self.hold_within_s > 0.0 and self.hold_frames > 0
 
     def replaced(self, **changes: float | str) -> HmmForwardFilter:
         """A fresh filter with these constructor parameters changed and the others as here."""
@@ -237,7 +262,8 @@ class HmmForwardFilter:
             "full_pitch_deg": self.full_pitch_deg, "blind_pitch_deg": self.blind_pitch_deg,
             "change_prior": self.change_prior, "change_within_m": self.change_within_m,
             "burst_start": self.burst_start, "burst_continue": self.burst_continue,
-            "burst_likelihood": self.burst_likelihood,
+            "burst_likelihood": self.burst_likelihood, "hold_within_m": self.hold_within_m,
+            "hold_within_s": self.hold_within_s, "hold_frames": self.hold_frames,
         }  # fmt: skip
         unknown = set(changes) - set(parameters)
         if unknown:
@@ -248,7 +274,7 @@ class HmmForwardFilter:
         """Frames to follow a change the classifier reports with `confidence`, after a long steady run."""
         probe = HmmForwardFilter.__new__(HmmForwardFilter)
         probe.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_belief"})
-        probe._belief = None
+        probe._belief, probe._output, probe._output_frames = None, None, 0
         steady = np.full(NUM_CLASSES, (1.0 - confidence) / (NUM_CLASSES - 1))
         steady[0] = confidence
         for _ in range(200):
@@ -287,6 +313,22 @@ class HmmForwardFilter:
     def update(self, probabilities: np.ndarray, window_far_m: float | None = None,
                camera_pitch_deg: float | None = None, coming: Coming | None = None) -> int:  # fmt: skip
         p = _check(probabilities)
+        if not self._held(coming):
+            self._belief = self._posterior(p, window_far_m, camera_pitch_deg, coming)
+        output = self._argmax()
+        self._output_frames = self._output_frames + 1 if output == self._output else 0
+        self._output = output
+        return output
+
+    def _held(self, coming: Coming | None) -> bool:
+        """The output is the class of a change tracked near ahead, switched to a moment ago (class docstring)."""
+        return (self._holds() and coming is not None and self._belief is not None
+                and coming.to_class == self._output and self._output_frames < self.hold_frames
+                and 0.0 <= coming.distance_m <= self.hold_within_m
+                and coming.time_s is not None and 0.0 <= coming.time_s <= self.hold_within_s)  # fmt: skip
+
+    def _posterior(self, p: np.ndarray, window_far_m: float | None, camera_pitch_deg: float | None,
+                   coming: Coming | None) -> np.ndarray:  # fmt: skip
         likelihood = np.maximum(p, 0.0) + self.min_likelihood
         if self._modes == 2:
             likelihood = np.repeat(likelihood, 2)
@@ -302,8 +344,7 @@ class HmmForwardFilter:
             if coming is not None and self.change_prior > 0.0 and 0.0 <= coming.distance_m <= self.change_within_m:
                 self._hint(prior, coming.to_class)
         posterior = prior * likelihood
-        self._belief = posterior / posterior.sum()
-        return self._argmax()
+        return posterior / posterior.sum()
 
     def _hint(self, prior: np.ndarray, to_class: int) -> None:
         """Raises `to_class`'s share of `prior` (in place) to change_prior, the others scaled to share the rest."""
@@ -320,7 +361,7 @@ class HmmForwardFilter:
         return int(np.argmax(belief))
 
     def reset(self) -> None:
-        self._belief = None
+        self._belief, self._output, self._output_frames = None, None, 0
 
     @property
     def current(self) -> int | None:
@@ -335,12 +376,15 @@ def _per_frame(values: np.ndarray | None, n: int) -> list[float | None]:
 
 def coming_changes(countdown: np.ndarray | None, n: int) -> list[Coming | None]:
     """Per frame, the change the countdown tracked at the frame before, from an (N, >= 3) array
-    of (distance m, sd, class or -1, ...) per frame as the evaluation stores it."""
+    of (distance m, sd, class or -1, time s or NaN, ...) per frame as the evaluation stores it."""
     if countdown is None or countdown.ndim != 2 or len(countdown) != n:
         return [None] * n
+    times = countdown[:-1, 3] if countdown.shape[1] > 3 else np.full(max(n - 1, 0), np.nan)
     out: list[Coming | None] = [None]
-    for distance, to_class in zip(countdown[:-1, 0], countdown[:-1, 2], strict=True):
-        out.append(Coming(int(to_class), float(distance)) if to_class >= 0 and np.isfinite(distance) else None)
+    for distance, to_class, time_s in zip(countdown[:-1, 0], countdown[:-1, 2], times, strict=True):
+        known = to_class >= 0 and np.isfinite(distance)
+        out.append(Coming(int(to_class), float(distance), float(time_s) if np.isfinite(time_s) else None)
+                   if known else None)  # fmt: skip
     return out[:n]
 
 

@@ -56,7 +56,8 @@ def build_hmm(config: FilterConfig) -> HmmForwardFilter:
                             full_pitch_deg=config.hmm_full_pitch_deg, blind_pitch_deg=config.hmm_blind_pitch_deg,
                             change_prior=config.hmm_change_prior, change_within_m=config.hmm_change_within_m,
                             burst_start=config.hmm_burst_start, burst_continue=config.hmm_burst_continue,
-                            burst_likelihood=config.hmm_burst_likelihood)  # fmt: skip
+                            burst_likelihood=config.hmm_burst_likelihood, hold_within_m=config.hmm_hold_within_m,
+                            hold_within_s=config.hmm_hold_within_s, hold_frames=config.hmm_hold_frames)  # fmt: skip
 
 
 def build_filter(config: FilterConfig) -> DecisionFilter:
@@ -134,7 +135,7 @@ def coming_change(countdown: Countdown) -> Coming | None:
     """The filter's view of a tracked change (the evaluation rebuilds it from the stored fields)."""
     if countdown.to_class is None or countdown.distance_m is None:
         return None
-    return Coming(int(countdown.to_class), countdown.distance_m)
+    return Coming(int(countdown.to_class), countdown.distance_m, countdown.time_s)
 
 
 class Pipeline:
