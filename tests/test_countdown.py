@@ -259,3 +259,15 @@ def test_the_countdown_is_null_or_whole_per_frame(stairs_walk) -> None:
     assert not (np.isfinite(time) & ~np.isfinite(distance)).any()
     assert np.array_equal(np.isfinite(time), np.isfinite(time_sd))
     assert (distance[np.isfinite(distance)] >= 0).all() and (time[np.isfinite(time)] >= 0).all()
+
+
+def test_a_clock_that_steps_back_starts_the_tracker_afresh() -> None:
+    tracker = CountdownTracker(CountdownConfig())
+    rows = walk_towards(tracker, 1.8, 1.0, 0.6, t0=50.0)
+    assert rows[-1][2].distance_m is not None
+    # Back to an earlier time (a device clock restarted): nothing tracked before is reported as
+    # fresh, and a change seen afterwards waits for its confirmation like any other.
+    after = tracker.update(10.0, riser_profile(1.2), LEVEL)
+    assert after.distance_m is None and after.time_s is None
+    empty = [tracker.update(10.0 + k / FPS, None, LEVEL) for k in range(1, 40)]
+    assert all(c.distance_m is None for c in empty)

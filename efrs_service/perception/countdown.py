@@ -147,6 +147,7 @@ class CountdownTracker:
         self._speed: tuple[float, float, float, Terrain | None] = (_SPEED_PRIOR_MPS, _SPEED_PRIOR_SD, 0.0, None)
         self._class_since: tuple[Terrain, float] | None = None
         self._no_track_since: float | None = None
+        self._last_t_s: float | None = None
 
     @staticmethod
     def _measurement_sd(edge: Edge) -> float:
@@ -172,6 +173,11 @@ class CountdownTracker:
         """`profile`: this frame's edges (None: nothing seen); `decided`: the filter's class (None
         while the terrain is unknown: then the underfoot is not resynchronised)."""
         cfg = self.config
+        if self._last_t_s is not None and t_s < self._last_t_s:
+            # The clock stepped back: a track predicted to its old time would never move or age
+            # again, and report the same change as fresh frame after frame.
+            self.reset()
+        self._last_t_s = t_s
         track = self._track
         if track is not None:
             track.predict(t_s, cfg.accel_sd_mps2)

@@ -168,9 +168,12 @@ class HmmForwardFilter:
     which switches back until the next swing up (issue 12: 10 of the 22 late transitions held
     out). With `hold_within_m` > 0, while the output is the class of a change tracked at most
     `hold_within_m` ahead and at most `hold_within_s` away at the walking speed, for at most
-    `hold_frames` frames after the switch, a frame's evidence leaves the belief as it is. Only the
-    time bound keeps a slow approach to a drop from holding a descent through seconds of level
-    landing (the countdown has no time while the speed is unknown, so nothing is held then).
+    `hold_frames` frames after the switch, a frame's evidence leaves the belief as it is. A third
+    class cannot come before the change tracked, so its evidence is taken for an error there too
+    (letting it through cost the realistic model 0.04 points and 0.13-0.18 spurious switches a
+    minute on the tuning seeds). Only the time bound keeps a slow approach to a drop from holding
+    a descent through seconds of level landing (the countdown has no time while the speed is
+    unknown, so nothing is held then).
     """
 
     def __init__(
