@@ -210,3 +210,17 @@ def test_filter_comparison_has_the_label_ceiling_row() -> None:
     assert by["raw"]["detected"] == 0
     assert by[M.LABELS]["detected"] == 1 and by[M.LABELS]["lead_at_target"] == 1
     assert by[M.LABELS]["online"] is False
+
+
+def test_the_hmm_without_the_countdown_is_neither_hinted_nor_held() -> None:
+    from efrs_service.config import load_config
+    from efrs_service.perception.pipeline import build_hmm
+
+    shipped = build_hmm(load_config().pipeline.filter)
+    plain = M.without_countdown(shipped)
+    assert plain is not None and plain.change_prior == 0.0 and plain.hold_frames == 0
+    assert "_ahead_" not in plain.name and "_hold_" not in plain.name
+    assert plain.switch_probability == shipped.switch_probability and plain.burst_start == shipped.burst_start
+    assert M.without_countdown(plain) is None
+    held_only = HmmForwardFilter(0.012, 0.002, hold_within_m=1.0, hold_within_s=2.0, hold_frames=24)
+    assert M.without_countdown(held_only).name == "hmm_0.012_0.002"

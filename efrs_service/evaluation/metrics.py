@@ -90,10 +90,12 @@ class FilterSpec:
 
 
 def without_countdown(hmm: HmmForwardFilter) -> HmmForwardFilter | None:
-    """The same HMM not told of the changes the countdown tracks (None if it is not anyway)."""
-    if hmm.change_prior <= 0.0 or hmm.change_within_m <= 0.0:
+    """The same HMM not told of the changes the countdown tracks, so neither hinted nor held by
+    them (None if it is not anyway)."""
+    hinted = hmm.change_prior > 0.0 and hmm.change_within_m > 0.0
+    if not hinted and hmm.hold_frames <= 0:
         return None
-    return hmm.replaced(change_prior=0.0)
+    return hmm.replaced(change_prior=0.0, hold_frames=0)
 
 
 def filter_outputs(seq: LabelledSequence, hmm: HmmForwardFilter) -> dict[str, np.ndarray]:
