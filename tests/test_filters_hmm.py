@@ -380,3 +380,13 @@ def test_the_shipped_config_holds_the_class_tracked_ahead() -> None:
     hmm = build_hmm(load_config().pipeline.filter)
     assert (hmm.hold_within_m, hmm.hold_within_s, hmm.hold_frames) == (1.0, 2.0, 24)
     assert FilterConfig().hmm_hold_frames == 24
+
+
+def test_the_first_class_after_a_reset_is_no_switch_and_is_not_held() -> None:
+    # A walk that starts with the CNN unsure, the countdown already tracking a change to that class.
+    probs = np.vstack([onehot([1] * 2, 0.6), onehot([0] * 20, 0.98)])
+    cd = _timed(_countdown(len(probs), 1, 0.8), 1.0)
+    hmm = HmmForwardFilter(0.012, 0.002, **BURST, **HOLD)
+    out = run_filter(hmm, probs, countdown=cd)
+    assert out[0] == 1 and np.all(out[4:] == 0)
+    assert np.array_equal(out, run_filter(HmmForwardFilter(0.012, 0.002, **BURST), probs, countdown=cd))

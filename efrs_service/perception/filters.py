@@ -319,8 +319,12 @@ class HmmForwardFilter:
         if not self._held(coming):
             self._belief = self._posterior(p, window_far_m, camera_pitch_deg, coming)
         output = self._argmax()
-        self._output_frames = self._output_frames + 1 if output == self._output else 0
-        self._output = output
+        if output == self._output:
+            self._output_frames += 1
+        else:
+            # The first output after a reset is no switch: nothing holds it.
+            self._output_frames = 0 if self._output is not None else self.hold_frames
+            self._output = output
         return output
 
     def _held(self, coming: Coming | None) -> bool:
