@@ -165,7 +165,7 @@ class HmmForwardFilter:
 
     And: once switched to the class the countdown tracks ahead, a knee camera's swing down to the
     feet shows windows of the old terrain only, and the CNN rightly calls them the old class,
-    which switches back until the next swing up (issue 12: 10 of the 22 late transitions held
+    which switches back until the next swing up (issue 12: 11 of the 22 late transitions held
     out). With `hold_within_m` > 0, while the output is the class of a change tracked at most
     `hold_within_m` ahead and at most `hold_within_s` away at the walking speed, for at most
     `hold_frames` frames after the switch, a frame's evidence leaves the belief as it is. A third
