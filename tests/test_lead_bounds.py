@@ -69,3 +69,20 @@ def test_the_cheapest_transitions_carry_the_median_and_p95_bounds() -> None:
     assert median.transitions_needed == 2 and median.least_pure_errors == 0
     assert sight.transitions_needed == 3 and sight.least_pure_errors == 30 - 12
     assert lead_bounds([costly], 0.6, 1.0, 0.2)[0].least_pure_errors == 30 - 26
+
+
+def test_the_report_puts_each_ceiling_beside_its_own_target() -> None:
+    from efrs_service.evaluation.report import _lead_targets
+
+    seq = walk([L] * 30 + [US] * 10, [True] * 40, sight_frame=10, deadline_frame=32)
+    bounds = [b.to_dict() for b in lead_bounds([seq], 0.6, 1.0, 0.2)]
+    assert [b["kind"] for b in bounds] == ["eligible_lead", "median_lead", "sight_to_switch"]
+    online = {"transitions": 1, "detected": 1, "eligible": 1, "eligible_at_target": 0, "min_lead_s": 0.1,
+              "median_lead_s": 0.1, "sight_to_switch_p95_s": 2.0, "sight_to_switch_median_s": 2.0}  # fmt: skip
+    # Listed in another order, each still lands on its own target.
+    rows = _lead_targets(online, [], bounds[::-1])
+    sight = next(r for r in rows if r["target"].startswith("first sight"))
+    eligible = next(r for r in rows if r["target"].startswith("lead >="))
+    ceiling = f"{100 * bounds[2]['accuracy_ceiling']:.2f} %"
+    assert sight["value"].endswith(f"pure frames <= {ceiling}") and ceiling not in eligible["value"]
+    assert all("any output" not in r["value"] for r in _lead_targets(online, [], []))

@@ -33,6 +33,7 @@ def hold_cost(seq: LabelledSequence, tr: TransitionTruth, lead_s: float) -> int:
 
 @dataclass(frozen=True)
 class LeadBound:
+    kind: str  # which target: "eligible_lead", "median_lead" or "sight_to_switch"
     target: str
     transitions_needed: int
     least_pure_errors: int
@@ -43,7 +44,7 @@ class LeadBound:
         return 1.0 - self.least_pure_errors / self.pure_frames if self.pure_frames else None
 
     def to_dict(self) -> dict:
-        return {"target": self.target, "transitions_needed": self.transitions_needed,
+        return {"kind": self.kind, "target": self.target, "transitions_needed": self.transitions_needed,
                 "least_pure_errors": self.least_pure_errors, "pure_frames": self.pure_frames,
                 "accuracy_ceiling": self.accuracy_ceiling}  # fmt: skip
 
@@ -72,8 +73,8 @@ def lead_bounds(sequences: list[LabelledSequence], lead_s: float, median_lead_s:
     needed_median = (len(median) + 1) // 2
     needed_sight = math.ceil(SIGHT_TO_SWITCH_SHARE * len(sight))
     return [
-        LeadBound(f"lead >= {lead_s:g} s on every eligible transition", len(eligible), sum(eligible), pure),
-        LeadBound(f"median lead >= {median_lead_s:g} s", needed_median, _cheapest(median, needed_median), pure),
-        LeadBound(f"first sight to switch, p95 <= {sight_to_switch_s:g} s", needed_sight,
+        LeadBound("eligible_lead", f"lead >= {lead_s:g} s on every eligible transition", len(eligible), sum(eligible), pure),
+        LeadBound("median_lead", f"median lead >= {median_lead_s:g} s", needed_median, _cheapest(median, needed_median), pure),
+        LeadBound("sight_to_switch", f"first sight to switch, p95 <= {sight_to_switch_s:g} s", needed_sight,
                   _cheapest(sight, needed_sight), pure),
     ]  # fmt: skip

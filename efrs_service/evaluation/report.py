@@ -230,8 +230,8 @@ def _lead_targets(online: dict[str, Any], failing: list[dict[str, Any]],
     eligible = online["eligible"]
     unknown = online.get("sight_unknown") or 0
     unseen = f", {unknown} with first sight unknown" if unknown else ""
-    ceiling = [f"; any output meeting it: pure frames <= {_pct(b['accuracy_ceiling'])}" for b in bounds]
-    ceiling += [""] * (3 - len(ceiling))
+    by_kind = {b.get("kind"): f"; any output meeting it: pure frames <= {_pct(b['accuracy_ceiling'])}" for b in bounds}
+    ceiling = [by_kind.get(kind, "") for kind in ("eligible_lead", "median_lead", "sight_to_switch")]
     return [
         {"target": "every transition detected before its deadline",
          "value": f"{online['detected']}/{online['transitions']}{note}",
