@@ -92,8 +92,7 @@ class FilterSpec:
 def without_countdown(hmm: HmmForwardFilter) -> HmmForwardFilter | None:
     """The same HMM not told of the changes the countdown tracks, so neither hinted nor held by
     them (None if it is not anyway)."""
-    hinted = hmm.change_prior > 0.0 and hmm.change_within_m > 0.0
-    if not hinted and hmm.hold_frames <= 0:
+    if not hmm.uses_countdown:
         return None
     return hmm.replaced(change_prior=0.0, hold_frames=0)
 

@@ -257,6 +257,11 @@ class HmmForwardFilter:
     def _holds(self) -> bool:
         return self.hold_within_m > 0.0 and self.hold_within_s > 0.0 and self.hold_frames > 0
 
+    @property
+    def uses_countdown(self) -> bool:
+        """Whether the change the countdown tracks moves it at all (the hint or the hold)."""
+        return (self.change_prior > 0.0 and self.change_within_m > 0.0) or self._holds()
+
     def replaced(self, **changes: float | str) -> HmmForwardFilter:
         """A fresh filter with these constructor parameters changed and the others as here."""
         parameters: dict[str, float | str] = {
