@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import onnxruntime as ort
 import pytest
 from onnx import numpy_helper
 
@@ -30,6 +31,7 @@ from efrs_service.training.dataset import DataRecipe, ImageSet, paper_val_t
 from efrs_service.training.quantize import (
     CalibrationRecipe,
     QuantizeError,
+    _equalize_convolutions,
     build_int8,
     calibration_draw,
     quantize_onnx,
@@ -154,9 +156,21 @@ def test_int8_is_the_papers_network_with_int8_weights() -> None:
     assert ops == ["Conv", "Relu", "MaxPool", "Conv", "MaxPool", "Conv", "Transpose", "Flatten", "Gemm", "Softmax"]
     f32, i8 = onnx.TensorProto.FLOAT, onnx.TensorProto.INT8
     assert stored == {"Conv0": f32, "Conv1": i8, "Conv2": i8, "Gemm3": i8}
-    assert np.array_equal(int8_layers[0], fp32_layers[0])  # the first convolution, as trained
+    # Equalized: each channel between two convolutions scaled by s in the first and 1/s in the second.
+    # A model quantized without it (the shipped recipe's default) has no scales: all ones.
+    equalization = json.loads(INT8_META.read_text())["quantization"].get("equalization") or [[1.0] * 16, [1.0] * 32]
+    s1, s2 = (np.array(s) for s in equalization)
+    assert s1.shape == (16,) and s2.shape == (32,) and np.all(s1 > 0) and np.all(s2 > 0)
+    def as_written(a: np.ndarray) -> np.ndarray:  # the quantizer scales in float64 and stores float32
+        return a.astype(np.float32).astype(np.float64)
+
+    conv1 = as_written(fp32_layers[0] * s1[:, None, None, None])
+    assert np.array_equal(int8_layers[0], conv1)  # the first convolution, as trained, scaled
+    # The second convolution is scaled twice, in two steps, as the quantizer does.
+    conv2 = as_written(as_written(fp32_layers[1] / s1[None, :, None, None]) * s2[:, None, None, None])
+    conv3 = as_written(fp32_layers[2] / s2[None, :, None, None])
     fc = fp32_layers[3].reshape(NUM_CLASSES, 64, 25, 25).transpose(0, 2, 3, 1).reshape(NUM_CLASSES, -1)
-    for got, want in zip(int8_layers[1:], [*fp32_layers[1:3], fc], strict=True):
+    for got, want in zip(int8_layers[1:], [conv2, conv3, fc], strict=True):
         assert got.shape == want.shape
         # Symmetric per output channel: every weight within half a step of its trained value.
         step = np.abs(want).reshape(len(want), -1).max(axis=1) / 127
@@ -305,14 +319,44 @@ def test_quantizing_is_reproducible_and_keeps_the_function(tmp_path: Path, paper
     images = paper_images[0][::100]
     recipe = CalibrationRecipe(images=len(images))
     a, b = tmp_path / "a.onnx", tmp_path / "b.onnx"
-    kept = quantize_onnx(FP32, a, images, recipe)
+    quantized = quantize_onnx(FP32, a, images, recipe)
     quantize_onnx(FP32, b, images, recipe)
     assert a.read_bytes() == b.read_bytes()
-    assert kept == [
+    assert quantized.kept_fp32 == [
         "/model/features/features.0/Conv",
         "/model/features/features.2/Relu",
         "/model/features/features.3/MaxPool",
     ]
+
+
+def test_equalization_keeps_the_function_and_evens_each_channels_ranges(paper_images) -> None:
+    model = onnx.load(str(FP32))
+    scales = _equalize_convolutions(model)
+    assert [len(s) for s in scales] == [16, 32]
+    images = paper_images[0][::50].astype(np.float32)[:, None]
+    before, after = (ort.InferenceSession(m, providers=["CPUExecutionProvider"]).run(None, {"image": images})[0]
+                     for m in (FP32.read_bytes(), model.SerializeToString()))  # fmt: skip
+    assert np.max(np.abs(before - after)) <= 1e-5
+    _, (conv1, conv2, conv3, _fc), _ = _layer_weights(model)
+
+    def out_range(w: np.ndarray) -> np.ndarray:
+        return np.abs(w).reshape(len(w), -1).max(axis=1)
+
+    def in_range(w: np.ndarray) -> np.ndarray:
+        return np.abs(w).transpose(1, 0, 2, 3).reshape(w.shape[1], -1).max(axis=1)
+
+    # Pair by pair: the second pair then rescales the middle convolution's outputs, so the first
+    # pair's equality holds with that step undone.
+    assert np.allclose(out_range(conv2), in_range(conv3), rtol=1e-6)
+    s2 = np.array(scales[1])
+    assert np.allclose(out_range(conv1), in_range(conv2 / s2[:, None, None, None]), rtol=1e-6)
+
+
+def test_equalization_refuses_a_layer_it_cannot_scale_through() -> None:
+    model = onnx.load(str(FP32))
+    next(n for n in model.graph.node if n.op_type == "Relu").op_type = "Sigmoid"
+    with pytest.raises(QuantizeError, match=r"cannot equalize .*Sigmoid"):
+        _equalize_convolutions(model)
 
 
 @pytest.mark.timeout(240)

@@ -34,6 +34,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="how activation ranges are calibrated",
     )
     p.add_argument("--per-tensor", action="store_true", help="one weight scale per tensor instead of per channel")
+    p.add_argument("--equalize", action="store_true",
+                   help="cross-layer equalization of the convolutions before calibrating (uneven channel ranges)")  # fmt: skip
     p.add_argument("--workers", type=int, default=2, help="processes simulating walks (when the dataset is not cached)")
     p.add_argument(
         "--cache-dir",
@@ -53,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"quantizing needs the onnx package: pip install -e '.[train]' ({exc})") from None
 
     config = load_config(args.config).pipeline
-    recipe = CalibrationRecipe(images=args.images, seed=args.seed, method=args.method, per_channel=not args.per_tensor)
+    recipe = CalibrationRecipe(images=args.images, seed=args.seed, method=args.method, per_channel=not args.per_tensor,
+                               equalize=args.equalize)  # fmt: skip
     try:
         metadata = build_int8(args.model, args.out, config, recipe, args.cache_dir, workers=args.workers)
     except QuantizeError as exc:

@@ -14,9 +14,16 @@ What stays fp32, and why (measured on the 2-core AVX-512 VNNI box, one intra-op 
   validation images (0.34 % against 0.15 % of 8 430) and raise the largest probability error from
   0.040 to 0.063, and were no faster.
 Convolutions 2 and 3, the second pooling and the fully connected layer run in int8: uint8
-activations per tensor, int8 symmetric weights per output channel. One exact rewrite comes first:
-the last feature map is flattened in (h, w, c) order with the fully connected weights permuted to
-match, which spares onnxruntime a transpose back from its channels-last int8 layout (~6 % per image).
+activations per tensor, int8 symmetric weights per output channel. Two exact rewrites come first:
+- on request (`--equalize`), cross-layer equalization (Nagel et al. 2019, "Data-free quantization
+  through weight equalization and bias correction"): each channel between two convolutions is scaled by s in the first one
+  (weights and bias) and by 1/s in the second's input weights, with s chosen to give the channel the
+  same weight range on both sides. ReLU and max pooling commute with a positive scale, so the
+  function is the same. Without it one channel's range sets a tensor's uint8 step for all of them:
+  the first pooling's channels span 0.2-14 on a model trained with the randomised family, which left
+  some with four levels and moved probabilities by up to 0.10 on the recordings; with it, 0.025;
+- the last feature map is flattened in (h, w, c) order with the fully connected weights permuted to
+  match, which spares onnxruntime a transpose back from its channels-last int8 layout (~6 % per image).
 
 onnxruntime's QDQ propagation would move the first QuantizeLinear above the first max pooling, and a
 uint8 max pooling in NCHW costs more than everything int8 saves; the metadata therefore asks the
@@ -26,6 +33,7 @@ classifier to create its session without that optimizer (`session.disabled_optim
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import logging
 import platform
@@ -68,6 +76,10 @@ class CalibrationRecipe:
     seed: int = 0
     method: str = "percentile"
     per_channel: bool = True
+    # Cross-layer equalization first (the module docstring). Off by default: on the shipped model it
+    # lowered the recordings' largest probability error only from 0.041 to 0.037 and moved the answer
+    # of 4 of their 306 windows against 2 without.
+    equalize: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -169,6 +181,36 @@ def _nhwc_fully_connected(model: onnx.ModelProto) -> None:
     flatten.input[0] = nhwc
 
 
+def _equalize_convolutions(model: onnx.ModelProto) -> list[list[float]]:
+    """Cross-layer equalization of each pair of consecutive convolutions; returns each pair's scales.
+
+    Channel c of the first one's output is scaled by s_c = sqrt(r2_c / r1_c), where r1_c is the
+    largest |weight| of its filter and r2_c that of the second one's weights reading it: both
+    become sqrt(r1_c r2_c). Only ReLU and max pooling may lie between (positively homogeneous).
+    """
+    graph = model.graph
+    initializers = {t.name: t for t in graph.initializer}
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    nodes = list(graph.node)
+    scales = []
+    for first, second in itertools.pairwise(convs):
+        between = nodes[nodes.index(first) + 1 : nodes.index(second)]
+        if any(n.op_type not in ("Relu", "MaxPool") for n in between) or len(first.input) < 3:
+            raise QuantizeError(f"cannot equalize {first.name!r} with {second.name!r}: "
+                                f"{[n.op_type for n in between]} between them, or no bias")  # fmt: skip
+        w1, b1, w2 = (numpy_helper.to_array(initializers[name]).astype(np.float64)
+                      for name in (first.input[1], first.input[2], second.input[1]))  # fmt: skip
+        r1 = np.abs(w1).reshape(len(w1), -1).max(axis=1)
+        r2 = np.abs(w2).transpose(1, 0, 2, 3).reshape(w2.shape[1], -1).max(axis=1)
+        # A channel that is zero on either side carries nothing: leave it as it is.
+        s = np.where((r1 > 0) & (r2 > 0), np.sqrt(r2 / np.where(r1 > 0, r1, 1.0)), 1.0)
+        for name, array in ((first.input[1], w1 * s[:, None, None, None]), (first.input[2], b1 * s),
+                            (second.input[1], w2 / s[None, :, None, None])):  # fmt: skip
+            initializers[name].CopyFrom(numpy_helper.from_array(array.astype(np.float32), name))
+        scales.append([float(v) for v in s])
+    return scales
+
+
 def _check_same_function(reference: Path, candidate: Path, images: np.ndarray) -> float:
     """Max |candidate - reference| over `images`; the rewrites must not change the fp32 network."""
     outs = []
@@ -182,13 +224,20 @@ def _check_same_function(reference: Path, candidate: Path, images: np.ndarray) -
     return diff
 
 
-def quantize_onnx(fp32_path: Path, out_path: Path, images: np.ndarray, recipe: CalibrationRecipe) -> list[str]:
-    """Writes the QDQ int8 model; returns the names of the nodes left in fp32."""
+@dataclass(frozen=True)
+class Quantized:
+    kept_fp32: list[str]  # the nodes left in fp32
+    equalization: list[list[float]]  # per pair of convolutions, the scale of each channel between them
+
+
+def quantize_onnx(fp32_path: Path, out_path: Path, images: np.ndarray, recipe: CalibrationRecipe) -> Quantized:
+    """Writes the QDQ int8 model; returns what stayed fp32 and how the graph was equalized."""
     with tempfile.TemporaryDirectory(prefix="efrs-quantize-") as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         # onnxruntime's recommended preparation: shape inference and its basic (portable) graph folding.
         quant_pre_process(str(fp32_path), str(prepared))
         model = onnx.load(str(prepared))
+        equalization = _equalize_convolutions(model) if recipe.equalize else []
         _nhwc_fully_connected(model)
         onnx.save(model, str(prepared))
         _check_same_function(fp32_path, prepared, images[:64])
@@ -202,7 +251,7 @@ def quantize_onnx(fp32_path: Path, out_path: Path, images: np.ndarray, recipe: C
             extra_options={"OpTypesToExcludeOutputQuantization": ["Gemm"], "CalibPercentile": PERCENTILE},
         )  # fmt: skip
     onnx.checker.check_model(onnx.load(str(out_path)))
-    return kept
+    return Quantized(kept, equalization)
 
 
 def compare_on(fp32: np.ndarray, int8: np.ndarray, labels: np.ndarray) -> dict[str, float | int | None]:
@@ -254,9 +303,9 @@ def build_int8(
     idx = calibration_draw(dataset.train, recipe)
     calib = dataset.train.select(idx)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    kept = quantize_onnx(fp32_path, out_path, calib.images, recipe)
+    quantized = quantize_onnx(fp32_path, out_path, calib.images, recipe)
 
-    metadata = build_metadata(fp32.metadata, fp32_path, out_path, recipe, calib, kept, len(dataset.train))
+    metadata = build_metadata(fp32.metadata, fp32_path, out_path, recipe, calib, quantized, len(dataset.train))
     meta_path = out_path.with_suffix(".json")
     _write_json(meta_path, metadata)
     int8_config = fp32_config.model_copy(update={"classifier": config.classifier.model_copy(
@@ -277,7 +326,7 @@ def build_metadata(
     out_path: Path,
     recipe: CalibrationRecipe,
     calib: ImageSet,
-    kept: Sequence[str],
+    quantized: Quantized,
     training_images: int,
 ) -> dict[str, Any]:
     # The fp32 model's own figures and files do not describe this one; its training and data do.
@@ -292,7 +341,8 @@ def build_metadata(
             "onnxruntime": ort.__version__, "onnx": onnx.__version__, "python": platform.python_version(),
             "activations": "uint8, per tensor, asymmetric", "weights": "int8, symmetric, "
             + ("per output channel" if recipe.per_channel else "per tensor"),
-            "kept_fp32": ["the first convolution, its ReLU and max pooling (nodes " + ", ".join(kept) + ")",
+            "kept_fp32": ["the first convolution, its ReLU and max pooling (nodes "
+                          + ", ".join(quantized.kept_fp32) + ")",
                           "the fully connected layer's output (logits) and the softmax"],
             "calibration": {
                 **recipe.to_dict(),
@@ -305,8 +355,13 @@ def build_metadata(
                 "training_split_images": training_images,
                 **({"percentile": PERCENTILE} if recipe.method == "percentile" else {}),
             },
-            "graph_changes": ["the last feature map is flattened in (h, w, c) order, the fully connected layer's "
+            "graph_changes": [*(["cross-layer equalization: each channel between two convolutions scaled by s in "
+                                 "the first (weights and bias) and 1/s in the second, s = sqrt(r2 / r1) of the "
+                                 "channel's largest |weight| on each side (`equalization`): the same function"]
+                                if quantized.equalization else []),
+                              "the last feature map is flattened in (h, w, c) order, the fully connected layer's "
                               "weights permuted to match: the same function, one transpose fewer for onnxruntime"],
+            "equalization": quantized.equalization,
         },
         "session": {"disabled_optimizers": list(DISABLED_OPTIMIZERS)},
         "sha256": hashlib.sha256(out_path.read_bytes()).hexdigest(),
