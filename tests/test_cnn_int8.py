@@ -158,9 +158,11 @@ def test_int8_is_the_papers_network_with_int8_weights() -> None:
     assert stored == {"Conv0": f32, "Conv1": i8, "Conv2": i8, "Gemm3": i8}
     # Equalized: each channel between two convolutions scaled by s in the first and 1/s in the second.
     # A model quantized without it (the shipped recipe's default) has no scales: all ones.
-    equalization = json.loads(INT8_META.read_text())["quantization"].get("equalization") or [[1.0] * 16, [1.0] * 32]
-    s1, s2 = (np.array(s) for s in equalization)
+    quantization = json.loads(INT8_META.read_text())["quantization"]
+    s1, s2 = (np.array(s) for s in quantization.get("equalization") or [[1.0] * 16, [1.0] * 32])
     assert s1.shape == (16,) and s2.shape == (32,) and np.all(s1 > 0) and np.all(s2 > 0)
+    levels = 64 if quantization["calibration"].get("reduce_range") else 127  # weights in 7 or 8 bits
+
     def as_written(a: np.ndarray) -> np.ndarray:  # the quantizer scales in float64 and stores float32
         return a.astype(np.float32).astype(np.float64)
 
@@ -173,7 +175,7 @@ def test_int8_is_the_papers_network_with_int8_weights() -> None:
     for got, want in zip(int8_layers[1:], [conv2, conv3, fc], strict=True):
         assert got.shape == want.shape
         # Symmetric per output channel: every weight within half a step of its trained value.
-        step = np.abs(want).reshape(len(want), -1).max(axis=1) / 127
+        step = np.abs(want).reshape(len(want), -1).max(axis=1) / levels
         assert np.all(np.abs(got - want).reshape(len(want), -1) <= 0.5 * step[:, None] + 1e-12)
 
 
@@ -327,6 +329,19 @@ def test_quantizing_is_reproducible_and_keeps_the_function(tmp_path: Path, paper
         "/model/features/features.2/Relu",
         "/model/features/features.3/MaxPool",
     ]
+
+
+def test_reduced_range_weights_fit_in_seven_bits(tmp_path: Path, paper_images) -> None:
+    images = paper_images[0][::100]
+    out = tmp_path / "rr.onnx"
+    quantize_onnx(FP32, out, images, CalibrationRecipe(images=len(images), reduce_range=True))
+    weights = [numpy_helper.to_array(t) for t in onnx.load(str(out)).graph.initializer
+               if t.data_type == onnx.TensorProto.INT8 and len(t.dims) > 1]  # fmt: skip (not zero points)
+    assert len(weights) == 3  # convolutions 2 and 3, the fully connected layer
+    # Each output channel's largest weight on the 7-bit limit, none past it: a uint8 activation
+    # times two of them stays within int16 (255 * 64 * 2 = 32 640), where AVX2's pair sums saturate.
+    for w in weights:
+        assert np.array_equal(np.abs(w).reshape(len(w), -1).max(axis=1), np.full(len(w), 64))
 
 
 def test_equalization_keeps_the_function_and_evens_each_channels_ranges(paper_images) -> None:

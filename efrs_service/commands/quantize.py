@@ -36,6 +36,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--per-tensor", action="store_true", help="one weight scale per tensor instead of per channel")
     p.add_argument("--equalize", action="store_true",
                    help="cross-layer equalization of the convolutions before calibrating (uneven channel ranges)")  # fmt: skip
+    p.add_argument("--reduce-range", action="store_true",
+                   help="weights in 7 bits, so that AVX2's int16 pair sums cannot saturate")  # fmt: skip
     p.add_argument("--workers", type=int, default=2, help="processes simulating walks (when the dataset is not cached)")
     p.add_argument(
         "--cache-dir",
@@ -56,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = load_config(args.config).pipeline
     recipe = CalibrationRecipe(images=args.images, seed=args.seed, method=args.method, per_channel=not args.per_tensor,
-                               equalize=args.equalize)  # fmt: skip
+                               equalize=args.equalize, reduce_range=args.reduce_range)  # fmt: skip
     try:
         metadata = build_int8(args.model, args.out, config, recipe, args.cache_dir, workers=args.workers)
     except QuantizeError as exc:

@@ -80,6 +80,10 @@ class CalibrationRecipe:
     # lowered the recordings' largest probability error only from 0.041 to 0.037 and moved the answer
     # of 4 of their 306 windows against 2 without.
     equalize: bool = False
+    # Weights in 7 bits (onnxruntime's reduce_range): two products of a uint8 activation and a
+    # weight then never exceed int16, so AVX2's pairwise int16 sums (vpmaddubsw) cannot saturate and
+    # every CPU computes the same network. Equalized activations fill their range, and saturated.
+    reduce_range: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -246,7 +250,7 @@ def quantize_onnx(fp32_path: Path, out_path: Path, images: np.ndarray, recipe: C
         quantize_static(
             str(prepared), str(out_path), _Images(images, input_name), quant_format=QuantFormat.QDQ,
             op_types_to_quantize=["Conv", "Relu", "MaxPool", "Transpose", "Flatten", "Gemm"],
-            per_channel=recipe.per_channel, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            per_channel=recipe.per_channel, reduce_range=recipe.reduce_range, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             nodes_to_exclude=kept, calibrate_method=METHODS[recipe.method],
             extra_options={"OpTypesToExcludeOutputQuantization": ["Gemm"], "CalibPercentile": PERCENTILE},
         )  # fmt: skip
@@ -339,7 +343,8 @@ def build_metadata(
         "quantization": {
             "tool": "onnxruntime.quantization.quantize_static", "format": "QDQ",
             "onnxruntime": ort.__version__, "onnx": onnx.__version__, "python": platform.python_version(),
-            "activations": "uint8, per tensor, asymmetric", "weights": "int8, symmetric, "
+            "activations": "uint8, per tensor, asymmetric",
+            "weights": ("int8 in 7 bits (+-64), " if recipe.reduce_range else "int8, ") + "symmetric, "
             + ("per output channel" if recipe.per_channel else "per tensor"),
             "kept_fp32": ["the first convolution, its ReLU and max pooling (nodes "
                           + ", ".join(quantized.kept_fp32) + ")",
