@@ -174,7 +174,8 @@ pipeline:
     # sparse: the network computed where the binary image has something (perception/sparse_cnn.py):
     # ~0.1 ms against onnxruntime's 0.42 (int8) / 0.64 (fp32) here. With int8 it computes the model as
     # onnxruntime does on x86-64 with AVX2, the arithmetic of the evaluation's figures, on every CPU
-    # (onnxruntime's own int8 output differs on other CPUs); onnxruntime: the model as a whole graph.
+    # (the shipped model's 7-bit weights give onnxruntime the same integers on every x86-64 CPU; an
+    # 8-bit model's differ where AVX2's pair sums saturate); onnxruntime: the model as a whole graph.
     engine: sparse
     # model: models/my_cnn.onnx    # instead of the shipped model of `precision`; metadata beside it (.json)
     intra_op_threads: 1

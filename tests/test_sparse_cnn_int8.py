@@ -31,19 +31,25 @@ def _cpu_flags() -> set[str]:
     return set(line.partition(":")[2].split())
 
 
-def _onnxruntime_saturates() -> tuple[bool, str]:
-    """onnxruntime's u8s8 convolutions saturate pair sums on x86-64 AVX2 without VNNI (vpmaddubsw)."""
+def _onnxruntime_computes_the_engines_arithmetic() -> tuple[bool, str]:
+    """onnxruntime's u8s8 convolutions saturate pair sums on x86-64 AVX2 without VNNI (vpmaddubsw),
+    as the engine does; elsewhere they do not, which makes no difference where no pair can pass
+    int16: with 7-bit weights (`efrs quantize --reduce-range`, the shipped model's)."""
+    parts = Int8Parts.of(onnx.load(INT8).graph)
+    if max(np.abs(parts.w2).max(), np.abs(parts.w3).max()) <= 64:
+        return True, ""
     flags = _cpu_flags()
     if platform.machine() not in ("x86_64", "AMD64") or "avx2" not in flags:
-        return False, f"this CPU ({platform.machine()}) has no AVX2"
+        return False, f"this CPU ({platform.machine()}) has no AVX2 and the model's weights are 8-bit"
     vnni = sorted(flags & {"avx512_vnni", "avx_vnni", "amx_int8"})
     if vnni:
-        return False, f"this CPU has {', '.join(vnni)}: onnxruntime's int8 kernels there do not saturate as AVX2's"
+        return False, (f"this CPU has {', '.join(vnni)}: onnxruntime's int8 kernels there do not saturate as "
+                       "AVX2's, and the model's weights are 8-bit")  # fmt: skip
     return True, ""
 
 
-SATURATES, WHY_NOT = _onnxruntime_saturates()
-needs_avx2_onnxruntime = pytest.mark.skipif(not SATURATES, reason=f"compared with onnxruntime only where it computes "
+COMPARABLE, WHY_NOT = _onnxruntime_computes_the_engines_arithmetic()
+needs_avx2_onnxruntime = pytest.mark.skipif(not COMPARABLE, reason=f"compared with onnxruntime only where it computes "
                                             f"the figures' arithmetic: {WHY_NOT}; the numpy form checks the engine")
 
 
@@ -79,16 +85,41 @@ def test_equals_its_numpy_form_on_the_recordings_and_made_up_images(sparse, part
     _agree(np.stack([sparse(image) for image in images]), np.stack([dense_int8(parts, image) for image in images]))
 
 
-def test_the_pair_saturation_is_computed_and_matters(sparse, parts, recording_images, monkeypatch) -> None:  # noqa: F811
-    """On real windows some pairs of products pass int16: there the saturating form and the plain
-    integer sum differ, and the engine gives the first."""
+def _eight_bit_weights(graph) -> None:
+    """Convolutions 2 and 3 with their 7-bit weights doubled (clipped at 127) and their weight and
+    bias scales halved: nearly the same network, with twice the integers in each product."""
+    from onnx import numpy_helper
+
+    init = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    producer = {out: node for node in graph.node for out in node.output}
+    for conv in [n for n in graph.node if n.op_type == "Conv"][1:]:
+        weights, bias = producer[conv.input[1]], producer[conv.input[2]]
+        q, scale = init[weights.input[0]], init[weights.input[1]]
+        _replace_initialiser(graph, weights.input[0], np.clip(q.astype(np.int32) * 2, -127, 127).astype(np.int8))
+        _replace_initialiser(graph, weights.input[1], (scale / 2).astype(np.float32))
+        _replace_initialiser(graph, bias.input[0], init[bias.input[0]] * 2)
+        _replace_initialiser(graph, bias.input[1], (init[bias.input[1]] / 2).astype(np.float32))
+
+
+def test_the_pair_saturation_is_computed_and_matters(parts, recording_images, monkeypatch) -> None:  # noqa: F811
+    """The shipped weights are 7-bit (`efrs quantize --reduce-range`): no pair of products passes
+    int16, and the saturating and plain sums agree on every window. With 8-bit weights some pairs
+    pass it on real windows; there the two differ, and the engine gives the saturating form."""
     images = recording_images[:120]
-    saturated = np.stack([dense_int8(parts, image) for image in images])
+    eight_bit = _int8_model(_eight_bit_weights)
+    network, eight_bit_parts = SparseNetwork(eight_bit), Int8Parts.of(onnx.load_from_string(eight_bit).graph)
+    assert np.abs(eight_bit_parts.w2).max() == 127 and np.abs(parts.w2).max() <= 64
+
+    def dense(p: Int8Parts) -> np.ndarray:
+        return np.stack([dense_int8(p, image) for image in images])
+
+    saturated, saturated_shipped = dense(eight_bit_parts), dense(parts)
     monkeypatch.setattr(sparse_cnn, "INT16_MAX", 2**40)
-    plain = np.stack([dense_int8(parts, image) for image in images])
+    plain, plain_shipped = dense(eight_bit_parts), dense(parts)
+    np.testing.assert_array_equal(saturated_shipped, plain_shipped)
     differs = np.abs(saturated - plain).max(axis=1) > 10 * MAX_ABS_DP
     assert differs.sum() >= 3, differs.sum()
-    _agree(np.stack([sparse(image) for image in images[differs]]), saturated[differs])
+    _agree(np.stack([network(image) for image in images[differs]]), saturated[differs])
 
 
 @needs_avx2_onnxruntime

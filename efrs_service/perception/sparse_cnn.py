@@ -7,7 +7,9 @@ model's own weights; per image the compiled kernel adds what the set pixels chan
 Two models: the fp32 one (`efrs train`), whose probabilities come out as onnxruntime's to float32
 rounding, and its int8 quantization (`efrs quantize`), computed in integers as onnxruntime computes
 it on x86-64 with AVX2 (`dense_int8`, and the kernel's comment): the arithmetic the held-out
-figures were measured with, now the same on every CPU (tests/test_sparse_cnn.py).
+figures were measured with, now the same on every CPU (tests/test_sparse_cnn.py). With 7-bit
+weights (`efrs quantize --reduce-range`, the shipped model) no pair sum can saturate, and
+onnxruntime's VNNI kernels give the same integers too.
 """
 
 from __future__ import annotations
