@@ -10,6 +10,7 @@ import pytest
 
 from efrs_service.cli import main
 from efrs_service.evaluation import metrics as M
+from efrs_service.evaluation.lead_bounds import forced_pure_errors
 from efrs_service.evaluation.report import compare_filters
 from efrs_service.evaluation.sequences import LabelledSequence, TransitionTruth
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
@@ -196,10 +197,11 @@ def test_forced_pure_errors_count_pure_old_frames_in_the_last_lead() -> None:
     pure = np.ones(100, bool)
     pure[50:60] = False
     seq = make_sequence(labels, transitions=[(60.5 / FPS, L, US)], pure=pure)
-    # Frames 46-60 lie in the last 0.6 s; 46-49 of them are pure level ground.
-    assert M.forced_pure_errors(seq, 0.6) == 4
+    # A hold of 0.6 s starts at the last frame at or before 45.5 / FPS: frames 45-60, of which
+    # 45-49 are pure level ground.
+    assert forced_pure_errors(seq, 0.6) == 5
     seq.transitions = [TransitionTruth(75 / FPS, L, US, 75 / FPS)]
-    assert M.forced_pure_errors(seq, 0.6) == 0
+    assert forced_pure_errors(seq, 0.6) == 0
 
 
 def test_filter_comparison_has_the_label_ceiling_row() -> None:

@@ -31,6 +31,12 @@ def hold_cost(seq: LabelledSequence, tr: TransitionTruth, lead_s: float) -> int:
     return int(np.sum(held & seq.pure & (seq.label != tr.to_class)))
 
 
+def forced_pure_errors(seq: LabelledSequence, lead_s: float) -> int:
+    """Pure frames any output that holds every scored new class for `lead_s` before its deadline
+    must get wrong (`hold_cost` summed over the transitions)."""
+    return sum(hold_cost(seq, tr, lead_s) for tr, _ in M._scored(seq))
+
+
 @dataclass(frozen=True)
 class LeadBound:
     kind: str  # which target: "eligible_lead", "median_lead" or "sight_to_switch"

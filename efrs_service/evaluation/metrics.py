@@ -136,16 +136,6 @@ def _sure_of(labels: np.ndarray) -> np.ndarray:
     return probabilities
 
 
-def forced_pure_errors(seq: LabelledSequence, lead_s: float) -> int:
-    """Pure frames within `lead_s` before a deadline whose class is not the new one: any output
-    that holds every new class for `lead_s` gets these wrong, and no other pure frame need be."""
-    count = 0
-    for tr, _ in _scored(seq):
-        last = (seq.t_s > tr.deadline_s - lead_s) & (seq.t_s <= tr.deadline_s)  # type: ignore[operator]
-        count += int(np.sum(last & seq.pure & (seq.label != tr.to_class)))
-    return count
-
-
 def filter_specs(hmm: HmmForwardFilter) -> list[FilterSpec]:
     plain = without_countdown(hmm)
     return [FilterSpec("raw", 0.0, True), FilterSpec("median_causal_7", 3.0, True),

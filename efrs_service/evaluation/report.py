@@ -17,7 +17,7 @@ from efrs_service.evaluation import metrics as M
 from efrs_service.evaluation.countdown import countdown_metrics, with_changes
 from efrs_service.evaluation.countdown import targets as countdown_targets
 from efrs_service.evaluation.families import compare_by_family, randomised_jobs, run_jobs
-from efrs_service.evaluation.lead_bounds import lead_bounds
+from efrs_service.evaluation.lead_bounds import forced_pure_errors, lead_bounds
 from efrs_service.evaluation.plots import plot_confusion, plot_countdown, plot_filter_comparison, plot_timeline
 from efrs_service.evaluation.realistic import MIN_CLASS_ACCURACY, compare_on_model
 from efrs_service.evaluation.sequences import LabelledSequence, from_stream, save_sequences, simulated_sequence
@@ -158,7 +158,7 @@ def _walk_section(sequences: list[LabelledSequence], config: PipelineConfig, out
                    "eligible": sum(1 for x in known if x >= M.ELIGIBLE_SIGHT_S),
                    "below_target": sum(1 for x in known if x < TARGET_LEAD_S),
                    "min_s": M.round_s(min(known)) if known else None}  # fmt: skip
-    forced = sum(M.forced_pure_errors(seq, TARGET_LEAD_S) for seq in sequences)
+    forced = sum(forced_pure_errors(seq, TARGET_LEAD_S) for seq in sequences)
     plot_filter_comparison(rows, out / "filter_comparison.png")
     label = np.concatenate([s.label for s in sequences]) if sequences else np.zeros(0, np.int64)
     pure = np.concatenate([s.pure for s in sequences]) if sequences else np.zeros(0, bool)
