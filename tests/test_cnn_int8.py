@@ -43,10 +43,11 @@ FP32, FP32_META = ROOT / "models" / "efrs_cnn.onnx", ROOT / "models" / "efrs_cnn
 INT8, INT8_META = ROOT / "models" / "efrs_cnn_int8.onnx", ROOT / "models" / "efrs_cnn_int8.json"
 RECORDINGS = sorted((ROOT / "fakes" / "recordings").glob("*.mcap"))
 
-# Measured with onnxruntime 1.32 (models/README.md): the paper database's 2 000 validation images
-# agree to the last one (max |dp| 9e-4); on the 306 recording frames 2 flip, both near-ties of fp32
-# (top two 0.015 and 0.017 apart), max |dp| 0.041, mean 0.0022. The bounds leave room for one more
-# near-tie flip and some drift between onnxruntime versions, not for a broken calibration.
+# Measured with onnxruntime 1.32 (models/README.md), the shipped model (equalized, 7-bit weights):
+# the paper database's 2 000 validation images agree to the last one (max |dp| 4.4e-4); on the 306
+# recording frames 1 flips, a near-tie of fp32 (top two 0.058 apart), max |dp| 0.044, mean 0.0015
+# (the earlier model: 2 flips, 0.041, 0.0022). The bounds leave room for another near-tie flip and
+# some drift between onnxruntime versions, not for a broken calibration.
 RECORDING_AGREEMENT_MIN = 0.99
 FLIP_MARGIN_MAX = 0.1  # a flipped frame's fp32 top two are closer than this
 MAX_ABS_DP = 0.05
