@@ -76,13 +76,14 @@ class CalibrationRecipe:
     seed: int = 0
     method: str = "percentile"
     per_channel: bool = True
-    # Cross-layer equalization first (the module docstring). Off by default: on the shipped model it
-    # lowered the recordings' largest probability error only from 0.041 to 0.037 and moved the answer
-    # of 4 of their 306 windows against 2 without.
+    # Cross-layer equalization first (the module docstring). A per-model choice, off by default: the
+    # shipped model needs it (0.100 -> 0.025 max error on the recordings), but on the earlier model
+    # it lowered that only from 0.041 to 0.037 and moved 4 of the 306 windows' answers against 2.
     equalize: bool = False
     # Weights in 7 bits (onnxruntime's reduce_range): two products of a uint8 activation and a
     # weight then never exceed int16, so AVX2's pairwise int16 sums (vpmaddubsw) cannot saturate and
-    # every CPU computes the same network. Equalized activations fill their range, and saturated.
+    # every CPU computes the same network. Equalized activations fill their range, and saturated
+    # there. The shipped model takes both (`efrs quantize --equalize --reduce-range`).
     reduce_range: bool = False
 
     def __post_init__(self) -> None:
