@@ -24,6 +24,9 @@ activations per tensor, int8 symmetric weights per output channel. Two exact rew
   some with four levels and moved probabilities by up to 0.10 on the recordings; with it, 0.025;
 - the last feature map is flattened in (h, w, c) order with the fully connected weights permuted to
   match, which spares onnxruntime a transpose back from its channels-last int8 layout (~6 % per image).
+On request (`--reduce-range`) the weights take 7 bits (+-64): AVX2's int8 kernels add pairs of
+products in int16 with saturation, which equalized activations reach (the recordings' largest error
+0.070 there, 0.025 with VNNI); with 7 bits no pair can, and every CPU gives the same integers.
 
 onnxruntime's QDQ propagation would move the first QuantizeLinear above the first max pooling, and a
 uint8 max pooling in NCHW costs more than everything int8 saves; the metadata therefore asks the
