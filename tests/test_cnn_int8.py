@@ -158,7 +158,7 @@ def test_int8_is_the_papers_network_with_int8_weights() -> None:
     f32, i8 = onnx.TensorProto.FLOAT, onnx.TensorProto.INT8
     assert stored == {"Conv0": f32, "Conv1": i8, "Conv2": i8, "Gemm3": i8}
     # Equalized: each channel between two convolutions scaled by s in the first and 1/s in the second.
-    # A model quantized without it (the shipped recipe's default) has no scales: all ones.
+    # A model quantized without it (`CalibrationRecipe`'s default) has no scales: all ones.
     quantization = json.loads(INT8_META.read_text())["quantization"]
     s1, s2 = (np.array(s) for s in quantization.get("equalization") or [[1.0] * 16, [1.0] * 32])
     assert s1.shape == (16,) and s2.shape == (32,) and np.all(s1 > 0) and np.all(s2 > 0)

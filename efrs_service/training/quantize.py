@@ -16,9 +16,9 @@ What stays fp32, and why (measured on the 2-core AVX-512 VNNI box, one intra-op 
 Convolutions 2 and 3, the second pooling and the fully connected layer run in int8: uint8
 activations per tensor, int8 symmetric weights per output channel. Two exact rewrites come first:
 - on request (`--equalize`), cross-layer equalization (Nagel et al. 2019, "Data-free quantization
-  through weight equalization and bias correction"): each channel between two convolutions is scaled by s in the first one
-  (weights and bias) and by 1/s in the second's input weights, with s chosen to give the channel the
-  same weight range on both sides. ReLU and max pooling commute with a positive scale, so the
+  through weight equalization and bias correction"): each channel between two convolutions is
+  scaled by s in the first one (weights and bias) and by 1/s in the second's input weights, with s
+  chosen to give the channel the same weight range on both sides. ReLU and max pooling commute with a positive scale, so the
   function is the same. Without it one channel's range sets a tensor's uint8 step for all of them:
   the first pooling's channels span 0.2-14 on a model trained with the randomised family, which left
   some with four levels and moved probabilities by up to 0.10 on the recordings; with it, 0.025;
@@ -254,7 +254,8 @@ def quantize_onnx(fp32_path: Path, out_path: Path, images: np.ndarray, recipe: C
         quantize_static(
             str(prepared), str(out_path), _Images(images, input_name), quant_format=QuantFormat.QDQ,
             op_types_to_quantize=["Conv", "Relu", "MaxPool", "Transpose", "Flatten", "Gemm"],
-            per_channel=recipe.per_channel, reduce_range=recipe.reduce_range, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+            per_channel=recipe.per_channel, reduce_range=recipe.reduce_range,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             nodes_to_exclude=kept, calibrate_method=METHODS[recipe.method],
             extra_options={"OpTypesToExcludeOutputQuantization": ["Gemm"], "CalibPercentile": PERCENTILE},
         )  # fmt: skip
