@@ -7,7 +7,14 @@ import pytest
 
 from efrs_service.config import FilterConfig, parse_config
 from efrs_service.perception.classes import NUM_CLASSES, Terrain
-from efrs_service.perception.filters import CausalMedianFilter, HmmForwardFilter, RawArgmax, centred_median, run_filter
+from efrs_service.perception.filters import (
+    SETTLE_EVIDENCE_FRAMES,
+    CausalMedianFilter,
+    HmmForwardFilter,
+    RawArgmax,
+    centred_median,
+    run_filter,
+)
 from efrs_service.perception.pipeline import build_filter
 
 
@@ -140,13 +147,29 @@ def test_evidence_weight_ramps_between_blind_and_full_reach() -> None:
     assert f.evidence_weight(2.0) == 1.0
     assert f.evidence_weight(None) == 1.0  # unknown reach: the frame counts fully
     assert HmmForwardFilter().evidence_weight(0.1) == 1.0  # weighting off by parameters
-    # A frame with no weight leaves the belief where the prior puts it.
-    f.update(onehot([2])[0], 2.0)
+    # Once a belief has settled, a frame with no weight leaves it where the prior puts it.
+    for _ in range(int(SETTLE_EVIDENCE_FRAMES)):
+        f.update(onehot([2])[0], 2.0)
     before = f.belief
     f.update(onehot([4], 0.999)[0], 0.3)
     after = f.belief
     assert before is not None and after is not None
     assert int(np.argmax(after)) == 2 and after[4] < 0.05
+
+
+def test_a_start_looking_at_the_feet_counts_its_evidence_until_a_belief_has_settled() -> None:
+    """Issue 12: randomised walks that start with the knee swung down published level ground, the
+    uniform start's argmax, for their first frames, and one frame's class through the swing."""
+    hmm = HmmForwardFilter(0.02, 0.005, weighting="pitch", full_pitch_deg=40.0, blind_pitch_deg=55.0)
+    ramp = np.array([0.01, 0.01, 0.01, 0.01, 0.96])
+    assert hmm.update(ramp, None, 75.0) == 4  # not level ground: the frame counted
+    hmm.reset()
+    wrong_first = [hmm.update(np.array([0.01, 0.01, 0.01, 0.96, 0.01]), None, 45.0)]
+    wrong_first += [hmm.update(ramp, None, 75.0) for _ in range(int(SETTLE_EVIDENCE_FRAMES) + 3)]
+    assert wrong_first[0] == 3 and wrong_first[-1] == 4  # one frame's word is not held through the swing
+    before = hmm.belief
+    assert hmm.update(np.array([0.96, 0.01, 0.01, 0.01, 0.01]), None, 75.0) == 4  # settled: tempered again
+    assert np.allclose(hmm.belief, before @ hmm._transition, atol=1e-9)
 
 
 def test_unknown_reach_in_a_sequence_counts_fully() -> None:

@@ -125,6 +125,11 @@ def centred_median(labels: Sequence[int], window: int) -> np.ndarray:
     )
 
 
+# Frames' worth of evidence the HMM counts in full after a reset before it tempers any (chosen
+# on the tuning seeds 11000-11031: 0 -> 99.59 %, 1 or 3 -> 99.72 %, 6 or 10 -> 99.77 %).
+SETTLE_EVIDENCE_FRAMES = 6.0
+
+
 class HmmForwardFilter:
     """Causal Bayesian forward filter: the class ahead is a hidden Markov chain, the CNN's
     probabilities are its per-frame evidence.
@@ -252,6 +257,7 @@ class HmmForwardFilter:
         self._belief: np.ndarray | None = None  # over the hidden states
         self._output: int | None = None
         self._output_frames = 0  # frames the output has been what it is
+        self._counted = 0.0  # frames' worth of evidence in the belief since the start
         self._delay = self._switch_frames(0.99)
 
     def _holds(self) -> bool:
@@ -282,7 +288,7 @@ class HmmForwardFilter:
         """Frames to follow a change the classifier reports with `confidence`, after a long steady run."""
         probe = HmmForwardFilter.__new__(HmmForwardFilter)
         probe.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_belief"})
-        probe._belief, probe._output, probe._output_frames = None, None, 0
+        probe._belief, probe._output, probe._output_frames, probe._counted = None, None, 0, 0.0
         steady = np.full(NUM_CLASSES, (1.0 - confidence) / (NUM_CLASSES - 1))
         steady[0] = confidence
         for _ in range(200):
@@ -345,7 +351,11 @@ class HmmForwardFilter:
         if self._modes == 2:
             likelihood = np.repeat(likelihood, 2)
             likelihood[1::2] = self.burst_likelihood + self.min_likelihood  # in a burst: no word on the class
-        weight = self.evidence_weight(window_far_m, camera_pitch_deg)
+        # Tempering keeps a belief through the swing down. Until a few frames have built one there is
+        # nothing to keep: a start looking at the feet (weight 0) would publish the uniform prior's
+        # argmax, level ground, a class never seen; one frame's word would be held through the swing.
+        weight = self.evidence_weight(window_far_m, camera_pitch_deg) if self._counted >= SETTLE_EVIDENCE_FRAMES else 1.0
+        self._counted += weight
         if weight < 1.0:
             # Tempered evidence: a weight of 0 leaves the prior as it is.
             likelihood = likelihood**weight
@@ -374,6 +384,7 @@ class HmmForwardFilter:
 
     def reset(self) -> None:
         self._belief, self._output, self._output_frames = None, None, 0
+        self._counted = 0.0
 
     @property
     def current(self) -> int | None:
