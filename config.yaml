@@ -139,7 +139,9 @@ pipeline:
     # The gait swings a knee camera down to the feet, where a frame says nothing about the terrain
     # coming. pitch: the camera's pitch below the horizon by the IMU; from full to blind pitch a
     # frame's evidence counts 1 -> 0. reach: the same by how far ahead the window ends (a proxy
-    # that also mutes the first riser of stairs underfoot). none: every frame counts.
+    # that also mutes the first riser of stairs underfoot). none: every frame counts. After a
+    # reset the first 6 frames' evidence counts in full, so a start looking at the feet has a
+    # belief to keep (filters.SETTLE_EVIDENCE_FRAMES).
     hmm_weighting: pitch
     hmm_full_pitch_deg: 40.0
     hmm_blind_pitch_deg: 55.0

@@ -152,6 +152,8 @@ class HmmForwardFilter:
       A proxy tuned to one simulated gait: the first riser of a stair ends the window close to
       the camera too, and this weighting then throws away the evidence of stairs underfoot;
     - "none": every frame counts fully.
+    Either weighting starts only once `SETTLE_EVIDENCE_FRAMES` frames' worth of evidence is in the
+    belief: there is nothing to keep through a swing before that.
 
     Also beyond the paper: the terrain's geometry says where it changes before the CNN says what
     comes. With `change_prior` > 0, while the countdown tracks a change to another class within
