@@ -413,3 +413,26 @@ def test_the_first_class_after_a_reset_is_no_switch_and_is_not_held() -> None:
     out = run_filter(hmm, probs, countdown=cd)
     assert out[0] == 1 and np.all(out[4:] == 0)
     assert np.array_equal(out, run_filter(HmmForwardFilter(0.012, 0.002, **BURST), probs, countdown=cd))
+
+
+def test_the_smoother_sees_what_comes_after_a_frame() -> None:
+    """The offline bound of the realistic model's no-class-below target: forward-backward over the
+    same chain. A short confident error inside a run is outvoted by the frames after it, which the
+    online filter cannot see yet; a real change is placed where it happens, not frames later."""
+    hmm = HmmForwardFilter(0.02, 0.005)
+    blip = onehot([0] * 30 + [3] * 2 + [0] * 30, 0.96)
+    assert np.all(hmm.smoothed(blip) == 0)
+    online = run_filter(hmm, blip)
+    assert np.any(online[30:33] == 3)  # the online filter follows it for a moment
+    change = onehot([0] * 30 + [1] * 30, 0.9)
+    smoothed, online = hmm.smoothed(change), run_filter(hmm, change)
+    assert np.all(smoothed[:30] == 0) and np.all(smoothed[30:] == 1)
+    assert int(np.flatnonzero(online == 1)[0]) > 30
+    # On the last frame nothing comes after it: the smoother says what the forward filter says.
+    bursty = HmmForwardFilter(0.012, 0.002, burst_start=0.0005)
+    rng = np.random.default_rng(3)
+    noisy = rng.dirichlet(np.ones(5) * 0.3, size=80)
+    for end in (1, 17, 80):
+        assert bursty.smoothed(noisy[:end])[-1] == run_filter(bursty, noisy[:end])[-1]
+    with pytest.raises(ValueError, match=r"\(N, 5\)"):
+        hmm.smoothed(np.ones((4, 3)))

@@ -6,6 +6,8 @@ only, and says which are which."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -13,12 +15,17 @@ import numpy as np
 from efrs_service.evaluation import metrics as M
 from efrs_service.evaluation.classifier_model import REAL, realistic_probabilities
 from efrs_service.evaluation.sequences import LabelledSequence
-from efrs_service.perception.filters import HmmForwardFilter
+from efrs_service.perception.filters import HmmForwardFilter, centred_median
 
 TUNING_SEEDS = range(0, 10)
 REPORT_SEEDS = range(100, 105)
 CENTRED = "median_centred_7"
 MIN_CLASS_ACCURACY = 0.98
+# Offline filters that see the whole walk, for the no-class-below ceiling: the HMM smoothed over
+# this grid of switch probabilities x burst starts (0: no bursts), and wider centred medians.
+CEILING_SWITCH = (0.002, 0.005, 0.012, 0.02, 0.05)
+CEILING_BURST = (0.0, 0.0005, 0.005, 0.02)
+CEILING_MEDIANS = (7, 11, 15, 21)
 
 
 def scored_as_real(sequences: list[LabelledSequence], environment: str, seed: int) -> list[LabelledSequence]:
@@ -26,6 +33,31 @@ def scored_as_real(sequences: list[LabelledSequence], environment: str, seed: in
     rng = np.random.default_rng(seed)
     return [dataclasses.replace(seq, probabilities=realistic_probabilities(seq.label, environment, rng))
             for seq in sequences if len(seq.label)]  # fmt: skip
+
+
+def _offline_filters(hmm: HmmForwardFilter) -> dict[str, Callable[[LabelledSequence], np.ndarray]]:
+    filters: dict[str, Callable[[LabelledSequence], np.ndarray]] = {}
+    for switch, burst in itertools.product(CEILING_SWITCH, CEILING_BURST):
+        smoother = hmm.replaced(switch_probability=switch, burst_start=burst, weighting="none", change_prior=0.0,
+                                hold_frames=0)  # fmt: skip
+        filters[f"{smoother.name}_smoothed"] = lambda s, f=smoother: f.smoothed(s.probabilities)
+    for window in CEILING_MEDIANS:
+        filters[f"median_centred_{window}"] = lambda s, w=window: centred_median(s.raw.tolist(), w)
+    return filters
+
+
+def offline_ceiling(scored: list[LabelledSequence], hmm: HmmForwardFilter) -> dict[str, Any]:
+    """The offline filter (whole walk in view, so no delay at all) whose lowest class is highest
+    on `scored`, picked on those very sequences: what no-class-below-98 % asks of the classifier
+    model, not of the filter, when even it falls short."""
+    best: dict[str, Any] | None = None
+    filters = _offline_filters(hmm)
+    for name, run in filters.items():
+        accuracy = M.pure_accuracy([(seq, run(seq)) for seq in scored])
+        lowest = accuracy["lowest_class"]
+        if lowest is not None and (best is None or lowest[1] > best["lowest_class"][1]):
+            best = {"filter": name, "accuracy_pure": accuracy["accuracy"], "lowest_class": lowest}
+    return {**(best or {"filter": None, "accuracy_pure": None, "lowest_class": None}), "tried": len(filters)}
 
 
 def _row(rows: list[dict], name: str) -> dict:
@@ -56,6 +88,7 @@ def compare_on_model(sequences: list[LabelledSequence], hmm: HmmForwardFilter,
         centred, online = _row(table, CENTRED), _row(table, hmm.name)
         passed = (online["accuracy_pure"] >= centred["accuracy_pure"] and (online["added_delay_frames"] or 0) <= 1.0
                   and online["spurious_per_min"] <= centred["spurious_per_min"])  # fmt: skip
-        out["environments"][environment] = {"filters": table, "online_filter": hmm.name, "passed": passed}
+        out["environments"][environment] = {"filters": table, "online_filter": hmm.name, "passed": passed,
+                                            "offline_ceiling": offline_ceiling(scored, hmm)}  # fmt: skip
     return out
 

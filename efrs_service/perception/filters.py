@@ -380,6 +380,32 @@ class HmmForwardFilter:
             prior *= (1.0 - self.change_prior) / (1.0 - share)
             prior[states] *= self.change_prior * (1.0 - share) / ((1.0 - self.change_prior) * share)
 
+    def smoothed(self, probabilities: np.ndarray) -> np.ndarray:
+        """Offline only: each frame's most probable class given the whole (N, 5) sequence, the
+        frames after it too (forward-backward over the same chain and bursts; no tempering, no
+        countdown). What this model could say with the walk's end in view: a bound to judge the
+        online filter by, never something to publish."""
+        p = np.asarray(probabilities, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != NUM_CLASSES or not np.isfinite(p).all():
+            raise ValueError(f"expected (N, {NUM_CLASSES}) finite class probabilities, got shape {p.shape}")
+        likelihood = np.maximum(p, 0.0) + self.min_likelihood
+        if self._modes == 2:
+            likelihood = np.repeat(likelihood, 2, axis=1)
+            likelihood[:, 1::2] = self.burst_likelihood + self.min_likelihood
+        n = len(p)
+        forward = np.empty_like(likelihood)
+        state = self._start
+        for t in range(n):
+            state = (state if t == 0 else state @ self._transition) * likelihood[t]
+            state = forward[t] = state / state.sum()
+        backward = np.ones(likelihood.shape[1])
+        posterior = np.empty_like(likelihood)
+        for t in range(n - 1, -1, -1):
+            posterior[t] = forward[t] * backward
+            backward = self._transition @ (likelihood[t] * backward)
+            backward /= backward.sum()
+        return posterior.reshape(n, NUM_CLASSES, self._modes).sum(axis=2).argmax(axis=1).astype(np.int64)
+
     def _argmax(self) -> int:
         belief = self._belief if self._modes == 1 else self.belief
         return int(np.argmax(belief))
