@@ -18,9 +18,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Protocol, Self, runtime_checkable
+from typing import Protocol, Self, TypeVar, runtime_checkable
 
-from drivers.types import DepthFrame, ImuSample, SensorStatus
+from drivers.types import DepthFrame, ImuSample, SensorState, SensorStatus
+
+T = TypeVar("T", DepthFrame, ImuSample)
 
 
 class SensorClosedError(RuntimeError):
@@ -88,3 +90,17 @@ def batch_after(history: list[ImuSample], newest: int, cursor: int) -> ImuBatch:
     held = min(wanted, len(history))
     samples = tuple(history[len(history) - held :]) if held else ()
     return ImuBatch(samples, newest, wanted - held)
+
+
+def fresh_or_raise(item: T | None, now_ns: int, max_age_s: float | None, source: str, noun: str,
+                   state: SensorState) -> T:  # fmt: skip
+    """`read_latest`'s answer, the same for every driver: the newest item, or TimeoutError that
+    says why not (none yet, or older than `max_age_s` on the clock of its host time). Stale data
+    is never handed on as fresh."""
+    if item is None:
+        raise TimeoutError(f"{source}: no {noun} yet (state {state.value})")
+    if max_age_s is not None:
+        age = (now_ns - item.host_time_ns) / 1e9
+        if age > max_age_s:
+            raise TimeoutError(f"{source}: newest {noun} is {age:.3f} s old (max {max_age_s:g} s; state {state.value})")
+    return item

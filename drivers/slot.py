@@ -13,7 +13,7 @@ import threading
 import time
 from typing import Generic, TypeVar
 
-from drivers.sensor import ImuBatch, batch_after
+from drivers.sensor import ImuBatch, batch_after, fresh_or_raise
 from drivers.types import DepthFrame, ImuSample, SensorState
 
 T = TypeVar("T", DepthFrame, ImuSample)
@@ -61,13 +61,7 @@ class PlaybackSlot(Generic[T]):
         """The newest item; TimeoutError if there is none or it is older than `max_age_s`."""
         with self._cond:
             item, state = self._latest, self._state
-        if item is None:
-            raise TimeoutError(f"{self._name()}: no {self.noun} available (state {state.value})")
-        if max_age_s is not None:
-            age = (self._now_ns() - item.host_time_ns) / 1e9
-            if age > max_age_s:
-                raise TimeoutError(f"{self._name()}: newest {self.noun} is {age:.3f} s old (max_age_s={max_age_s})")
-        return item
+        return fresh_or_raise(item, self._now_ns(), max_age_s, self._name(), self.noun, state)
 
     def wait_next(self, timeout_s: float) -> T:
         """The first item delivered after this call; TimeoutError after `timeout_s`, or what

@@ -38,7 +38,7 @@ class _Slot(PlaybackSlot[ImuSample]):
 
 def test_newest_item_its_age_and_the_drained_history() -> None:
     slot = _Slot()
-    with pytest.raises(TimeoutError, match="test-slot: no IMU sample available"):
+    with pytest.raises(TimeoutError, match=r"test-slot: no IMU sample yet \(state closed\)"):
         slot.read_latest()
     for t in (10, 20, 30, 40):
         slot.deliver(t * 10**6)

@@ -103,7 +103,7 @@ def test_stepped_replay_moves_only_when_told(recording: Path) -> None:
     camera, sensor = open_replay(recording, timing="stepped")
     with camera, sensor:
         time.sleep(0.2)
-        with pytest.raises(TimeoutError, match="no frame available"):
+        with pytest.raises(TimeoutError, match=r"no frame yet \(state streaming\)"):
             camera.read_latest()
         with pytest.raises(TimeoutError):
             sensor.read_latest()

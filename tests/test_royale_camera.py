@@ -247,7 +247,7 @@ def test_royale5_wrapper(opened):
 def test_read_latest_and_wait_next_freshness(roypy, opened):
     hw = roypy.fake_bus.add_camera()
     cam = PicoFlexxCamera(roypy_module=roypy)
-    with pytest.raises(TimeoutError, match="no frame available"):
+    with pytest.raises(TimeoutError, match=r"no frame yet \(state closed\)"):
         cam.read_latest()
     cam = opened(roypy, watchdog_s=5.0)
     cam.wait_next(2.0)

@@ -14,10 +14,11 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from drivers.royale import ENV_VAR, PicoFlexxCamera
-from drivers.sensor import Camera, Imu, SensorClosedError, SensorFinishedError
+from drivers.sensor import Camera, Imu, SensorClosedError, SensorFinishedError, fresh_or_raise
 from drivers.types import DepthFrame, ImuSample, SensorState
 from drivers.xsens import XsensImu
 from efrs_service.config import ReplaySource, RrfSource, SimulatedSource
@@ -125,12 +126,22 @@ def _common_contract(sensor, item_type: type) -> None:
     assert sensor.status.state is SensorState.CLOSED
     with pytest.raises(SensorClosedError):
         sensor.wait_next(0.05)
-    with pytest.raises(TimeoutError):
-        sensor.read_latest()
+    with pytest.raises(TimeoutError, match=r"no (frame|IMU sample) yet \(state closed\)"):
+        sensor.read_latest()  # every driver says it in the same words (drivers.sensor.fresh_or_raise)
     with sensor as again:  # the context manager connects and closes
         assert again is sensor and sensor.is_connected
         assert isinstance(sensor.wait_next(5.0), item_type)
     assert not sensor.is_connected
+
+
+def test_read_latest_hands_on_nothing_stale() -> None:
+    frame = DepthFrame(0, 1_000_000_000, np.zeros((2, 2, 3), np.float32), np.zeros((2, 2), np.uint8))
+    assert fresh_or_raise(frame, 1_400_000_000, 0.5, "cam", "frame", SensorState.STREAMING) is frame
+    assert fresh_or_raise(frame, 9_000_000_000, None, "cam", "frame", SensorState.STREAMING) is frame
+    with pytest.raises(TimeoutError, match=r"cam: newest frame is 0\.600 s old \(max 0\.5 s; state streaming\)"):
+        fresh_or_raise(frame, 1_600_000_000, 0.5, "cam", "frame", SensorState.STREAMING)
+    with pytest.raises(TimeoutError, match=r"imu: no IMU sample yet \(state connecting\)"):
+        fresh_or_raise(None, 0, 0.5, "imu", "IMU sample", SensorState.CONNECTING)
 
 
 @pytest.mark.parametrize("make", CAMERAS.values(), ids=CAMERAS.keys())

@@ -20,7 +20,7 @@ from drivers.royale.errors import RoyaleError
 from drivers.royale.loader import load_roypy
 from drivers.royale.session import Session, open_session
 from drivers.royale.usecase import PER_POINT_SHARE, Exposure, fastest_keeping_up, parse_fps, validate_exposure
-from drivers.sensor import SensorClosedError
+from drivers.sensor import SensorClosedError, fresh_or_raise
 from drivers.threads import join_bounded
 from drivers.types import DepthFrame, SensorState, SensorStatus
 
@@ -149,13 +149,7 @@ class PicoFlexxCamera:
         """The newest frame; TimeoutError if there is none or it is older than `max_age_s`."""
         with self._cond:
             frame, state = self._latest, self._state
-        if frame is None:
-            raise TimeoutError(f"{self._source()}: no frame available (state {state.value})")
-        if max_age_s is not None:
-            age = (time.monotonic_ns() - frame.host_time_ns) / 1e9
-            if age > max_age_s:
-                raise TimeoutError(f"{self._source()}: newest frame is {age:.3f} s old (max_age_s={max_age_s})")
-        return frame
+        return fresh_or_raise(frame, time.monotonic_ns(), max_age_s, self._source(), "frame", state)
 
     def wait_next(self, timeout_s: float) -> DepthFrame:
         """The first frame that arrives after this call; TimeoutError after `timeout_s`."""

@@ -11,7 +11,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import replace
 
-from drivers.sensor import ImuBatch, SensorClosedError, batch_after
+from drivers.sensor import ImuBatch, SensorClosedError, batch_after, fresh_or_raise
 from drivers.threads import join_bounded
 from drivers.types import ImuSample, SensorState, SensorStatus
 from drivers.xsens import messages as m
@@ -181,16 +181,7 @@ class XsensImu:
         with self._cond:
             sample = self._latest
             state = self._status.state
-        if sample is None:
-            raise TimeoutError(f"{self._status.source}: no IMU sample yet (state {state.value})")
-        if max_age_s is not None:
-            age = (time.monotonic_ns() - sample.host_time_ns) / 1e9
-            if age > max_age_s:
-                raise TimeoutError(
-                    f"{self._status.source}: newest IMU sample is {age:.3f} s old "
-                    f"(max {max_age_s:g} s; state {state.value})"
-                )
-        return sample
+        return fresh_or_raise(sample, time.monotonic_ns(), max_age_s, self._status.source, "IMU sample", state)
 
     def wait_next(self, timeout_s: float) -> ImuSample:
         with self._cond:
