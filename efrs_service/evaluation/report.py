@@ -470,7 +470,7 @@ def _realistic_md(realistic: dict[str, Any] | None) -> list[str]:
          f"{tuning[0]}-{tuning[1]}.", "",
          "| model | filter | online | acc. pure | lowest class | added delay (fr) | spurious / min |",
          "|---|---|---|---|---|---|---|"]  # fmt: skip
-    ceilings = []
+    ceilings, tried = [], 0
     for environment, part in realistic["environments"].items():
         for r in part["filters"]:
             lowest = r["lowest_class"]
@@ -479,11 +479,11 @@ def _realistic_md(realistic: dict[str, Any] | None) -> list[str]:
                      f"{_num(r['added_delay_frames'])} | {_num(r['spurious_per_min'])} |")  # fmt: skip
         ceiling = part.get("offline_ceiling") or {}
         if ceiling.get("lowest_class"):
-            name, best = ceiling["lowest_class"]
+            name, best, tried = *ceiling["lowest_class"], ceiling["tried"]
             ceilings.append(f"{environment}: `{ceiling['filter']}`, {_pct(ceiling['accuracy_pure'])}, lowest "
                             f"{name} {_pct(best)}")  # fmt: skip
     if ceilings:
-        L += ["", f"The ceiling of the no-class-below-98 % target on this model: of {ceiling['tried']} offline "
+        L += ["", f"The ceiling of the no-class-below-98 % target on this model: of {tried} offline "
               "filters that see the whole walk (the HMM forward-backward smoothed over a grid of switch "
               "probabilities and burst starts, centred medians of 7-21 frames), the one whose lowest class is "
               "highest, picked on these very seeds: " + "; ".join(ceilings) + ". An online filter sees less."]

@@ -349,10 +349,7 @@ class HmmForwardFilter:
 
     def _posterior(self, p: np.ndarray, window_far_m: float | None, camera_pitch_deg: float | None,
                    coming: Coming | None) -> np.ndarray:  # fmt: skip
-        likelihood = np.maximum(p, 0.0) + self.min_likelihood
-        if self._modes == 2:
-            likelihood = np.repeat(likelihood, 2)
-            likelihood[1::2] = self.burst_likelihood + self.min_likelihood  # in a burst: no word on the class
+        likelihood = self._likelihood(p)
         # Tempering keeps a belief through the swing down. Until a few frames have built one there is
         # nothing to keep: a start looking at the feet (weight 0) would publish the uniform prior's
         # argmax, level ground, a class never seen; one frame's word would be held through the swing.
@@ -369,6 +366,14 @@ class HmmForwardFilter:
                 self._hint(prior, coming.to_class)
         posterior = prior * likelihood
         return posterior / posterior.sum()
+
+    def _likelihood(self, p: np.ndarray) -> np.ndarray:
+        """Per hidden state, over the last axis of one frame's (5,) or a sequence's (N, 5) scores."""
+        likelihood = np.maximum(p, 0.0) + self.min_likelihood
+        if self._modes == 2:
+            likelihood = np.repeat(likelihood, 2, axis=-1)
+            likelihood[..., 1::2] = self.burst_likelihood + self.min_likelihood  # in a burst: no word on the class
+        return likelihood
 
     def _hint(self, prior: np.ndarray, to_class: int) -> None:
         """Raises `to_class`'s share of `prior` (in place) to change_prior, the others scaled to share the rest."""
@@ -388,10 +393,7 @@ class HmmForwardFilter:
         p = np.asarray(probabilities, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != NUM_CLASSES or not np.isfinite(p).all():
             raise ValueError(f"expected (N, {NUM_CLASSES}) finite class probabilities, got shape {p.shape}")
-        likelihood = np.maximum(p, 0.0) + self.min_likelihood
-        if self._modes == 2:
-            likelihood = np.repeat(likelihood, 2, axis=1)
-            likelihood[:, 1::2] = self.burst_likelihood + self.min_likelihood
+        likelihood = self._likelihood(p)
         n = len(p)
         forward = np.empty_like(likelihood)
         state = self._start
