@@ -289,8 +289,8 @@ class HmmForwardFilter:
     def _switch_frames(self, confidence: float) -> float:
         """Frames to follow a change the classifier reports with `confidence`, after a long steady run."""
         probe = HmmForwardFilter.__new__(HmmForwardFilter)
-        probe.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_belief"})
-        probe._belief, probe._output, probe._output_frames, probe._counted = None, None, 0, 0.0
+        probe.__dict__.update(self.__dict__)
+        probe.reset()  # the parameters, with the fresh state that reset() alone defines
         steady = np.full(NUM_CLASSES, (1.0 - confidence) / (NUM_CLASSES - 1))
         steady[0] = confidence
         for _ in range(200):
