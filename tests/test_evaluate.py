@@ -226,3 +226,28 @@ def test_the_hmm_without_the_countdown_is_neither_hinted_nor_held() -> None:
     assert M.without_countdown(plain) is None
     held_only = HmmForwardFilter(0.012, 0.002, hold_within_m=1.0, hold_within_s=2.0, hold_frames=24)
     assert M.without_countdown(held_only).name == "hmm_0.012_0.002"
+
+
+def test_simulated_walks_refuse_a_window_their_truth_does_not_label(tmp_path: Path, capsys) -> None:
+    # The simulator labels the paper's 1.0 m windows; a pipeline cropping 1.5 m would be scored,
+    # and trained, against labels of a window it never sees.
+    config = tmp_path / "config.yaml"
+    config.write_text("pipeline:\n  geometry:\n    window_m: 1.5\n    pixel_m: 0.015\n")
+    assert main(["--config", str(config), "evaluate", "--no-paper", "--walks", "1", "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "pipeline.geometry.window_m is 1.5 m, but the simulator labels its truth over windows of 1 m" in err
+    assert not (tmp_path / "e").exists()
+    assert main(["--config", str(config), "train", "--no-cache", "--out", str(tmp_path / "m.onnx")]) == 2
+    assert "windows of 1 m" in capsys.readouterr().err
+    assert not (tmp_path / "m.onnx").exists()
+
+
+def test_a_recording_labelled_for_another_window_is_refused() -> None:
+    from types import SimpleNamespace
+
+    from efrs_service.config import PipelineConfig
+    from efrs_service.evaluation.sequences import from_stream
+
+    old = SimpleNamespace(path=Path("old.mcap"), truths=[{"t_s": 0.0, "window_start_s": 2.0, "window_end_s": 3.5}])
+    with pytest.raises(ValueError, match=r"old\.mcap: its truth labels windows of 1\.5 m, but pipeline\.geometry\.window_m is 1 m"):
+        from_stream(old, PipelineConfig(), pipeline=None)  # type: ignore[arg-type]

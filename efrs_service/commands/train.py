@@ -38,8 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--walk-augmented", type=int, default=1, help="augmented passes over each training walk")
     p.add_argument("--walk-label", choices=("anticipate", "anticipate_visible", "majority"), default="anticipate",
                    help="label of a walk frame whose window holds two classes: the class ahead once it covers "
-                        "--anticipate of the window (default) or of its points in view (else the class most "
-                        "in view), or the window's majority")
+                        "--anticipate of the window, else its majority (anticipate, the default); the same, but "
+                        "only with the class ahead in the image, and the class the image shows most where the "
+                        "majority is out of view (anticipate_visible); or the window's majority")
     p.add_argument("--anticipate", type=float, default=0.2, help="share of the window the class ahead must cover")
     p.add_argument("--transition-weight", type=float, default=1.0,
                    help="how much more often walk frames in transition (window of two classes) are drawn")
@@ -95,7 +96,10 @@ def run(args: argparse.Namespace) -> int:
     options = TrainOptions(epochs=args.epochs, learning_rate=args.lr, momentum=args.momentum,
                            batch_size=args.batch_size, seed=args.seed, threads=args.threads,
                            max_batches=args.max_batches, transition_weight=args.transition_weight)  # fmt: skip
-    dataset = build_dataset(recipe, config, None if args.no_cache else args.cache_dir, workers=args.workers)
+    try:
+        dataset = build_dataset(recipe, config, None if args.no_cache else args.cache_dir, workers=args.workers)
+    except ValueError as exc:  # a configuration the simulator's truth cannot label
+        raise UsageError(str(exc)) from None
     try:
         metadata = train_and_export(dataset, options, config, args.out)
     except TrainingError as exc:

@@ -34,6 +34,7 @@ from efrs_service.perception.classes import CLASS_NAMES, Terrain
 from efrs_service.perception.classifier import CheckedModel, load_classifier
 from efrs_service.perception.filters import HmmForwardFilter
 from efrs_service.perception.pipeline import Pipeline, build_hmm
+from efrs_service.simulation.walk import check_truth_window
 
 log = logging.getLogger(__name__)
 
@@ -609,6 +610,8 @@ def write_markdown(summary: dict[str, Any], path: Path) -> Path:
 
 
 def evaluate(config: PipelineConfig, out: Path, options: EvaluationOptions) -> dict[str, Any]:
+    if options.walks or options.randomised_walks or options.scenes_per_kind:
+        check_truth_window(config.geometry.window_m)
     out.mkdir(parents=True, exist_ok=True)
     classifier = load_classifier(config)
     summary: dict[str, Any] = {"model": str(classifier.model_path.name), "model_sha256": classifier.metadata["sha256"],

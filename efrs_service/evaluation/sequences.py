@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -226,6 +227,13 @@ def run_labelled(
 def from_stream(stream: SensorStream, config: PipelineConfig, pipeline: Pipeline) -> LabelledSequence:
     if not stream.truths:
         raise ValueError(f"{stream.path}: carries no per-frame truth; `efrs evaluate` needs a labelled input")
+    first = stream.truths[0]
+    start, end = _get(first, "window_start_s"), _get(first, "window_end_s")
+    if start is not None and end is not None and not math.isclose(end - start, config.geometry.window_m, abs_tol=1e-6):
+        # Its labels describe another window than the pipeline crops: scoring them would be made up.
+        raise ValueError(f"{stream.path}: its truth labels windows of {end - start:g} m, but "
+                         f"pipeline.geometry.window_m is {config.geometry.window_m:g} m; record it again "
+                         "(python -m fakes.make_recordings for the bundled ones)")
     meta = stream.meta if isinstance(stream.meta, dict) else {}
     walk_meta = meta.get("efrs.walk", meta)
     # Recordings keep the walk's scenario under efrs.walk; simulated .npz walks at the top level.

@@ -14,7 +14,8 @@ Conventions:
   latency (camera 5-15 ms, IMU 1-3 ms). The epochs are in `meta`.
 - Truth label: in the ground frame (x = optical axis projected on the horizontal, z up, origin
   at the camera), among the noise-free visible points with |y| < 0.1 m the nearest in x starts
-  the window, which spans 1.0 m along the walking distance from that point's s. The label is
+  the window, which spans WINDOW_M (1.0 m, the config's `geometry.window_m`) along the walking
+  distance from that point's s. The label is
   the class covering most of the window; `pure` if one class covers >= 90 % of it.
 - Transitions: where the terrain class changes (the first riser of a flight, the start of a
   ramp, ...), with the deadline the gait sets the prosthesis (`gait_events.py`: the toe-off that
@@ -89,6 +90,9 @@ SCENARIO_NAMES = ("level", "level_stairs_up_level_ramp_down", "ramp_up_level_sta
 ENVIRONMENT_FPS = {"indoor": 25.0, "outdoor": 15.0}
 IMU_RATE_HZ = 100.0
 SLAB_HALF_WIDTH_M = 0.1
+# The truth's window must be the one the pipeline crops (`geometry.window_m`, the paper's 1.0 m):
+# labels of another window would score or train a CNN on what it never sees. `check_truth_window`
+# guards the tools that compare the two (a longer window was tried: models/README.md, "A 1.5 m window").
 WINDOW_M = 1.0
 PURE_FRACTION = 0.9
 _MAX_WALK_S = 3600.0
@@ -288,6 +292,14 @@ class ClassChange:
     s_m: float
     to_class: Terrain
     time_s: float | None  # the camera passes s_m; None if it never does within the walk
+
+
+def check_truth_window(window_m: float) -> None:
+    """Raises ValueError unless the pipeline's window is the one the simulator's truth labels."""
+    if not math.isclose(window_m, WINDOW_M, rel_tol=1e-9):
+        raise ValueError(f"pipeline.geometry.window_m is {window_m:g} m, but the simulator labels its truth "
+                         f"over windows of {WINDOW_M:g} m (simulation/walk.py WINDOW_M): simulated walks "
+                         "cannot score or train a pipeline that crops another window")
 
 
 def class_changes(profile: TerrainProfile, traj: Trajectory) -> tuple[ClassChange, ...]:

@@ -29,6 +29,7 @@ from efrs_service.perception.projection import binary_image, crop_window
 from efrs_service.perception.step import paired_frames
 from efrs_service.sensing.sync import Synchroniser
 from efrs_service.simulation.paper_db import iter_database
+from efrs_service.simulation.walk import check_truth_window
 from efrs_service.training.augment import AugmentParams, augment_points, drop_pixels, tilt_imu
 
 log = logging.getLogger(__name__)
@@ -315,6 +316,8 @@ def walk_images(specs: Sequence[WalkSpec], config: PipelineConfig, passes: int, 
 def build_dataset(recipe: DataRecipe, config: PipelineConfig, cache_dir: Path | None = None,
                   workers: int = 2) -> Dataset:
     """The mixed dataset, from `cache_dir/<recipe key>.npz` when that exists."""
+    if recipe.train_walks or recipe.clean_walks or recipe.randomised_walks or recipe.val_walks:
+        check_truth_window(config.geometry.window_m)
     size = config.geometry.image_size
     cache_path = cache_dir / f"dataset-{recipe.key(config)}.npz" if cache_dir is not None else None
     if cache_path is not None and cache_path.is_file():
