@@ -15,8 +15,8 @@ Conventions:
 - Truth label: in the ground frame (x = optical axis projected on the horizontal, z up, origin
   at the camera), among the noise-free visible points with |y| < 0.1 m the nearest in x starts
   the window, which spans WINDOW_M (1.0 m, the config's `geometry.window_m`) along the walking
-  distance from that point's s. The label is
-  the class covering most of the window; `pure` if one class covers >= 90 % of it.
+  distance from that point's s. The label is the class covering most of the window; `pure` if
+  one class covers >= 90 % of it.
 - Transitions: where the terrain class changes (the first riser of a flight, the start of a
   ramp, ...), with the deadline the gait sets the prosthesis (`gait_events.py`: the toe-off that
   starts the swing onto stairs or a ramp, the heel contact on level ground after them) and the
