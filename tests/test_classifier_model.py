@@ -109,7 +109,7 @@ def test_the_filters_are_compared_on_the_model_with_the_report_seeds_named(walks
         name, lowest = online["lowest_class"]
         # The lowest class cannot beat the average over classes.
         assert name in CLASS_NAMES and 0 < lowest <= online["accuracy_pure"] + 1e-9
-        # The ceiling: the best lowest class of the offline filters, the centred median 7 among them.
-        ceiling = part["offline_ceiling"]
-        assert ceiling["tried"] == 24 and ceiling["filter"]
-        assert ceiling["lowest_class"][1] >= centred["lowest_class"][1] - 1e-12
+        # The best lowest class of the hand-built offline filters, the centred median 7 among them.
+        offline = part["best_offline"]
+        assert offline["tried"] == 24 and offline["filter"]
+        assert offline["lowest_class"][1] >= centred["lowest_class"][1] - 1e-12

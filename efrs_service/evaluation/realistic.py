@@ -21,11 +21,12 @@ TUNING_SEEDS = range(0, 10)
 REPORT_SEEDS = range(100, 105)
 CENTRED = "median_centred_7"
 MIN_CLASS_ACCURACY = 0.98
-# Offline filters that see the whole walk, for the no-class-below ceiling: the HMM smoothed over
-# this grid of switch probabilities x burst starts (0: no bursts), and wider centred medians.
-CEILING_SWITCH = (0.002, 0.005, 0.012, 0.02, 0.05)
-CEILING_BURST = (0.0, 0.0005, 0.005, 0.02)
-CEILING_MEDIANS = (7, 11, 15, 21)
+# Hand-built offline filters that see the whole walk, to judge the online filter's lowest class by:
+# the HMM smoothed over this grid of switch probabilities x burst starts (0: no bursts), and wider
+# centred medians. No bound: a learned decoder reads more (`training/filter_bound.py`).
+OFFLINE_SWITCH = (0.002, 0.005, 0.012, 0.02, 0.05)
+OFFLINE_BURST = (0.0, 0.0005, 0.005, 0.02)
+OFFLINE_MEDIANS = (7, 11, 15, 21)
 
 
 def scored_as_real(sequences: list[LabelledSequence], environment: str, seed: int) -> list[LabelledSequence]:
@@ -37,19 +38,20 @@ def scored_as_real(sequences: list[LabelledSequence], environment: str, seed: in
 
 def _offline_filters(hmm: HmmForwardFilter) -> dict[str, Callable[[LabelledSequence], np.ndarray]]:
     filters: dict[str, Callable[[LabelledSequence], np.ndarray]] = {}
-    for switch, burst in itertools.product(CEILING_SWITCH, CEILING_BURST):
+    for switch, burst in itertools.product(OFFLINE_SWITCH, OFFLINE_BURST):
         smoother = hmm.replaced(switch_probability=switch, burst_start=burst, weighting="none", change_prior=0.0,
                                 hold_frames=0)  # fmt: skip
         filters[f"{smoother.name}_smoothed"] = lambda s, f=smoother: f.smoothed(s.probabilities)
-    for window in CEILING_MEDIANS:
+    for window in OFFLINE_MEDIANS:
         filters[f"median_centred_{window}"] = lambda s, w=window: centred_median(s.raw.tolist(), w)
     return filters
 
 
-def offline_ceiling(scored: list[LabelledSequence], hmm: HmmForwardFilter) -> dict[str, Any]:
-    """The offline filter (whole walk in view, so no delay at all) whose lowest class is highest
-    on `scored`, picked on those very sequences: what no-class-below-98 % asks of the classifier
-    model, not of the filter, when even it falls short."""
+def best_offline(scored: list[LabelledSequence], hmm: HmmForwardFilter) -> dict[str, Any]:
+    """The hand-built offline filter (whole walk in view, so no delay at all) whose lowest class is
+    highest on `scored`, picked on those very sequences. What these designs can read in the
+    scores, not what the scores hold: a GRU that sees only each frame's top class and its
+    probability does better, even online (`training/filter_bound.py`; the model card)."""
     best: dict[str, Any] | None = None
     filters = _offline_filters(hmm)
     for name, run in filters.items():
@@ -89,6 +91,6 @@ def compare_on_model(sequences: list[LabelledSequence], hmm: HmmForwardFilter,
         passed = (online["accuracy_pure"] >= centred["accuracy_pure"] and (online["added_delay_frames"] or 0) <= 1.0
                   and online["spurious_per_min"] <= centred["spurious_per_min"])  # fmt: skip
         out["environments"][environment] = {"filters": table, "online_filter": hmm.name, "passed": passed,
-                                            "offline_ceiling": offline_ceiling(scored, hmm)}  # fmt: skip
+                                            "best_offline": best_offline(scored, hmm)}  # fmt: skip
     return out
 

@@ -327,11 +327,11 @@ def _targets(summary: dict[str, Any]) -> list[dict[str, Any]]:
                              f"{centred['spurious_per_min']:.2f}/min", "passed": part["passed"]})
         lowest = online["lowest_class"]
         value = f"{lowest[0]} {lowest[1]:.4f}" if lowest else "n/a"
-        ceiling = part.get("offline_ceiling") or {}
-        if ceiling.get("lowest_class"):
-            name, best = ceiling["lowest_class"]
-            value += (f"; the best of {ceiling['tried']} offline filters seeing the whole walk, picked on these "
-                      f"seeds: {name} {best:.4f}")  # fmt: skip
+        offline = part.get("best_offline") or {}
+        if offline.get("lowest_class"):
+            name, best = offline["lowest_class"]
+            value += (f"; the best of {offline['tried']} hand-built offline filters seeing the whole walk, picked "
+                      f"on these seeds: {name} {best:.4f} (no bound: see the model card)")  # fmt: skip
         out.append({"target": f"realistic classifier ({environment}): no class below 98 %", "value": value,
                     "passed": bool(lowest) and lowest[1] >= MIN_CLASS_ACCURACY})  # fmt: skip
     return out
@@ -471,23 +471,25 @@ def _realistic_md(realistic: dict[str, Any] | None) -> list[str]:
          f"{tuning[0]}-{tuning[1]}.", "",
          "| model | filter | online | acc. pure | lowest class | added delay (fr) | spurious / min |",
          "|---|---|---|---|---|---|---|"]  # fmt: skip
-    ceilings, tried = [], 0
+    offline_lines, tried = [], 0
     for environment, part in realistic["environments"].items():
         for r in part["filters"]:
             lowest = r["lowest_class"]
             L.append(f"| {environment} | {r['filter']} | {'yes' if r['online'] else 'no'} | "
                      f"{_pct(r['accuracy_pure'])} | {f'{lowest[0]} {_pct(lowest[1])}' if lowest else 'n/a'} | "
                      f"{_num(r['added_delay_frames'])} | {_num(r['spurious_per_min'])} |")  # fmt: skip
-        ceiling = part.get("offline_ceiling") or {}
-        if ceiling.get("lowest_class"):
-            name, best, tried = *ceiling["lowest_class"], ceiling["tried"]
-            ceilings.append(f"{environment}: `{ceiling['filter']}`, {_pct(ceiling['accuracy_pure'])}, lowest "
-                            f"{name} {_pct(best)}")  # fmt: skip
-    if ceilings:
-        L += ["", f"The ceiling of the no-class-below-98 % target on this model: of {tried} offline "
-              "filters that see the whole walk (the HMM forward-backward smoothed over a grid of switch "
-              "probabilities and burst starts, centred medians of 7-21 frames), the one whose lowest class is "
-              "highest, picked on these very seeds: " + "; ".join(ceilings) + ". An online filter sees less."]
+        offline = part.get("best_offline") or {}
+        if offline.get("lowest_class"):
+            name, best, tried = *offline["lowest_class"], offline["tried"]
+            offline_lines.append(f"{environment}: `{offline['filter']}`, {_pct(offline['accuracy_pure'])}, lowest "
+                                 f"{name} {_pct(best)}")  # fmt: skip
+    if offline_lines:
+        L += ["", f"The best hand-built offline filter on this model: of {tried} that see the whole walk (the "
+              "HMM forward-backward smoothed over a grid of switch probabilities and burst starts, centred "
+              "medians of 7-21 frames), the one whose lowest class is highest, picked on these very seeds: "
+              + "; ".join(offline_lines) + ". This is no ceiling for the no-class-below-98 % target: a small "
+              "GRU trained on the model's scores for other walks and seeds, seeing only each frame's top class "
+              "and its probability, does better, even online (`training/filter_bound.py`, the model card)."]
     return [*L, ""]
 
 
