@@ -47,6 +47,22 @@ def test_a_causal_decoder_does_not_look_ahead_and_a_bidirectional_one_does() -> 
         assert torch.equal(a, b) == causal
 
 
+def test_a_lagged_decoder_looks_exactly_its_lag_ahead() -> None:
+    torch.manual_seed(0)
+    decoder = B.Decoder(hidden=8, causal=True, lag_frames=2)
+    p = _scores(60)
+    later = p.copy()
+    later[40:] = _scores(20, seed=1)
+    with torch.no_grad():
+        a = decoder(torch.from_numpy(B.features(p))[None])[0]
+        b = decoder(torch.from_numpy(B.features(later))[None])[0]
+    assert a.shape == (60, NUM_CLASSES) and decoder.name == "decoder_lag_2"
+    assert torch.equal(a[:38], b[:38])  # frame 37 has seen up to frame 39
+    assert not torch.equal(a[38], b[38])
+    with pytest.raises(ValueError, match="only for a causal decoder"):
+        B.Decoder(hidden=8, causal=False, lag_frames=1)
+
+
 def test_training_learns_the_model_and_decodes_every_frame() -> None:
     walks = [s for s in load_sequences(SEQUENCES) if len(s.label) > 120][:3]
     assert walks, "the shipped evaluation sequences hold walks"

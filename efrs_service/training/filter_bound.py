@@ -47,6 +47,7 @@ TRAINING_SEED_BASE = 1000
 class BoundOptions:
     environment: str = "indoor"
     causal: bool = True
+    lag_frames: int = 0  # causal only: each frame decided once this many later frames are in
     steps: int = 1500
     hidden: int = 64
     chunk_frames: int = 300
@@ -67,27 +68,40 @@ def features(probabilities: np.ndarray) -> np.ndarray:
 
 
 class Decoder(nn.Module):
-    def __init__(self, hidden: int, causal: bool) -> None:
+    def __init__(self, hidden: int, causal: bool, lag_frames: int = 0) -> None:
         super().__init__()
-        self.causal = causal
+        if lag_frames < 0 or (lag_frames and not causal):
+            raise ValueError(f"lag_frames must be >= 0, and only for a causal decoder, got {lag_frames}")
+        self.causal, self.lag_frames = causal, lag_frames
         self.gru = nn.GRU(FEATURES, hidden, num_layers=2, batch_first=True, bidirectional=not causal)
         self.head = nn.Linear(hidden * (1 if causal else 2), NUM_CLASSES)
 
+    @property
+    def name(self) -> str:
+        if not self.causal:
+            return "decoder_bidirectional"
+        return f"decoder_lag_{self.lag_frames}" if self.lag_frames else "decoder_causal"
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(self.gru(x)[0])
+        """(B, N, 5) logits for (B, N, 6) features; with a lag, frame t's from the state after t + lag
+        (the last frame repeated past the end)."""
+        if self.lag_frames:
+            x = torch.cat([x, x[:, -1:].expand(-1, self.lag_frames, -1)], dim=1)
+        return self.head(self.gru(x)[0])[:, self.lag_frames:]
 
 
 def train_decoder(truth: Sequence[LabelledSequence], options: BoundOptions) -> tuple[Decoder, list[float]]:
     """A decoder trained on the realistic model's scores for `truth`'s classes; and its loss per step."""
     if options.environment not in REAL:
         raise ValueError(f"environment must be one of {sorted(REAL)}, got {options.environment!r}")
-    walks = [s for s in truth if len(s.label) > options.chunk_frames]
+    walks = [s for s in truth if len(s.label) > options.chunk_frames + options.lag_frames]
     if not walks:
-        raise ValueError(f"no training walk is longer than {options.chunk_frames} frames")
+        raise ValueError(f"no training walk is longer than {options.chunk_frames + options.lag_frames} frames")
     torch.manual_seed(options.seed)
     torch.set_num_threads(options.threads)
     rng = np.random.default_rng(options.seed)
-    decoder = Decoder(options.hidden, options.causal)
+    decoder = Decoder(options.hidden, options.causal, options.lag_frames)
+    span = options.chunk_frames + options.lag_frames  # a lagged frame's later inputs are real ones
     optimiser = torch.optim.Adam(decoder.parameters(), lr=2e-3)
     losses: list[float] = []
     drawn: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -102,11 +116,11 @@ def train_decoder(truth: Sequence[LabelledSequence], options: BoundOptions) -> t
         xs, ys, ws = [], [], []
         for k in rng.integers(len(drawn), size=options.batch):
             x, y, w = drawn[k]
-            i = int(rng.integers(0, len(y) - options.chunk_frames + 1))
-            xs.append(x[i:i + options.chunk_frames])
+            i = int(rng.integers(0, len(y) - span + 1))
+            xs.append(x[i:i + span])
             ys.append(y[i:i + options.chunk_frames])
             ws.append(w[i:i + options.chunk_frames])
-        logits = decoder(torch.from_numpy(np.stack(xs)))
+        logits = decoder(torch.from_numpy(np.stack(xs)))[:, :options.chunk_frames]
         loss = nn.functional.cross_entropy(logits.reshape(-1, NUM_CLASSES), torch.from_numpy(np.stack(ys)).reshape(-1),
                                            reduction="none")  # fmt: skip
         loss = (loss * torch.from_numpy(np.stack(ws)).float().reshape(-1)).mean()
@@ -167,7 +181,7 @@ def measure(decoder: Decoder, sequences: Sequence[LabelledSequence], environment
     if hmm is not None:
         outputs[hmm.name] = [run_filter(hmm, s.probabilities, s.window_far_m, s.camera_pitch_deg, s.countdown)
                              for s in scored]  # fmt: skip
-    name = "decoder_causal" if decoder.causal else "decoder_bidirectional"
+    name = decoder.name
     outputs[name] = [decode(decoder, s.probabilities) for s in scored]
     if bias is not None:
         outputs[f"{name}_biased"] = [decode(decoder, s.probabilities, bias) for s in scored]
@@ -188,6 +202,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("report", type=Path, help="sequences.npz to measure it on (other walks)")
     parser.add_argument("--environment", choices=sorted(REAL), default="indoor")
     parser.add_argument("--bidirectional", action="store_true", help="see the whole walk (offline), not only the past")
+    parser.add_argument("--lag-frames", type=int, default=0, help="causal: decide each frame this many frames late")
     parser.add_argument("--steps", type=int, default=BoundOptions.steps)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--config", type=Path, default=Path("config.yaml"), help="whose HMM to compare with")
@@ -197,7 +212,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"no such file: {path}")
     if args.steps < 1:
         parser.error(f"--steps must be at least 1, got {args.steps}")
-    options = BoundOptions(environment=args.environment, causal=not args.bidirectional, steps=args.steps, seed=args.seed)
+    if args.lag_frames < 0 or (args.lag_frames and args.bidirectional):
+        parser.error(f"--lag-frames must be >= 0 and only without --bidirectional, got {args.lag_frames}")
+    options = BoundOptions(environment=args.environment, causal=not args.bidirectional, lag_frames=args.lag_frames,
+                           steps=args.steps, seed=args.seed)  # fmt: skip
     hmm = build_hmm(load_config(args.config).pipeline.filter)
     truth = load_sequences(args.train)
     decoder, _ = train_decoder(truth, options)
