@@ -1,5 +1,6 @@
 """The learned decoder behind the realistic model's filter bound (`training/filter_bound.py`)."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="the filter bound trains with torch (the train extra)")
 
-from efrs_service.evaluation.sequences import load_sequences  # noqa: E402
+from efrs_service.evaluation.sequences import load_sequences, save_sequences  # noqa: E402
 from efrs_service.perception.classes import NUM_CLASSES  # noqa: E402
 from efrs_service.training import filter_bound as B  # noqa: E402
 
@@ -76,6 +77,7 @@ def test_training_learns_the_model_and_decodes_every_frame() -> None:
     measured = B.measure(decoder, walks[:1], "indoor", seeds=range(100, 101), bias=np.zeros(NUM_CLASSES))
     assert set(measured["filters"]) == {"raw", "median_centred_7", "decoder_causal", "decoder_causal_biased"}
     assert all(0.0 <= row["accuracy_pure"] <= 1.0 for row in measured["filters"].values())
+    assert measured["filters"]["raw"]["added_delay_frames"] == 0.0
     assert measured["filters"]["decoder_causal_biased"] == measured["filters"]["decoder_causal"]
     # The offsets are chosen for the lowest class on the tuning seeds: never worse there than none.
     seeds = range(0, 2)
@@ -94,3 +96,18 @@ def test_bad_options_are_refused_by_name(tmp_path: Path) -> None:
     with pytest.raises(SystemExit) as exit_:
         B.main([str(tmp_path / "missing.npz"), str(SEQUENCES)])
     assert exit_.value.code == 2
+
+
+def test_the_command_trains_measures_and_saves(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    walks = [s for s in load_sequences(SEQUENCES) if len(s.label) > 400]
+    save_sequences(walks[:2], tmp_path / "train.npz")
+    save_sequences(walks[2:3], tmp_path / "report.npz")
+    saved = tmp_path / "decoder.pt"
+    assert B.main([str(tmp_path / "train.npz"), str(tmp_path / "report.npz"), "--steps", "2", "--threads", "1",
+                   "--lag-frames", "1", "--save", str(saved)]) == 0  # fmt: skip
+    result = json.loads(capsys.readouterr().out)
+    assert result["seeds"] == [100, 104] and len(result["bias"]) == NUM_CLASSES
+    assert {"raw", "median_centred_7", "decoder_lag_1", "decoder_lag_1_biased"} <= set(result["filters"])
+    assert any(name.startswith("hmm_") for name in result["filters"])  # the configured filter, to compare with
+    checkpoint = torch.load(saved)
+    assert checkpoint["options"]["lag_frames"] == 1 and checkpoint["bias"] == pytest.approx(result["bias"], abs=1e-3)

@@ -18,10 +18,10 @@ published by the service; the figures are in the model card.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +43,7 @@ FEATURES = NUM_CLASSES + 1
 TRAINING_SEED_BASE = 1000
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class BoundOptions:
     environment: str = "indoor"
     causal: bool = True
@@ -187,10 +187,15 @@ def measure(decoder: Decoder, sequences: Sequence[LabelledSequence], environment
         outputs[f"{name}_biased"] = [decode(decoder, s.probabilities, bias) for s in scored]
     out: dict[str, Any] = {"environment": environment, "seeds": [seeds.start, seeds.stop - 1], "filters": {},
                            "bias": None if bias is None else [round(float(b), 3) for b in bias]}  # fmt: skip
+    raw_switch = [dict(M.switch_frames(s, o)) for s, o in zip(scored, outputs["raw"], strict=True)]
     for name, outs in outputs.items():
         rows = list(zip(scored, outs, strict=True))
         accuracy = M.pure_accuracy(rows)
+        # As the report's: frames from the raw output's switch to the filter's, per true change.
+        added = [j - raw[k] for (s, o), raw in zip(rows, raw_switch, strict=True) for k, j in M.switch_frames(s, o)
+                 if j is not None and raw.get(k) is not None]  # fmt: skip
         out["filters"][name] = {"accuracy_pure": accuracy["accuracy"], "lowest_class": accuracy["lowest_class"],
+                                "added_delay_frames": float(np.mean(added)) if added else None,
                                 "spurious": sum(len(M.spurious_switches(s, o)) for s, o in rows)}  # fmt: skip
     return out
 
@@ -205,21 +210,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--lag-frames", type=int, default=0, help="causal: decide each frame this many frames late")
     parser.add_argument("--steps", type=int, default=BoundOptions.steps)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=BoundOptions.threads, help="torch threads")
+    parser.add_argument("--save", type=Path, default=None, help="also write the trained decoder and its offsets here (.pt)")
     parser.add_argument("--config", type=Path, default=Path("config.yaml"), help="whose HMM to compare with")
     args = parser.parse_args(argv)
     for path in (args.train, args.report, args.config):
         if not path.is_file():
             parser.error(f"no such file: {path}")
-    if args.steps < 1:
-        parser.error(f"--steps must be at least 1, got {args.steps}")
+    if args.steps < 1 or args.threads < 1:
+        parser.error(f"--steps and --threads must be at least 1, got {args.steps}, {args.threads}")
     if args.lag_frames < 0 or (args.lag_frames and args.bidirectional):
         parser.error(f"--lag-frames must be >= 0 and only without --bidirectional, got {args.lag_frames}")
     options = BoundOptions(environment=args.environment, causal=not args.bidirectional, lag_frames=args.lag_frames,
-                           steps=args.steps, seed=args.seed)  # fmt: skip
+                           steps=args.steps, seed=args.seed, threads=args.threads)  # fmt: skip
     hmm = build_hmm(load_config(args.config).pipeline.filter)
     truth = load_sequences(args.train)
     decoder, _ = train_decoder(truth, options)
     bias = tune_bias(decoder, truth, args.environment)
+    if args.save is not None:
+        torch.save({"options": dataclasses.asdict(options), "state": decoder.state_dict(), "bias": bias.tolist()},
+                   args.save)  # fmt: skip
     print(json.dumps(measure(decoder, load_sequences(args.report), args.environment, hmm=hmm, bias=bias), indent=1))
     return 0
 
