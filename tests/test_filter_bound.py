@@ -64,6 +64,17 @@ def test_a_lagged_decoder_looks_exactly_its_lag_ahead() -> None:
         B.Decoder(hidden=8, causal=False, lag_frames=1)
 
 
+def test_a_lagged_decoder_is_charged_its_lag(monkeypatch: pytest.MonkeyPatch) -> None:
+    walks = [s for s in load_sequences(SEQUENCES) if len(s.label) > 120][:1]
+    # A decoder that gives the raw classes switches with them: its only delay is the lag.
+    monkeypatch.setattr(B, "decode", lambda _decoder, probabilities, bias=None: probabilities.argmax(axis=1))
+    for lag in (0, 2):
+        measured = B.measure(B.Decoder(hidden=4, causal=True, lag_frames=lag), walks, "indoor", seeds=range(100, 101))
+        name = "decoder_lag_2" if lag else "decoder_causal"
+        assert measured["filters"][name]["added_delay_frames"] == pytest.approx(lag)
+        assert measured["filters"][name]["accuracy_pure"] == measured["filters"]["raw"]["accuracy_pure"]
+
+
 def test_training_learns_the_model_and_decodes_every_frame() -> None:
     walks = [s for s in load_sequences(SEQUENCES) if len(s.label) > 120][:3]
     assert walks, "the shipped evaluation sequences hold walks"

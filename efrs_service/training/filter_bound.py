@@ -191,9 +191,11 @@ def measure(decoder: Decoder, sequences: Sequence[LabelledSequence], environment
     for name, outs in outputs.items():
         rows = list(zip(scored, outs, strict=True))
         accuracy = M.pure_accuracy(rows)
-        # As the report's: frames from the raw output's switch to the filter's, per true change.
-        added = [j - raw[k] for (s, o), raw in zip(rows, raw_switch, strict=True) for k, j in M.switch_frames(s, o)
-                 if j is not None and raw.get(k) is not None]  # fmt: skip
+        # As the report's: frames from the raw output's switch to the filter's, per true change. A
+        # lagged decoder's output for frame t is only out after frame t + lag: that delay is real too.
+        late = decoder.lag_frames if name.startswith(decoder.name) else 0
+        added = [j - raw[k] + late for (s, o), raw in zip(rows, raw_switch, strict=True)
+                 for k, j in M.switch_frames(s, o) if j is not None and raw.get(k) is not None]  # fmt: skip
         out["filters"][name] = {"accuracy_pure": accuracy["accuracy"], "lowest_class": accuracy["lowest_class"],
                                 "added_delay_frames": float(np.mean(added)) if added else None,
                                 "spurious": sum(len(M.spurious_switches(s, o)) for s, o in rows)}  # fmt: skip
