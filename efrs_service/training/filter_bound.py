@@ -176,25 +176,23 @@ def measure(decoder: Decoder, sequences: Sequence[LabelledSequence], environment
     given) on `sequences` scored by the model with `seeds`: pure-frame accuracy, lowest class and
     spurious switches."""
     scored = [s for seed in seeds for s in scored_as_real(list(sequences), environment, seed)]
-    outputs = {"raw": [s.probabilities.argmax(axis=1) for s in scored],
-               "median_centred_7": [centred_median(s.probabilities.argmax(axis=1).tolist(), 7) for s in scored]}
+    outputs = {"raw": [s.raw for s in scored], "median_centred_7": [centred_median(s.raw.tolist(), 7) for s in scored]}
     if hmm is not None:
         outputs[hmm.name] = [run_filter(hmm, s.probabilities, s.window_far_m, s.camera_pitch_deg, s.countdown)
                              for s in scored]  # fmt: skip
-    name = decoder.name
-    outputs[name] = [decode(decoder, s.probabilities) for s in scored]
+    outputs[decoder.name] = [decode(decoder, s.probabilities) for s in scored]
     if bias is not None:
-        outputs[f"{name}_biased"] = [decode(decoder, s.probabilities, bias) for s in scored]
+        outputs[f"{decoder.name}_biased"] = [decode(decoder, s.probabilities, bias) for s in scored]
+    # A lagged decoder's output for frame t is only out after frame t + lag: that delay is real too.
+    late = {decoder.name: decoder.lag_frames, f"{decoder.name}_biased": decoder.lag_frames}
     out: dict[str, Any] = {"environment": environment, "seeds": [seeds.start, seeds.stop - 1], "filters": {},
                            "bias": None if bias is None else [round(float(b), 3) for b in bias]}  # fmt: skip
     raw_switch = [dict(M.switch_frames(s, o)) for s, o in zip(scored, outputs["raw"], strict=True)]
     for name, outs in outputs.items():
         rows = list(zip(scored, outs, strict=True))
         accuracy = M.pure_accuracy(rows)
-        # As the report's: frames from the raw output's switch to the filter's, per true change. A
-        # lagged decoder's output for frame t is only out after frame t + lag: that delay is real too.
-        late = decoder.lag_frames if name.startswith(decoder.name) else 0
-        added = [j - raw[k] + late for (s, o), raw in zip(rows, raw_switch, strict=True)
+        # As the report's: frames from the raw output's switch to the filter's, per true change.
+        added = [j - raw[k] + late.get(name, 0) for (s, o), raw in zip(rows, raw_switch, strict=True)
                  for k, j in M.switch_frames(s, o) if j is not None and raw.get(k) is not None]  # fmt: skip
         out["filters"][name] = {"accuracy_pure": accuracy["accuracy"], "lowest_class": accuracy["lowest_class"],
                                 "added_delay_frames": float(np.mean(added)) if added else None,
